@@ -1,0 +1,106 @@
+"""Pinhole cameras and the projection of ellipsoids, ``C* = P Q* Pᵀ``.
+
+Pose convention (DESIGN.md): world→camera, ``x_cam = R X + t``; camera centre ``C = −Rᵀ t``;
+``P = K [R | t]``. Pixels: x right, y down, origin at the centre of the top-left pixel.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float
+
+from jaxell.geometry import _checks
+from jaxell.geometry._checks import entry_point
+from jaxell.geometry.ellipse import Ellipse, ellipse_from_factors
+from jaxell.geometry.ellipsoid import Ellipsoid, cross3, shape_factor
+
+__all__ = [
+    "projection_matrix",
+    "camera_center",
+    "project_points",
+    "project_ellipsoid",
+    "look_at",
+    "det3",
+]
+
+
+def det3(M: Float[Array, "*batch 3 3"]) -> Float[Array, "*batch"]:
+    """Closed-form 3×3 determinant (``jnp.linalg.det`` is slow on small batches)."""
+    return jnp.sum(M[..., 0, :] * cross3(M[..., 1, :], M[..., 2, :]), axis=-1)
+
+
+def _check_krt(K, R, t, *args, **kwargs):
+    _checks.intrinsics("K", K)
+    _checks.rotation("R", R)
+    _checks.matrix("t", t, (3,))
+
+
+@entry_point(_check_krt)
+def projection_matrix(
+    K: Float[Array, "*batch 3 3"], R: Float[Array, "*batch 3 3"], t: Float[Array, "*batch 3"]
+) -> Float[Array, "*batch 3 4"]:
+    """``P = K [R | t]`` (world→camera pose)."""
+    return K @ jnp.concatenate([R, t[..., :, None]], axis=-1)
+
+
+def camera_center(R: Float[Array, "*batch 3 3"], t: Float[Array, "*batch 3"]):
+    """Camera centre ``C = −Rᵀ t`` (..., 3), world frame."""
+    return -jnp.sum(R * t[..., :, None], axis=-2)
+
+
+def project_points(
+    P: Float[Array, "*batch 3 4"], X: Float[Array, "*batch n 3"]
+) -> tuple[Float[Array, "*batch n 2"], Float[Array, "*batch n"]]:
+    """Pixels ``(..., n, 2)`` and depths ``(..., n)`` (positive in front) of world points."""
+    h = jnp.einsum("...ij,...nj->...ni", P[..., :3], X) + P[..., None, :, 3]
+    sign = jnp.sign(det3(P[..., :3]))[..., None]
+    w = h[..., 2]
+    w_safe = jnp.where(w == 0, 1.0, w)
+    return h[..., :2] / w_safe[..., None], w * sign
+
+
+def _check_project(ellipsoid, P, *args, **kwargs):
+    _checks.ellipsoid("ellipsoid", ellipsoid)
+    _checks.matrix("P", P, (3, 4))
+
+
+@entry_point(_check_project)
+def project_ellipsoid(
+    ellipsoid: Ellipsoid, P: Float[Array, "*batch 3 4"]
+) -> tuple[Ellipse, Bool[Array, "*batch"]]:
+    """The image ellipse of ``ellipsoid`` under the camera ``P``: ``C* = P Q* Pᵀ``.
+
+    With ``Q* = H diag(a², b², c², −1) Hᵀ`` and ``H = [[R, c], [0, 1]]``, the dual conic is
+    ``C* = S Sᵀ − g gᵀ`` for ``S = P[:, :3] R diag(axes)`` and ``g = P [c; 1]``; it is
+    evaluated around the image of the centre for accuracy (see ``ellipse_from_factors``).
+
+    **Returns:** the canonical `Ellipse` (batch = broadcast of the batches) and `valid`, False
+    where the ellipsoid is not entirely in front of the camera (the principal plane meets it, or
+    it lies behind), where the image is not an ellipse.
+    """
+    M = P[..., :3]
+    S = M @ shape_factor(ellipsoid)
+    g = jnp.sum(M * ellipsoid.center[..., None, :], axis=-1) + P[..., 3]
+    ell, ok = ellipse_from_factors(S, g)
+    in_front = g[..., 2] * jnp.sign(det3(M)) > 0
+    return ell, ok & in_front
+
+
+def look_at(
+    eye: Float[Array, "*batch 3"],
+    target: Float[Array, "*batch 3"],
+    up: Float[Array, "*batch 3"],
+) -> tuple[Float[Array, "*batch 3 3"], Float[Array, "*batch 3"]]:
+    """World→camera ``(R, t)`` of a camera at ``eye`` looking at ``target``.
+
+    Camera axes follow the pixel convention: z forward, x right, y down; ``up`` is the world
+    direction that appears towards the top of the image.
+    """
+    z = target - eye
+    z = z / jnp.linalg.norm(z, axis=-1, keepdims=True)
+    x = cross3(z, up)
+    x = x / jnp.linalg.norm(x, axis=-1, keepdims=True)
+    y = cross3(z, x)
+    R = jnp.stack([x, y, z], axis=-2)
+    t = -jnp.sum(R * eye[..., None, :], axis=-1)
+    return R, t
