@@ -109,3 +109,159 @@ def polygon_iou(e1, e2, vertices: int = 2000) -> np.ndarray:
     inter = shapely.area(shapely.intersection(p1, p2))
     union = shapely.area(p1) + shapely.area(p2) - inter
     return inter / union
+
+
+# ----------------------------------------------------------------------------- scenes
+
+
+def random_rotations(rng: np.random.Generator, shape=()) -> np.ndarray:
+    """Uniform random rotations ``shape + (3, 3)`` (from unit quaternions)."""
+    q = rng.normal(size=tuple(shape) + (4,))
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        -2,
+    )
+
+
+def look_at_np(eye, target, up=(0.0, 0.0, 1.0)):
+    """World→camera ``(R, t)`` (NumPy) of a camera at ``eye`` looking at ``target`` with zero
+    roll (x right, y down, z forward; ``up`` appears towards the top of the image)."""
+    eye, target, up = (np.asarray(v, np.float64) for v in (eye, target, up))
+    z = target - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, up)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = np.stack([x, y, z])
+    return R, -R @ eye
+
+
+def room_scene(rng: np.random.Generator, n_objects: int, n_categories: int | None = None):
+    """Ellipsoids of a room-sized scene: ``(centers (n, 3), axes (n, 3), rotations (n, 3, 3),
+    categories (n,))``. Objects of 10–50 cm on a 6 m × 6 m floor, 0–1.5 m high; categories
+    repeat (``n_categories`` defaults to ``max(2, n // 2)``); up is +z."""
+    n_categories = n_categories or max(2, n_objects // 2)
+    centers = np.stack(
+        [
+            rng.uniform(-3, 3, n_objects),
+            rng.uniform(-3, 3, n_objects),
+            rng.uniform(0.1, 1.5, n_objects),
+        ],
+        -1,
+    )
+    categories = rng.integers(0, n_categories, n_objects)
+    base = rng.uniform(0.1, 0.5, (n_categories, 3))
+    axes = base[categories] * rng.uniform(0.9, 1.1, (n_objects, 3))
+    # Objects stand upright, with a random heading.
+    yaw = rng.uniform(-np.pi, np.pi, n_objects)
+    c, s = np.cos(yaw), np.sin(yaw)
+    zeros, ones = np.zeros(n_objects), np.ones(n_objects)
+    rotations = np.stack(
+        [
+            np.stack([c, -s, zeros], -1),
+            np.stack([s, c, zeros], -1),
+            np.stack([zeros, zeros, ones], -1),
+        ],
+        -2,
+    )
+    return centers, axes, rotations, categories
+
+
+def camera_looking_at_scene(rng: np.random.Generator, centers, distance=(2.0, 6.0), roll_deg=0.0):
+    """A camera 1–2 m high, ``distance`` from the scene's centre, looking at a random object."""
+    target = centers[rng.integers(len(centers))] + rng.normal(0, 0.2, 3)
+    az = rng.uniform(-np.pi, np.pi)
+    d = rng.uniform(*distance)
+    eye = np.array([np.cos(az) * d, np.sin(az) * d, rng.uniform(1.0, 2.0)])
+    R, t = look_at_np(eye, target)
+    if roll_deg:
+        r = np.radians(roll_deg)
+        Rr = np.array([[np.cos(r), -np.sin(r), 0], [np.sin(r), np.cos(r), 0], [0, 0, 1.0]])
+        R, t = Rr @ R, Rr @ t
+    return R, t
+
+
+def perturb_ellipses(rng: np.random.Generator, center, axes, angle, sigma_px: float):
+    """Ellipse parameters with Gaussian noise: ``sigma_px`` on centre and semi-axes, and on the
+    angle the rotation that moves the end of the major axis by ``sigma_px``."""
+    center = center + rng.normal(0, sigma_px, np.shape(center))
+    axes = np.maximum(axes + rng.normal(0, sigma_px, np.shape(axes)), 0.5)
+    angle = angle + rng.normal(0, 1.0, np.shape(angle)) * sigma_px / np.max(axes, axis=-1)
+    return center, axes, angle
+
+
+def perturb_pose(rng: np.random.Generator, R, t, angle_deg: float, distance_m: float):
+    """The pose with its orientation turned by exactly ``angle_deg`` about a random axis and its
+    camera centre moved by exactly ``distance_m`` in a random direction."""
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    a = np.radians(angle_deg)
+    Kx = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    dR = np.eye(3) + np.sin(a) * Kx + (1 - np.cos(a)) * Kx @ Kx
+    C = -R.T @ t
+    move = rng.normal(size=3)
+    C2 = C + move / np.linalg.norm(move) * distance_m
+    R2 = dR @ R
+    return R2, -R2 @ C2
+
+
+def p3p_problems(rng: np.random.Generator, n: int):
+    """``n`` well-conditioned P3P problems: three points 1–10 m in front of a camera with a
+    random pose, seen within a ±45° cone.
+
+    Returns ``bearings (n, 3, 3)`` (unit, camera frame), ``points (n, 3, 3)`` (world) and the
+    true world→camera ``R (n, 3, 3)``, ``t (n, 3)``.
+    """
+    R = random_rotations(rng, (n,))
+    t = rng.normal(0.0, 2.0, (n, 3))
+    dirs = np.concatenate([rng.uniform(-1.0, 1.0, (n, 3, 2)), np.ones((n, 3, 1))], axis=-1)
+    dirs /= np.linalg.norm(dirs, axis=-1, keepdims=True)
+    Xc = dirs * rng.uniform(1.0, 10.0, (n, 3, 1))
+    X = np.einsum("nji,nkj->nki", R, Xc - t[:, None, :])  # X = Rᵀ (Xc − t)
+    return dirs, X, R, t
+
+
+#: A 640×480 camera with f = 600 px used by the synthetic frames.
+CAMERA_K = np.array([[600.0, 0, 319.5], [0, 600.0, 239.5], [0, 0, 1]])
+
+
+def refinement_frames(rng, n_frames: int, n_objects: int = 5, noise_px: float = 2.0):
+    """Frames for pose refinement: ``n_objects`` ellipsoids (10–50 cm) in a 2 × 2 × 1 m volume
+    seen from 3–5 m, all projections valid and inside the image; detections with
+    ``noise_px`` noise (``perturb_ellipses``); starts turned by 5° and moved by 10 cm.
+
+    Returns ``(ellipses (F, n), ellipsoids (F, n), R, t, R0, t0)`` with jax arrays.
+    """
+    import jax.numpy as jnp
+
+    from jaxell.geometry import Ellipse, Ellipsoid, project_ellipsoid, projection_matrix
+
+    out = {k: [] for k in ("centers", "axes", "rots", "R", "t", "e", "R0", "t0")}
+    while len(out["R"]) < n_frames:
+        centers = rng.uniform([-1, -1, 0], [1, 1, 1], (n_objects, 3))
+        axes = rng.uniform(0.1, 0.5, (n_objects, 3))
+        rots = random_rotations(rng, (n_objects,))
+        az, d = rng.uniform(-np.pi, np.pi), rng.uniform(3.0, 5.0)
+        eye = np.array([np.cos(az) * d, np.sin(az) * d, rng.uniform(0.5, 2.5)])
+        R, t = look_at_np(eye, centers.mean(0) + rng.normal(0, 0.1, 3))
+        q = Ellipsoid.create(centers, axes, rots)
+        P = np.asarray(projection_matrix(CAMERA_K, R, t))
+        e, ok = project_ellipsoid(q, np.broadcast_to(P, (n_objects, 3, 4)))
+        c = np.asarray(e.center)
+        inside = (c[:, 0] > 0) & (c[:, 0] < 640) & (c[:, 1] > 0) & (c[:, 1] < 480)
+        if not (np.asarray(ok).all() and inside.all()):
+            continue
+        ce, ae, an = perturb_ellipses(rng, c, np.asarray(e.axes), np.asarray(e.angle), noise_px)
+        R0, t0 = perturb_pose(rng, R, t, 5.0, 0.10)
+        for k, v in zip(out, (centers, axes, rots, R, t, (ce, ae, an), R0, t0), strict=True):
+            out[k].append(v)
+    ell = Ellipse.create(*(np.stack([x[i] for x in out["e"]]) for i in range(3)))
+    qs = Ellipsoid.create(np.stack(out["centers"]), np.stack(out["axes"]), np.stack(out["rots"]))
+    stack = lambda k: jnp.asarray(np.stack(out[k]))
+    return ell, qs, stack("R"), stack("t"), stack("R0"), stack("t0")

@@ -4,6 +4,7 @@ from jaxell.geometry.camera import (
     camera_center,
     look_at,
     project_ellipsoid,
+    project_ellipsoid_gaussian,
     project_points,
     projection_matrix,
 )
@@ -21,6 +22,7 @@ from jaxell.geometry.ellipse import (
     ellipse_to_dual,
     embedding,
     sampling_grid,
+    shape_matrix,
     transform_ellipse,
 )
 from jaxell.geometry.ellipsoid import (
@@ -61,9 +63,11 @@ __all__ = [
     "gaussian_wasserstein",
     "look_at",
     "project_ellipsoid",
+    "project_ellipsoid_gaussian",
     "project_points",
     "projection_matrix",
     "reconstruct_ellipsoid",
     "sampling_grid",
+    "shape_matrix",
     "transform_ellipse",
 ]

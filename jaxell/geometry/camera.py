@@ -11,7 +11,7 @@ from jaxtyping import Array, Bool, Float
 
 from jaxell.geometry import _checks
 from jaxell.geometry._checks import entry_point
-from jaxell.geometry.ellipse import Ellipse, ellipse_from_factors
+from jaxell.geometry.ellipse import Ellipse, ellipse_from_factors, gaussian_from_factors
 from jaxell.geometry.ellipsoid import Ellipsoid, cross3, shape_factor
 
 __all__ = [
@@ -19,6 +19,7 @@ __all__ = [
     "camera_center",
     "project_points",
     "project_ellipsoid",
+    "project_ellipsoid_gaussian",
     "look_at",
     "det3",
 ]
@@ -84,6 +85,17 @@ def project_ellipsoid(
     ell, ok = ellipse_from_factors(S, g)
     in_front = g[..., 2] * jnp.sign(det3(M)) > 0
     return ell, ok & in_front
+
+
+def project_ellipsoid_gaussian(ellipsoid: Ellipsoid, P: Float[Array, "*batch 3 4"]):
+    """``project_ellipsoid`` as centre ``(..., 2)``, shape matrix ``Σ (..., 2, 2)`` (pixels²)
+    and validity: smooth everywhere, circles included, for use inside least squares."""
+    M = P[..., :3]
+    S = M @ shape_factor(ellipsoid)
+    g = jnp.sum(M * ellipsoid.center[..., None, :], axis=-1) + P[..., 3]
+    center, sigma, ok = gaussian_from_factors(S, g)
+    in_front = g[..., 2] * jnp.sign(det3(M)) > 0
+    return center, sigma, ok & in_front
 
 
 def look_at(

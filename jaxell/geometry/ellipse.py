@@ -65,8 +65,10 @@ class Ellipse:
         return jnp.result_type(self.center)
 
     def __getitem__(self, index) -> Ellipse:
-        """Index the batch dimensions: ``e[3]``, ``e[:, 1]``, ``e[mask]``."""
-        return Ellipse(self.center[index], self.axes[index], self.angle[index])
+        """Index the batch dimensions: ``e[3]``, ``e[:, 1]``, ``e[..., 0]``, ``e[mask]``."""
+        idx = index if isinstance(index, tuple) else (index,)
+        vec = idx + (slice(None),)
+        return Ellipse(self.center[vec], self.axes[vec], self.angle[idx])
 
     @staticmethod
     def stack(ellipses, axis: int = 0) -> Ellipse:
@@ -149,13 +151,15 @@ def ellipse_from_sigma(center, sigma) -> tuple[Ellipse, Bool[Array, "*batch"]]:
     return Ellipse(center, axes, angle), valid
 
 
-def ellipse_from_factors(S, g) -> tuple[Ellipse, Bool[Array, "*batch"]]:
-    """Ellipse of the dual conic ``C* = S Sᵀ − g gᵀ`` with ``S (..., 3, k)``, ``g (..., 3)``.
+def gaussian_from_factors(S, g):
+    """Centre ``(..., 2)``, shape matrix ``Σ (..., 2, 2)`` and validity of the dual conic
+    ``C* = S Sᵀ − g gᵀ`` with ``S (..., 3, k)``, ``g (..., 3)``.
 
     Both the projection of an ellipsoid (``S = P[:, :3] R diag(axes)``, ``g = P [c; 1]``)
     and the image of an ellipse under a homography have this form. The dual is formed in
     image coordinates centred on the image of the centre ``g``, so that no large pixel
-    offset cancels against a small ellipse, which keeps float32 accurate.
+    offset cancels against a small ellipse, which keeps float32 accurate. Smooth in ``S, g``
+    (no eigen-decomposition): what a least-squares residual should differentiate.
 
     ``valid`` is False unless the result is a real ellipse (the line mapped to infinity,
     i.e. the camera's principal plane, misses the quadric).
@@ -180,8 +184,16 @@ def ellipse_from_factors(S, g) -> tuple[Ellipse, Bool[Array, "*batch"]]:
         axis=-2,
     )
     sigma = top / s_safe[..., None, None] + offset[..., :, None] * offset[..., None, :]
-    ell, ok = ellipse_from_sigma(m + offset, sigma)
-    valid = ok & gz_ok & s_ok
+    det = sigma[..., 0, 0] * sigma[..., 1, 1] - sigma[..., 0, 1] * sigma[..., 1, 0]
+    valid = gz_ok & s_ok & (det > 0) & (sigma[..., 0, 0] > 0)
+    return m + offset, sigma, valid
+
+
+def ellipse_from_factors(S, g) -> tuple[Ellipse, Bool[Array, "*batch"]]:
+    """Canonical ellipse of the dual conic ``C* = S Sᵀ − g gᵀ`` (see ``gaussian_from_factors``)."""
+    center, sigma, ok_g = gaussian_from_factors(S, g)
+    ell, ok = ellipse_from_sigma(center, sigma)
+    valid = ok & ok_g
     return Ellipse(jnp.where(valid[..., None], ell.center, 0.0), ell.axes, ell.angle), valid
 
 

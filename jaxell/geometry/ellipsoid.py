@@ -51,7 +51,10 @@ class Ellipsoid:
         return jnp.result_type(self.center)
 
     def __getitem__(self, index) -> Ellipsoid:
-        return Ellipsoid(self.center[index], self.axes[index], self.rotation[index])
+        """Index the batch dimensions: ``q[3]``, ``q[:, 1]``, ``q[..., 0]``, ``q[mask]``."""
+        idx = index if isinstance(index, tuple) else (index,)
+        vec, mat = idx + (slice(None),), idx + (slice(None), slice(None))
+        return Ellipsoid(self.center[vec], self.axes[vec], self.rotation[mat])
 
     @staticmethod
     def stack(ellipsoids, axis: int = 0) -> Ellipsoid:

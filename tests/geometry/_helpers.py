@@ -3,22 +3,11 @@
 import numpy as np
 
 from jaxell.geometry import Ellipse, Ellipsoid
+from jaxell.testing import random_rotations
 
 
 def random_rotation(rng, shape=()):
-    """Uniform random rotations ``shape + (3, 3)`` (from unit quaternions)."""
-    q = rng.normal(size=shape + (4,))
-    q /= np.linalg.norm(q, axis=-1, keepdims=True)
-    w, x, y, z = np.moveaxis(q, -1, 0)
-    R = np.stack(
-        [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
-        ],
-        -2,
-    )
-    return R
+    return random_rotations(rng, shape)
 
 
 def random_ellipse(rng, shape=(), dtype=np.float64, lo=2.0, hi=200.0):

@@ -1,0 +1,161 @@
+"""P3P: jaxell's batched solver against PoseLib (C++) and OpenCV on the same problems.
+
+    python -m benchmarks.p3p [--problems 100000] [--json PATH]
+
+Reported, in one run on the same ``--problems`` problems (``jaxell.testing.p3p_problems``):
+jaxell's jitted ``p3p`` in float64 and float32 at batch sizes 10³–10⁶ (µs per problem, compile
+time separate; 10⁶ reuses the problems ten times), ``poselib.p3p`` and ``cv2.solveP3P`` called per
+problem from Python, and PoseLib's native cost per RANSAC iteration: ``estimate_absolute_pose``
+on 3 points with ``min_iterations = max_iterations`` (P3P plus a 3-point score, all in C++: the
+native floor). Also the fraction of problems whose true pose is among the valid solutions
+(rotation error < 1e-6, relative translation error < 1e-6; float32 at 1e-3).
+"""
+
+from __future__ import annotations
+
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from benchmarks._common import best_time, machine, parser, table, write_json
+from jaxell.pose import p3p
+from jaxell.testing import p3p_problems
+
+
+def recovered(R, t, valid, R_true, t_true, tol):
+    R, t, valid = map(np.asarray, (R, t, valid))
+    rot = np.linalg.norm((R - R_true[:, None]).reshape(len(R), -1, 9), axis=-1)
+    rel = np.linalg.norm(t - t_true[:, None], axis=-1) / np.linalg.norm(t_true, axis=-1)[:, None]
+    return float(np.mean((valid & (rot < tol) & (rel < tol)).any(axis=1)))
+
+
+def main(argv=None) -> dict:
+    p = parser(__doc__.split("\n\n")[0])
+    p.add_argument("--problems", type=int, default=100_000)
+    p.add_argument("--python-problems", type=int, default=3000, help="for the per-call peers")
+    p.add_argument("--native-iterations", type=int, default=100_000)
+    args = p.parse_args(argv)
+    jax.config.update("jax_enable_x64", True)
+    rng = np.random.default_rng(args.seed)
+    y, X, R_true, t_true = p3p_problems(rng, args.problems)
+
+    rows = []
+    best = {}
+    for dtype in (jnp.float64, jnp.float32):
+        name = jnp.dtype(dtype).name
+        acc = None
+        for batch in (1_000, 10_000, 100_000, 1_000_000):
+            reps = -(-batch // args.problems)
+            yb = jnp.asarray(np.tile(y, (reps, 1, 1))[:batch], dtype)
+            Xb = jnp.asarray(np.tile(X, (reps, 1, 1))[:batch], dtype)
+            t0 = time.perf_counter()
+            compiled = jax.jit(p3p).lower(yb, Xb).compile()
+            compile_s = time.perf_counter() - t0
+            sec = best_time(lambda c=compiled, a=yb, b=Xb: c(a, b), args.repeats)
+            us = sec / batch * 1e6
+            if batch == args.problems:
+                tol = 1e-6 if dtype == jnp.float64 else 1e-3
+                acc = recovered(*compiled(yb, Xb), R_true, t_true, tol)
+            rows.append(
+                {
+                    "method": f"jaxell p3p {name}",
+                    "batch": batch,
+                    "us_per_problem": us,
+                    "compile_s": compile_s,
+                    "recovered": acc if batch == args.problems else None,
+                }
+            )
+            best[name] = min(best.get(name, np.inf), us)
+
+    import cv2
+    import poselib
+
+    n = min(args.python_problems, args.problems)
+    t0 = time.perf_counter()
+    hits = 0
+    for i in range(n):
+        sols = poselib.p3p(list(y[i]), list(X[i]))
+        hits += any(np.abs(s.R - R_true[i]).max() < 1e-6 for s in sols)
+    poselib_py = (time.perf_counter() - t0) / n * 1e6
+    rows.append(
+        {
+            "method": "poselib.p3p (Python, per call)",
+            "batch": 1,
+            "us_per_problem": poselib_py,
+            "recovered": hits / n,
+        }
+    )
+    Kcv = np.eye(3)
+    t0 = time.perf_counter()
+    hits = 0
+    for i in range(n):
+        img = (y[i, :, :2] / y[i, :, 2:]).astype(np.float64)
+        k, rvecs, tvecs = cv2.solveP3P(
+            X[i].astype(np.float64), img, Kcv, None, flags=cv2.SOLVEPNP_P3P
+        )
+        hits += any(np.abs(cv2.Rodrigues(r)[0] - R_true[i]).max() < 1e-6 for r in rvecs[:k])
+    opencv_py = (time.perf_counter() - t0) / n * 1e6
+    rows.append(
+        {
+            "method": "cv2.solveP3P (Python, per call)",
+            "batch": 1,
+            "us_per_problem": opencv_py,
+            "recovered": hits / n,
+        }
+    )
+
+    # PoseLib's native RANSAC on 3 correspondences: P3P + scoring per iteration, in C++.
+    f_px = 600.0
+    cam = {"model": "PINHOLE", "width": 640, "height": 480, "params": [f_px, f_px, 320.0, 240.0]}
+    it = args.native_iterations
+    times = []
+    for i in range(5):
+        x2d = y[i, :, :2] / y[i, :, 2:] * f_px + [320.0, 240.0]
+        opts = {"min_iterations": it, "max_iterations": it, "max_reproj_error": 4.0}
+        t0 = time.perf_counter()
+        _, info = poselib.estimate_absolute_pose(x2d, X[i], cam, opts, {"max_iterations": 0})
+        times.append((time.perf_counter() - t0) / info["iterations"] * 1e6)
+    native = float(np.min(times))
+    rows.append(
+        {"method": "PoseLib native RANSAC iteration (C++)", "batch": it, "us_per_problem": native}
+    )
+
+    for r in rows:
+        r["ratio_native_over_this"] = native / r["us_per_problem"]
+    print(f"P3P on {args.problems} problems; {machine()['processor']}, jax {jax.__version__}")
+    print(
+        table(
+            rows,
+            [
+                ("method", "method", "s"),
+                ("batch", "batch", ",d"),
+                ("us_per_problem", "µs/problem", ".3f"),
+                ("ratio_native_over_this", "native µs / this", ".2f"),
+                ("recovered", "true pose found", ".5f"),
+                ("compile_s", "compile s", ".2f"),
+            ],
+        )
+    )
+    out = {
+        "jaxell_f64_us": best["float64"],
+        "jaxell_f32_us": best["float32"],
+        "poselib_native_us": native,
+        "poselib_python_us": poselib_py,
+        "opencv_python_us": opencv_py,
+        "ratio_native_over_jaxell_f64": native / best["float64"],
+        "rows": rows,
+        "machine": machine(),
+    }
+    ratio = out["ratio_native_over_jaxell_f64"]
+    print(
+        f"jaxell float64 best: {best['float64']:.3f} µs/problem; PoseLib native "
+        f"{native:.3f} µs/iteration; ratio native/jaxell = {ratio:.2f}"
+    )
+    write_json(args.json, out)
+    return out
+
+
+if __name__ == "__main__":
+    main()

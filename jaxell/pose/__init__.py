@@ -1,0 +1,8 @@
+"""Pose solvers: P3P, P1E, P2E, refinement (and, later, localisation)."""
+
+from jaxell.pose.p1e import position_from_ellipse
+from jaxell.pose.p2e import p2e
+from jaxell.pose.p3p import p3p
+from jaxell.pose.refine import refine_pose
+
+__all__ = ["p2e", "p3p", "position_from_ellipse", "refine_pose"]
