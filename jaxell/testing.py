@@ -265,3 +265,78 @@ def refinement_frames(rng, n_frames: int, n_objects: int = 5, noise_px: float = 
     qs = Ellipsoid.create(np.stack(out["centers"]), np.stack(out["axes"]), np.stack(out["rots"]))
     stack = lambda k: jnp.asarray(np.stack(out[k]))
     return ell, qs, stack("R"), stack("t"), stack("R0"), stack("t0")
+
+
+def localization_frames(
+    rng: np.random.Generator,
+    n_objects: int,
+    n_frames: int,
+    *,
+    noise_px=(1.0, 3.0),
+    miss_rate: float = 0.1,
+    false_positives=(1, 2),
+    distance=(5.0, 8.0),
+    min_detections: int = 3,
+):
+    """A room scene and frames of detections for localisation tests and benchmarks.
+
+    Scene: ``room_scene`` (repeated categories, up = +z). Each frame: a camera
+    ``camera_looking_at_scene``; detections are the projections of the visible ellipsoids (centre
+    inside the 640×480 image) with Gaussian noise of U(``noise_px``) px, each missed with
+    probability ``miss_rate``, plus U{``false_positives``} false positives (random boxes of a
+    random scene category, with their inscribed ellipses). The predicted ellipses are given for
+    every candidate instance (the same ellipse: a network of the category sees the same crop).
+
+    Returns ``(scene arrays (centers, axes, rotations, categories), frames)``; each frame is a dict
+    with ``detections`` (``jaxell.Detections``), ``R``, ``t`` and ``truth`` (the true object index
+    per detection, −1 for a false positive).
+    """
+    from jaxell.detections import Detections
+    from jaxell.geometry import (
+        Ellipse,
+        Ellipsoid,
+        ellipse_bbox,
+        project_ellipsoid,
+        projection_matrix,
+    )
+
+    centers, axes, rots, cats = room_scene(rng, n_objects)
+    q = Ellipsoid.create(centers, axes, rots)
+    M = int(np.bincount(cats).max())
+    frames = []
+    while len(frames) < n_frames:
+        R, t = camera_looking_at_scene(rng, centers, distance)
+        P = np.asarray(projection_matrix(CAMERA_K, R, t))
+        e, ok = project_ellipsoid(q, np.broadcast_to(P, (n_objects, 3, 4)))
+        c = np.asarray(e.center)
+        vis = np.asarray(ok) & (c[:, 0] > 0) & (c[:, 0] < 640) & (c[:, 1] > 0) & (c[:, 1] < 480)
+        keep = vis & (rng.random(n_objects) >= miss_rate)
+        idx = np.flatnonzero(keep)
+        sigma = rng.uniform(*noise_px)
+        ce, ae, an = perturb_ellipses(
+            rng, c[idx], np.asarray(e.axes)[idx], np.asarray(e.angle)[idx], sigma
+        )
+        n_fp = int(rng.integers(false_positives[0], false_positives[1] + 1))
+        wh = rng.uniform(20, 120, (n_fp, 2))
+        x0 = rng.uniform([0, 0], [640, 480] - wh, (n_fp, 2))
+        fp_boxes = np.concatenate([x0, x0 + wh], -1)
+        fp_c, fp_a = 0.5 * (fp_boxes[:, :2] + fp_boxes[:, 2:]), 0.5 * wh
+        center = np.concatenate([ce, fp_c])
+        ax = np.concatenate([ae, fp_a])
+        ang = np.concatenate([an, np.zeros(n_fp)])
+        if len(idx) < min_detections:
+            continue
+        ell = Ellipse.create(center, ax, ang)
+        boxes = np.asarray(ellipse_bbox(ell))
+        cat = np.concatenate([cats[idx], rng.choice(cats, n_fp)])
+        truth = np.concatenate([idx, np.full(n_fp, -1)])
+        order = rng.permutation(len(truth))
+        rep = lambda x, o=order: np.repeat(x[o][:, None], M, axis=1)
+        det = Detections(
+            boxes[order],
+            cat[order],
+            rng.uniform(0.5, 1.0, len(order)),
+            Ellipse.create(rep(center), rep(ax), rep(ang)),
+        )
+        frames.append({"detections": det, "R": R, "t": t, "truth": truth[order]})
+    return (centers, axes, rots, cats), frames

@@ -35,7 +35,13 @@ from jaxell.geometry import _checks
 from jaxell.geometry._checks import entry_point
 from jaxell.geometry.ellipse import Ellipse, shape_factor, shape_matrix
 
-__all__ = ["ellipse_iou", "ellipse_intersection_area", "gaussian_wasserstein", "bhattacharyya"]
+__all__ = [
+    "ellipse_iou",
+    "ellipse_intersection_area",
+    "gaussian_wasserstein",
+    "bhattacharyya",
+    "bhattacharyya_gaussian",
+]
 
 _TWO_PI = 2 * jnp.pi
 
@@ -319,6 +325,22 @@ def gaussian_wasserstein(e1: Ellipse, e2: Ellipse) -> Float[Array, "*batch"]:
     return jnp.maximum(jnp.sum(d * d, axis=-1) + tr1 + tr2 - 2.0 * cross, 0.0)
 
 
+def bhattacharyya_gaussian(c1, S1, c2, S2):
+    """Bhattacharyya distance of ``N(c1, S1)`` and ``N(c2, S2)`` (centres ``(..., 2)``, shape
+    matrices ``(..., 2, 2)``): the kernel of ``bhattacharyya`` for callers holding Σ already."""
+    S = 0.5 * (S1 + S2)
+    Sinv, detS = _inv2(S)
+    det1 = S1[..., 0, 0] * S1[..., 1, 1] - S1[..., 0, 1] * S1[..., 1, 0]
+    det2 = S2[..., 0, 0] * S2[..., 1, 1] - S2[..., 0, 1] * S2[..., 1, 0]
+    d = c1 - c2
+    maha = jnp.sum(d * _matvec(Sinv, d), axis=-1)
+    tiny = jnp.finfo(S.dtype).tiny
+    logs = jnp.log(jnp.maximum(detS, tiny)) - 0.5 * (
+        jnp.log(jnp.maximum(det1, tiny)) + jnp.log(jnp.maximum(det2, tiny))
+    )
+    return jnp.maximum(0.125 * maha + 0.5 * logs, 0.0)
+
+
 @entry_point(_check_pair)
 def bhattacharyya(e1: Ellipse, e2: Ellipse) -> Float[Array, "*batch"]:
     """Bhattacharyya distance between the ellipses' Gaussians (as in ``gaussian_wasserstein``).
@@ -326,10 +348,4 @@ def bhattacharyya(e1: Ellipse, e2: Ellipse) -> Float[Array, "*batch"]:
     ``⅛ Δᵀ Σ⁻¹ Δ + ½ ln(det Σ / √(det Σ₁ det Σ₂))`` with ``Σ = (Σ₁ + Σ₂) / 2``; the
     coefficient ``exp(−D)`` is in (0, 1] and is 1 iff the ellipses are equal.
     """
-    S = 0.5 * (shape_matrix(e1) + shape_matrix(e2))
-    Sinv, detS = _inv2(S)
-    d = e1.center - e2.center
-    maha = jnp.sum(d * _matvec(Sinv, d), axis=-1)
-    ab1 = e1.axes[..., 0] * e1.axes[..., 1]
-    ab2 = e2.axes[..., 0] * e2.axes[..., 1]
-    return jnp.maximum(0.125 * maha + 0.5 * (jnp.log(detS) - jnp.log(ab1) - jnp.log(ab2)), 0.0)
+    return bhattacharyya_gaussian(e1.center, shape_matrix(e1), e2.center, shape_matrix(e2))
