@@ -1,0 +1,130 @@
+"""Reading the files of a dataset with errors that name the file and the key or line.
+
+Every reader of ``jaxell.data`` goes through these helpers, so that a missing file, malformed
+JSON, a missing key or a value of the wrong shape is reported the same way: a
+``FileNotFoundError`` or ``ValueError`` whose message starts with the path and names the key
+(``objects[3].ellipsoid.R``) or the line.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def require_file(path: str | os.PathLike, what: str = "file") -> Path:
+    """``path`` as a ``Path``; ``FileNotFoundError`` naming it (and ``what`` it is) if absent."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: {what} not found")
+    return path
+
+
+def require_dir(path: str | os.PathLike, what: str = "directory") -> Path:
+    path = Path(path)
+    if not path.is_dir():
+        raise FileNotFoundError(f"{path}: {what} not found")
+    return path
+
+
+def read_json(path: str | os.PathLike, what: str = "JSON file") -> Any:
+    """Parse a JSON file; malformed JSON raises ``ValueError`` naming the file, line and column."""
+    path = require_file(path, what)
+    try:
+        text = path.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise ValueError(f"{path}: not UTF-8 text (byte {e.start})") from None
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as e:
+        raise ValueError(
+            f"{path}: malformed JSON at line {e.lineno}, column {e.colno}: {e.msg}"
+        ) from None
+
+
+def key_path(*parts: str | int) -> str:
+    """``key_path("objects", 3, "ellipsoid")`` → ``"objects[3].ellipsoid"``."""
+    out = ""
+    for p in parts:
+        if isinstance(p, int):
+            out += f"[{p}]"
+        else:
+            out += ("." if out else "") + str(p)
+    return out
+
+
+def get(obj: Any, key: str | int, path: Path, where: str, kind: type | tuple = object) -> Any:
+    """``obj[key]``, with a ``ValueError`` naming ``path`` and the key if missing or mistyped."""
+    name = key_path(where, key) if where else key_path(key)
+    if isinstance(key, int):
+        if not isinstance(obj, list) or not -len(obj) <= key < len(obj):
+            raise ValueError(f"{path}: missing entry {name}")
+        value = obj[key]
+    else:
+        if not isinstance(obj, dict):
+            raise ValueError(f"{path}: {where or 'the top level'} must be an object (a dict)")
+        if key not in obj:
+            raise ValueError(f"{path}: missing key {name}")
+        value = obj[key]
+    if not isinstance(value, kind) or (kind in (int, float) and isinstance(value, bool)):
+        names = kind.__name__ if isinstance(kind, type) else " or ".join(k.__name__ for k in kind)
+        raise ValueError(f"{path}: {name} must be {names}, got {type(value).__name__}")
+    return value
+
+
+def as_array(value: Any, shape: tuple[int, ...], path: Path, name: str, dtype=np.float64):
+    """``value`` as a finite array of ``shape`` (a flat list of the right size is reshaped)."""
+    try:
+        a = np.asarray(value, dtype=dtype)
+    except (TypeError, ValueError):
+        raise ValueError(f"{path}: {name} must be numeric with shape {shape}") from None
+    if a.shape != shape:
+        if a.size == int(np.prod(shape)) and a.ndim == 1:
+            a = a.reshape(shape)
+        else:
+            raise ValueError(f"{path}: {name} must have shape {shape}, got {a.shape}")
+    if np.issubdtype(a.dtype, np.floating) and not np.all(np.isfinite(a)):
+        raise ValueError(f"{path}: {name} has non-finite values")
+    return a
+
+
+def as_int(value: Any, path: Path, name: str) -> int:
+    """An integer (a JSON int, or a string of digits as in BOP's dict keys)."""
+    if isinstance(value, bool):
+        raise ValueError(f"{path}: {name} must be an integer, got {value!r}")
+    if isinstance(value, int):
+        return value
+    if isinstance(value, float) and value.is_integer():
+        return int(value)
+    if isinstance(value, str):
+        try:
+            return int(value)
+        except ValueError:
+            pass
+    raise ValueError(f"{path}: {name} must be an integer, got {value!r}")
+
+
+def read_image(path: str | os.PathLike, flags: int | None = None) -> np.ndarray:
+    """Decode an image with OpenCV (``IMREAD_UNCHANGED`` by default), RGB order for colour.
+
+    **Returns:** ``(H, W)`` or ``(H, W, 3)`` array of the file's dtype (uint8 or uint16).
+    ``FileNotFoundError`` if absent, ``ValueError`` naming the file if it cannot be decoded.
+    """
+    import cv2
+
+    path = require_file(path, "image")
+    data = np.frombuffer(path.read_bytes(), dtype=np.uint8)
+    img = None
+    if data.size:
+        img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED if flags is None else flags)
+    if img is None:
+        raise ValueError(f"{path}: cannot decode image (truncated, corrupted or not an image)")
+    if img.ndim == 3 and img.shape[2] == 3:
+        img = img[..., ::-1]
+    elif img.ndim == 3 and img.shape[2] == 4:
+        img = img[..., [2, 1, 0, 3]]
+    return np.ascontiguousarray(img)
