@@ -1,0 +1,603 @@
+"""BOP datasets (``lm``, ``lmo``, ``tless``, … and jaxell's synthetic ones), read and written.
+
+Layout (BOP "scenewise" format)::
+
+    ROOT/camera.json                      {"fx", "fy", "cx", "cy", "width", "height", ...}
+    ROOT/models/models_info.json          {"1": {"diameter", "min_x", ..., "size_z"}, ...}  mm
+    ROOT/models/obj_000001.ply            ASCII or binary PLY, mm
+    ROOT/SPLIT/000001/scene_camera.json   {"0": {"cam_K": [9], "depth_scale", ["cam_R_w2c",
+                                           "cam_t_w2c"]}, ...}
+    ROOT/SPLIT/000001/scene_gt.json       {"0": [{"obj_id", "cam_R_m2c": [9], "cam_t_m2c": [3]}]}
+    ROOT/SPLIT/000001/scene_gt_info.json  {"0": [{"bbox_obj": xywh, "bbox_visib": xywh,
+                                           "px_count_all", "px_count_visib", "visib_fract"}]}
+    ROOT/SPLIT/000001/{rgb,gray}/000000.png|jpg, depth/000000.png,
+    ROOT/SPLIT/000001/{mask,mask_visib}/000000_000000.png   (image id _ index in scene_gt)
+
+At this boundary millimetres become metres and BOP's ``xywh`` boxes become jaxell's ``xyxy``.
+``cam_R_m2c``/``cam_t_m2c`` are model→camera, i.e. world→camera when the model frame is the
+world. BOP's boxes hold the extreme pixels of a mask: ``(x, y, w, h)`` with ``w = x_max − x_min``
+(bop_toolkit's ``calc_2d_bbox``); in jaxell's pixel-centre coordinates the mask's outer edges
+are ``x − ½ … x + w + ½``, which is what ``bbox_visib`` (xyxy) holds here. An empty mask is
+``[-1, -1, -1, -1]`` in BOP and ``None`` here.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from jaxell.data._files import (
+    as_array,
+    as_int,
+    get,
+    key_path,
+    read_image,
+    read_json,
+    require_dir,
+    require_file,
+)
+from jaxell.data.ply import PlyData, read_ply, write_ply
+from jaxell.data.types import CalibratedImage
+from jaxell.io import write_bytes_atomic, write_json_atomic
+
+__all__ = [
+    "BopDataset",
+    "BopFrame",
+    "BopObject",
+    "ModelInfo",
+    "models_info",
+    "load_model",
+    "calibrated_images",
+    "xywh_to_xyxy",
+    "xyxy_to_xywh",
+    "write_camera",
+    "write_models",
+    "BopSceneWriter",
+]
+
+_MM = 1e-3
+
+
+def xywh_to_xyxy(box) -> np.ndarray | None:
+    """BOP box ``(x, y, w, h)`` → jaxell edges ``(x−½, y−½, x+w+½, y+h+½)``; None if empty."""
+    x, y, w, h = np.asarray(box, np.float64)
+    if w < 0 or h < 0:
+        return None
+    return np.array([x - 0.5, y - 0.5, x + w + 0.5, y + h + 0.5])
+
+
+def xyxy_to_xywh(box) -> list[int]:
+    """Inverse of `xywh_to_xyxy`, rounded to whole pixels."""
+    x0, y0, x1, y1 = np.asarray(box, np.float64)
+    x, y = round(x0 + 0.5), round(y0 + 0.5)
+    return [int(x), int(y), int(round(x1 - 0.5) - x), int(round(y1 - 0.5) - y)]
+
+
+# ---------------------------------------------------------------------- models
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelInfo:
+    """``models_info.json`` entry, in metres: ``diameter``, ``min (3,)``, ``size (3,)``."""
+
+    obj_id: int
+    diameter: float
+    min: np.ndarray
+    size: np.ndarray
+    symmetries_discrete: tuple = ()
+    symmetries_continuous: tuple = ()
+
+
+def models_info(root: str | os.PathLike, models_dir: str = "models") -> dict[int, ModelInfo]:
+    """Read ``ROOT/models/models_info.json``: ``obj_id → ModelInfo`` in metres."""
+    path = Path(root) / models_dir / "models_info.json"
+    obj = read_json(path, "models_info.json")
+    if not isinstance(obj, dict):
+        raise ValueError(f"{path}: must be an object keyed by obj_id")
+    out = {}
+    for key, info in obj.items():
+        oid = as_int(key, path, f"key {key!r}")
+        d = float(get(info, "diameter", path, key, (int, float)))
+        mins = [float(get(info, f"min_{a}", path, key, (int, float))) for a in "xyz"]
+        sizes = [float(get(info, f"size_{a}", path, key, (int, float))) for a in "xyz"]
+        sym_d = tuple(
+            as_array(s, (4, 4), path, key_path(key, "symmetries_discrete", i)) * [1, 1, 1, _MM]
+            for i, s in enumerate(info.get("symmetries_discrete", []))
+        )
+        sym_c = tuple(
+            {
+                "axis": as_array(
+                    get(s, "axis", path, key_path(key, "symmetries_continuous", i)),
+                    (3,),
+                    path,
+                    key_path(key, "symmetries_continuous", i, "axis"),
+                ),
+                "offset": _MM
+                * as_array(
+                    get(s, "offset", path, key_path(key, "symmetries_continuous", i)),
+                    (3,),
+                    path,
+                    key_path(key, "symmetries_continuous", i, "offset"),
+                ),
+            }
+            for i, s in enumerate(info.get("symmetries_continuous", []))
+        )
+        out[oid] = ModelInfo(
+            oid, d * _MM, np.asarray(mins) * _MM, np.asarray(sizes) * _MM, sym_d, sym_c
+        )
+    return out
+
+
+def load_model(root: str | os.PathLike, obj_id: int, models_dir: str = "models") -> PlyData:
+    """The PLY of ``obj_id`` (coordinates as in the file, i.e. mm for BOP)."""
+    return read_ply(Path(root) / models_dir / f"obj_{obj_id:06d}.ply")
+
+
+def model_points(root: str | os.PathLike, obj_id: int, models_dir: str = "models") -> np.ndarray:
+    """Vertices ``(n, 3)`` of ``obj_id``'s model, metres."""
+    return load_model(root, obj_id, models_dir).points * _MM
+
+
+# ---------------------------------------------------------------------- frames
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class BopObject:
+    """One annotated object instance in a frame.
+
+    **Fields:** `obj_id`; `gt_index` (its position in ``scene_gt``, which names its masks);
+    `R (3, 3)`, `t (3,)` model→camera, metres; `bbox_obj`, `bbox_visib` xyxy pixels (or None
+    without ``scene_gt_info.json``); `visib_fract`, `px_count_visib`; `mask_path`,
+    `mask_visib_path` (None if the file is absent).
+    """
+
+    obj_id: int
+    gt_index: int
+    R: np.ndarray
+    t: np.ndarray
+    bbox_obj: np.ndarray | None = None
+    bbox_visib: np.ndarray | None = None
+    visib_fract: float | None = None
+    px_count_visib: int | None = None
+    mask_path: Path | None = None
+    mask_visib_path: Path | None = None
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class BopFrame:
+    """One image of a BOP split.
+
+    **Fields:** `scene_id`, `im_id`, `image_path`, `depth_path` (None if absent), `K (3, 3)`,
+    `width`, `height`, `depth_scale` (depth unit in mm), `objects`, and the optional world→camera
+    pose `R_w2c (3, 3)`, `t_w2c (3,)` metres.
+    """
+
+    scene_id: int
+    im_id: int
+    image_path: Path
+    depth_path: Path | None
+    K: np.ndarray
+    width: int
+    height: int
+    depth_scale: float
+    objects: tuple[BopObject, ...]
+    R_w2c: np.ndarray | None = None
+    t_w2c: np.ndarray | None = None
+
+    def image(self) -> np.ndarray:
+        """RGB ``(H, W, 3)`` uint8 (or gray ``(H, W)``)."""
+        return read_image(self.image_path)
+
+    def depth(self) -> np.ndarray:
+        """Depth ``(H, W)`` float64 in metres (0 where unknown)."""
+        if self.depth_path is None:
+            raise FileNotFoundError(f"scene {self.scene_id} image {self.im_id}: no depth image")
+        return read_image(self.depth_path).astype(np.float64) * (self.depth_scale * _MM)
+
+    def object(self, obj_id: int) -> BopObject:
+        """The first instance of ``obj_id``; ``KeyError`` if not annotated in this frame."""
+        for o in self.objects:
+            if o.obj_id == obj_id:
+                return o
+        raise KeyError(f"scene {self.scene_id} image {self.im_id}: no object {obj_id}")
+
+    def calibrated(self, world_obj: int | None = None) -> CalibratedImage:
+        """As a `CalibratedImage`: world = ``cam_*_w2c`` if present, else ``world_obj``'s frame
+        (or the single annotated object's).
+        """
+        name = f"{self.scene_id:06d}/{self.image_path.parent.name}/{self.image_path.name}"
+        if world_obj is not None:
+            o = self.object(world_obj)
+            R, t = o.R, o.t
+        elif self.R_w2c is not None:
+            R, t = self.R_w2c, self.t_w2c
+        elif len(self.objects) == 1:
+            R, t = self.objects[0].R, self.objects[0].t
+        else:
+            raise ValueError(
+                f"scene {self.scene_id} image {self.im_id}: no cam_R_w2c and "
+                f"{len(self.objects)} objects: pass world_obj to choose the world frame"
+            )
+        return CalibratedImage(name, self.K, R, t, self.width, self.height, self.image_path)
+
+
+def _list_images(folder: Path) -> dict[int, Path]:
+    out = {}
+    if folder.is_dir():
+        for entry in os.scandir(folder):
+            stem, ext = os.path.splitext(entry.name)
+            if ext.lower() in (".png", ".jpg", ".jpeg", ".tif") and stem.isdigit():
+                out[int(stem)] = Path(entry.path)
+    return out
+
+
+def _rotation(value, path, name) -> np.ndarray:
+    R = as_array(value, (3, 3), path, name)
+    err = np.abs(R.T @ R - np.eye(3)).max()
+    if err > 1e-3 or np.linalg.det(R) < 0:
+        raise ValueError(f"{path}: {name} is not a rotation matrix (|RᵀR - I| = {err:.1e})")
+    u, _, vt = np.linalg.svd(R)
+    return u @ vt
+
+
+def _camera_size(root: Path) -> tuple[int, int] | None:
+    path = root / "camera.json"
+    if not path.is_file():
+        cands = sorted(root.glob("camera*.json"))
+        if len(cands) != 1:
+            return None
+        path = cands[0]
+    cam = read_json(path, "camera.json")
+    return (
+        as_int(get(cam, "width", path, ""), path, "width"),
+        as_int(get(cam, "height", path, ""), path, "height"),
+    )
+
+
+def _read_scene(scene_dir: Path, size, known_ids) -> list[BopFrame]:
+    scene_id = int(scene_dir.name)
+    cam_path = scene_dir / "scene_camera.json"
+    gt_path = scene_dir / "scene_gt.json"
+    info_path = scene_dir / "scene_gt_info.json"
+    cams = read_json(cam_path, "scene_camera.json")
+    gts = read_json(gt_path, "scene_gt.json") if gt_path.is_file() else {}
+    infos = read_json(info_path, "scene_gt_info.json") if info_path.is_file() else None
+    for p, o in ((cam_path, cams), (gt_path, gts), (info_path, infos)):
+        if o is not None and not isinstance(o, dict):
+            raise ValueError(f"{p}: must be an object keyed by image id")
+    images = _list_images(scene_dir / "rgb") or _list_images(scene_dir / "gray")
+    depths = _list_images(scene_dir / "depth")
+    frames = []
+    for key in sorted(cams, key=lambda k: as_int(k, cam_path, f"key {k!r}")):
+        im_id = as_int(key, cam_path, f"key {key!r}")
+        cam = cams[key]
+        K = as_array(get(cam, "cam_K", cam_path, key), (3, 3), cam_path, f"{key}.cam_K")
+        depth_scale = float(cam.get("depth_scale", 1.0))
+        R_w2c = t_w2c = None
+        if "cam_R_w2c" in cam:
+            R_w2c = _rotation(cam["cam_R_w2c"], cam_path, f"{key}.cam_R_w2c")
+            t_w2c = (
+                as_array(get(cam, "cam_t_w2c", cam_path, key), (3,), cam_path, f"{key}.cam_t_w2c")
+                * _MM
+            )
+        if im_id not in images:
+            raise FileNotFoundError(
+                f"{scene_dir / 'rgb'}: no image {im_id:06d}.png/.jpg for {cam_path} key {key!r}"
+            )
+        image_path = images[im_id]
+        if size is None:
+            h, w = read_image(image_path).shape[:2]
+        else:
+            w, h = size
+        gt_list = gts.get(key, []) if gts else []
+        if not isinstance(gt_list, list):
+            raise ValueError(f"{gt_path}: {key} must be a list of objects")
+        info_list = None
+        if infos is not None:
+            info_list = get(infos, key, info_path, "", list)
+            if len(info_list) != len(gt_list):
+                raise ValueError(
+                    f"{info_path}: {key} has {len(info_list)} entries, scene_gt has {len(gt_list)}"
+                )
+        objects = []
+        for i, g in enumerate(gt_list):
+            w_ = key_path(key, i)
+            oid = as_int(get(g, "obj_id", gt_path, w_), gt_path, f"{w_}.obj_id")
+            if known_ids is not None and oid not in known_ids:
+                raise ValueError(
+                    f"{gt_path}: {w_}.obj_id {oid} is not in models_info.json "
+                    f"(known: {sorted(known_ids)})"
+                )
+            R = _rotation(get(g, "cam_R_m2c", gt_path, w_), gt_path, f"{w_}.cam_R_m2c")
+            t = as_array(get(g, "cam_t_m2c", gt_path, w_), (3,), gt_path, f"{w_}.cam_t_m2c")
+            extra = {}
+            if info_list is not None:
+                inf = info_list[i]
+                wi = key_path(key, i)
+                extra["bbox_obj"] = xywh_to_xyxy(
+                    as_array(get(inf, "bbox_obj", info_path, wi), (4,), info_path, f"{wi}.bbox_obj")
+                )
+                extra["bbox_visib"] = xywh_to_xyxy(
+                    as_array(
+                        get(inf, "bbox_visib", info_path, wi), (4,), info_path, f"{wi}.bbox_visib"
+                    )
+                )
+                extra["visib_fract"] = float(get(inf, "visib_fract", info_path, wi, (int, float)))
+                if "px_count_visib" in inf:
+                    extra["px_count_visib"] = as_int(
+                        inf["px_count_visib"], info_path, f"{wi}.px_count_visib"
+                    )
+            mask = scene_dir / "mask" / f"{im_id:06d}_{i:06d}.png"
+            mask_visib = scene_dir / "mask_visib" / f"{im_id:06d}_{i:06d}.png"
+            objects.append(
+                BopObject(
+                    oid,
+                    i,
+                    R,
+                    t * _MM,
+                    mask_path=mask if mask.is_file() else None,
+                    mask_visib_path=mask_visib if mask_visib.is_file() else None,
+                    **extra,
+                )
+            )
+        frames.append(
+            BopFrame(
+                scene_id,
+                im_id,
+                image_path,
+                depths.get(im_id),
+                K,
+                w,
+                h,
+                depth_scale,
+                tuple(objects),
+                R_w2c,
+                t_w2c,
+            )
+        )
+    return frames
+
+
+class BopDataset(Sequence[BopFrame]):
+    """The frames of one split of a BOP dataset, ordered by (scene id, image id).
+
+    **Arguments:**
+    - `root`: the dataset folder (holding ``camera.json``, ``models/``, the splits).
+    - `split`: a split folder name: ``test``, ``train_pbr``, ``val``, ``test_primesense`` …
+    - `scenes`: restrict to these scene ids (default: every scene folder).
+    - `models_dir`: where ``models_info.json`` lives; when present, every ``obj_id`` in
+      ``scene_gt.json`` must be listed in it.
+
+    Indexing returns a `BopFrame`; ``len()`` is the number of frames. All JSON files are read
+    at construction; images only on demand.
+    """
+
+    def __init__(
+        self,
+        root: str | os.PathLike,
+        split: str,
+        scenes: Iterable[int] | None = None,
+        models_dir: str = "models",
+    ):
+        self.root = require_dir(root, "BOP dataset folder")
+        self.split = split
+        split_dir = require_dir(self.root / split, f"split {split!r}")
+        info_path = self.root / models_dir / "models_info.json"
+        self.models = models_info(self.root, models_dir) if info_path.is_file() else None
+        known = None if self.models is None else set(self.models)
+        size = _camera_size(self.root)
+        wanted = None if scenes is None else {int(s) for s in scenes}
+        self.frames: list[BopFrame] = []
+        dirs = sorted(d for d in split_dir.iterdir() if d.is_dir() and d.name.isdigit())
+        for d in dirs:
+            if wanted is not None and int(d.name) not in wanted:
+                continue
+            self.frames.extend(_read_scene(d, size, known))
+        if wanted is not None:
+            missing = wanted - {int(d.name) for d in dirs}
+            if missing:
+                raise FileNotFoundError(f"{split_dir}: no scene folder for {sorted(missing)}")
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __getitem__(self, i):
+        return self.frames[i]
+
+    @property
+    def scene_ids(self) -> list[int]:
+        return sorted({f.scene_id for f in self.frames})
+
+    def calibrated_images(self, world_obj: int | None = None) -> list[CalibratedImage]:
+        return [f.calibrated(world_obj) for f in self.frames]
+
+
+def calibrated_images(scene_dir: str | os.PathLike, world_obj: int | None = None):
+    """The frames of one BOP scene folder (``ROOT/SPLIT/SCENE``) as `CalibratedImage`s."""
+    scene_dir = require_dir(scene_dir, "BOP scene folder")
+    require_file(scene_dir / "scene_camera.json", "scene_camera.json")
+    root = scene_dir.parent.parent
+    ds = BopDataset(root, scene_dir.parent.name, scenes=[int(scene_dir.name)])
+    return ds.calibrated_images(world_obj)
+
+
+# ---------------------------------------------------------------------- writing
+
+
+def _flat(a) -> list[float]:
+    return [float(v) for v in np.asarray(a, np.float64).reshape(-1)]
+
+
+def write_camera(root, K, width: int, height: int, depth_scale: float = 1.0) -> None:
+    """``ROOT/camera.json``."""
+    K = np.asarray(K, np.float64)
+    write_json_atomic(
+        Path(root) / "camera.json",
+        {
+            "cx": float(K[0, 2]),
+            "cy": float(K[1, 2]),
+            "depth_scale": float(depth_scale),
+            "fx": float(K[0, 0]),
+            "fy": float(K[1, 1]),
+            "height": int(height),
+            "width": int(width),
+        },
+    )
+
+
+def _diameter(points: np.ndarray, chunk: int = 2048) -> float:
+    """Largest distance between two points (exact, chunked O(n²))."""
+    best = 0.0
+    for i in range(0, len(points), chunk):
+        d = np.linalg.norm(points[i : i + chunk, None, :] - points[None, :, :], axis=-1)
+        best = max(best, float(d.max()))
+    return best
+
+
+def write_models(root, models: dict[int, dict], models_dir: str = "models") -> None:
+    """Write ``obj_XXXXXX.ply`` (binary) and ``models_info.json`` for each model.
+
+    ``models[obj_id]`` holds ``points (n, 3)`` metres and optionally ``normals``, ``colors``.
+    Files are in millimetres, as BOP's.
+    """
+    folder = Path(root) / models_dir
+    info = {}
+    for oid, m in sorted(models.items()):
+        pts = np.asarray(m["points"], np.float64) / _MM
+        write_ply(
+            folder / f"obj_{oid:06d}.ply",
+            pts,
+            m.get("normals"),
+            m.get("colors"),
+            comments=(f"jaxell model {m.get('name', oid)}, mm",),
+        )
+        lo, hi = pts.min(0), pts.max(0)
+        info[str(oid)] = {
+            "diameter": _diameter(pts),
+            "min_x": float(lo[0]),
+            "min_y": float(lo[1]),
+            "min_z": float(lo[2]),
+            "size_x": float(hi[0] - lo[0]),
+            "size_y": float(hi[1] - lo[1]),
+            "size_z": float(hi[2] - lo[2]),
+        }
+    write_json_atomic(folder / "models_info.json", info)
+
+
+def _mask_box(mask: np.ndarray) -> list[int]:
+    """BOP ``(x, y, w, h)`` of a mask's extreme pixels (``w = x_max − x_min``)."""
+    ys, xs = np.nonzero(mask)
+    if xs.size == 0:
+        return [-1, -1, -1, -1]
+    return [int(xs.min()), int(ys.min()), int(xs.max() - xs.min()), int(ys.max() - ys.min())]
+
+
+def _png(img: np.ndarray, level: int = 1) -> bytes:
+    import cv2
+
+    if img.ndim == 3:
+        img = img[..., ::-1]
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(img), [cv2.IMWRITE_PNG_COMPRESSION, level])
+    if not ok:
+        raise RuntimeError("PNG encoding failed")
+    return buf.tobytes()
+
+
+class BopSceneWriter:
+    """Writes one scene folder image by image, resumably.
+
+    ``add`` writes the image files at once and the scene JSONs every ``flush_every`` images
+    (and on ``flush``); an image counts as done (``done(im_id)``) once its entries are in the
+    JSONs on disk, so an interrupted run is resumed by rewriting the images after the last flush.
+    """
+
+    def __init__(self, scene_dir, flush_every: int = 25):
+        self.dir = Path(scene_dir)
+        self.flush_every = flush_every
+        self.camera, self.gt, self.info = {}, {}, {}
+        paths = [self.dir / f for f in ("scene_camera.json", "scene_gt.json", "scene_gt_info.json")]
+        if all(p.is_file() for p in paths):
+            cam, gt, info = (read_json(p) for p in paths)
+            common = set(cam) & set(gt) & set(info)
+            self.camera = {k: cam[k] for k in common}
+            self.gt = {k: gt[k] for k in common}
+            self.info = {k: info[k] for k in common}
+        self._pending = 0
+
+    def done(self, im_id: int) -> bool:
+        return str(im_id) in self.camera and (self.dir / "rgb" / f"{im_id:06d}.png").is_file()
+
+    def add(
+        self,
+        im_id: int,
+        rgb: np.ndarray,
+        K: np.ndarray,
+        objects: Sequence[dict],
+        depth_mm: np.ndarray | None = None,
+        depth_scale: float = 1.0,
+        R_w2c: np.ndarray | None = None,
+        t_w2c: np.ndarray | None = None,
+        px_count_all: Sequence[int] | None = None,
+    ) -> None:
+        """Write image ``im_id``.
+
+        ``objects[i]`` holds ``obj_id``, ``R (3, 3)``, ``t (3,)`` metres, ``mask`` and
+        ``mask_visib`` (H, W) bool. ``px_count_all[i]`` is the object's full silhouette area
+        in pixels including what falls outside the image (default: the in-image mask count).
+        """
+        name = f"{im_id:06d}"
+        write_bytes_atomic(self.dir / "rgb" / f"{name}.png", _png(rgb))
+        if depth_mm is not None:
+            raw = np.clip(np.round(depth_mm / depth_scale), 0, 65535).astype(np.uint16)
+            write_bytes_atomic(self.dir / "depth" / f"{name}.png", _png(raw))
+        cam = {"cam_K": _flat(K), "depth_scale": float(depth_scale)}
+        if R_w2c is not None:
+            cam["cam_R_w2c"] = _flat(R_w2c)
+            cam["cam_t_w2c"] = _flat(np.asarray(t_w2c) / _MM)
+        gts, infos = [], []
+        valid = None if depth_mm is None else depth_mm > 0
+        for i, o in enumerate(objects):
+            mask, vis = np.asarray(o["mask"], bool), np.asarray(o["mask_visib"], bool)
+            write_bytes_atomic(
+                self.dir / "mask" / f"{name}_{i:06d}.png", _png(mask * np.uint8(255))
+            )
+            write_bytes_atomic(
+                self.dir / "mask_visib" / f"{name}_{i:06d}.png", _png(vis * np.uint8(255))
+            )
+            gts.append(
+                {
+                    "cam_R_m2c": _flat(o["R"]),
+                    "cam_t_m2c": _flat(np.asarray(o["t"]) / _MM),
+                    "obj_id": int(o["obj_id"]),
+                }
+            )
+            n_all = int(mask.sum()) if px_count_all is None else int(px_count_all[i])
+            n_vis = int(vis.sum())
+            infos.append(
+                {
+                    "bbox_obj": o.get("bbox_obj_xywh", _mask_box(mask)),
+                    "bbox_visib": _mask_box(vis),
+                    "px_count_all": n_all,
+                    "px_count_valid": int((mask & valid).sum()) if valid is not None else n_all,
+                    "px_count_visib": n_vis,
+                    "visib_fract": float(n_vis / n_all) if n_all > 0 else 0.0,
+                }
+            )
+        self.camera[str(im_id)], self.gt[str(im_id)], self.info[str(im_id)] = cam, gts, infos
+        self._pending += 1
+        if self._pending >= self.flush_every:
+            self.flush()
+
+    def flush(self) -> None:
+        order = sorted(self.camera, key=int)
+        for fname, table in (
+            ("scene_camera.json", self.camera),
+            ("scene_gt.json", self.gt),
+            ("scene_gt_info.json", self.info),
+        ):
+            write_json_atomic(self.dir / fname, {k: table[k] for k in order})
+        self._pending = 0
