@@ -449,13 +449,27 @@ def write_camera(root, K, width: int, height: int, depth_scale: float = 1.0) -> 
     )
 
 
-def _diameter(points: np.ndarray, chunk: int = 2048) -> float:
-    """Largest distance between two points (exact, chunked O(n²))."""
-    best = 0.0
-    for i in range(0, len(points), chunk):
-        d = np.linalg.norm(points[i : i + chunk, None, :] - points[None, :, :], axis=-1)
-        best = max(best, float(d.max()))
-    return best
+def diameter(points: np.ndarray, n_dirs: int = 2000) -> float:
+    """Largest distance between two of ``points (n, 3)``.
+
+    Exact over the points extreme along ``n_dirs`` directions (a Fibonacci sphere), which hold
+    the diameter's end points up to a relative error below (π/√n_dirs)²/2 ≈ 0.25 %; in practice
+    far less, as the extreme point moves little when the direction turns.
+    """
+    points = np.asarray(points, np.float64)
+    if len(points) <= 2048:
+        cand = points
+    else:
+        k = np.arange(n_dirs) + 0.5
+        z = 1 - 2 * k / n_dirs
+        r = np.sqrt(1 - z * z)
+        phi = np.pi * (3 - np.sqrt(5)) * k
+        u = np.stack([r * np.cos(phi), r * np.sin(phi), z], -1)
+        proj = points @ u.T
+        idx = np.unique(np.concatenate([proj.argmax(0), proj.argmin(0)]))
+        cand = points[idx]
+    d2 = np.sum((cand[:, None, :] - cand[None, :, :]) ** 2, axis=-1)
+    return float(np.sqrt(d2.max()))
 
 
 def write_models(root, models: dict[int, dict], models_dir: str = "models") -> None:
@@ -477,7 +491,7 @@ def write_models(root, models: dict[int, dict], models_dir: str = "models") -> N
         )
         lo, hi = pts.min(0), pts.max(0)
         info[str(oid)] = {
-            "diameter": _diameter(pts),
+            "diameter": diameter(pts),
             "min_x": float(lo[0]),
             "min_y": float(lo[1]),
             "min_z": float(lo[2]),

@@ -1,0 +1,1 @@
+"""Synthetic LINEMOD-like and room datasets: a JAX ray caster over analytic solids."""
