@@ -449,27 +449,37 @@ def write_camera(root, K, width: int, height: int, depth_scale: float = 1.0) -> 
     )
 
 
-def diameter(points: np.ndarray, n_dirs: int = 2000) -> float:
-    """Largest distance between two of ``points (n, 3)``.
+def diameter(points: np.ndarray, n_dirs: int = 100) -> float:
+    """Largest distance between two of ``points (n, 3)`` (BOP's model diameter), exactly.
 
-    Exact over the points extreme along ``n_dirs`` directions (a Fibonacci sphere), which hold
-    the diameter's end points up to a relative error below (π/√n_dirs)²/2 ≈ 0.25 %; in practice
-    far less, as the extreme point moves little when the direction turns.
+    A lower bound ``D0`` comes from the points extreme along ``n_dirs`` directions. A pair
+    farther apart than ``D0`` has both ends farther than ``D0 − r_max`` from the centroid
+    (``r_max`` the largest such distance), so only those points are compared pairwise.
     """
     points = np.asarray(points, np.float64)
+
+    def brute(a, b):
+        best = 0.0
+        sb = np.sum(b * b, axis=1)
+        for i in range(0, len(a), 1024):
+            x = a[i : i + 1024]
+            d2 = np.sum(x * x, axis=1)[:, None] + sb[None, :] - 2 * x @ b.T
+            best = max(best, float(d2.max()))
+        return best
+
     if len(points) <= 2048:
-        cand = points
-    else:
-        k = np.arange(n_dirs) + 0.5
-        z = 1 - 2 * k / n_dirs
-        r = np.sqrt(1 - z * z)
-        phi = np.pi * (3 - np.sqrt(5)) * k
-        u = np.stack([r * np.cos(phi), r * np.sin(phi), z], -1)
-        proj = points @ u.T
-        idx = np.unique(np.concatenate([proj.argmax(0), proj.argmin(0)]))
-        cand = points[idx]
-    d2 = np.sum((cand[:, None, :] - cand[None, :, :]) ** 2, axis=-1)
-    return float(np.sqrt(d2.max()))
+        return float(np.sqrt(max(brute(points, points), 0.0)))
+    k = np.arange(n_dirs) + 0.5
+    z = 1 - 2 * k / n_dirs
+    r = np.sqrt(1 - z * z)
+    phi = np.pi * (3 - np.sqrt(5)) * k
+    u = np.stack([r * np.cos(phi), r * np.sin(phi), z], -1)
+    proj = u @ points.T  # (n_dirs, n): reduce along contiguous rows
+    cand = points[np.unique(np.concatenate([proj.argmax(1), proj.argmin(1)]))]
+    d0 = np.sqrt(max(brute(cand, cand), 0.0))
+    dist = np.linalg.norm(points - points.mean(0), axis=1)
+    far = points[dist >= d0 - dist.max() - 1e-9 * d0]
+    return float(np.sqrt(max(brute(far, far), d0 * d0)))
 
 
 def write_models(root, models: dict[int, dict], models_dir: str = "models") -> None:

@@ -451,7 +451,10 @@ def surface_samples(solids: Solids, spacing: float = 0.003):
         I.append(np.full(len(X), i))
     X, Nn, Lp, Ii = (np.concatenate(a) for a in (P, N, L, I))
     key = np.floor(X / spacing).astype(np.int64)
-    _, first = np.unique(key, axis=0, return_index=True)
+    key -= key.min(axis=0)
+    span = key.max(axis=0) + 1
+    flat_key = (key[:, 0] * span[1] + key[:, 1]) * span[2] + key[:, 2]
+    _, first = np.unique(flat_key, return_index=True)
     first = np.sort(first)
     return X[first], Nn[first], Lp[first], Ii[first]
 
@@ -505,10 +508,15 @@ def _cached(name: str, spacing: float) -> ObjectModel:
     return build(name, spacing)
 
 
-def library(names=None, spacing: float = 0.003) -> dict[str, ObjectModel]:
+#: Surface sample spacing (m): 3 mm for the small objects (LINEMOD's models have a few
+#: thousand vertices), 3 cm for furniture.
+SPACING = {n: 0.003 for n in LINEMOD_NAMES} | {n: 0.03 for n in ROOM_NAMES}
+
+
+def library(names=None) -> dict[str, ObjectModel]:
     """``{name: ObjectModel}`` for ``names`` (default: all 23), built once per process."""
     names = list(_BUILDERS) if names is None else list(names)
-    return {n: _cached(n, spacing) for n in names}
+    return {n: _cached(n, SPACING[n]) for n in names}
 
 
 def by_id(obj_id: int) -> str:

@@ -97,7 +97,7 @@ class Solids:
 
     def inside(self, X: np.ndarray, margin: float = 0.0) -> np.ndarray:
         """``(P, n)``: world points ``X (n, 3)`` inside each solid (shrunk by local ``margin``)."""
-        p = np.einsum("pij,nj->pni", self.A, X) + self.b[:, None, :]
+        p = np.matmul(X[None], np.swapaxes(self.A, 1, 2)) + self.b[:, None, :]
         q = np.sum(self.w[:, None, :] * p * p, axis=-1)
         lo, hi = self.lo[:, None, :] + margin, self.hi[:, None, :] - margin
         return (q <= 1.0 - 2 * margin) & np.all((p >= lo) & (p <= hi), axis=-1)

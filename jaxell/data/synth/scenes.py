@@ -10,9 +10,10 @@ half-space) with 3–6 clutter objects from the library around it, a wall behind
 lights. Cameras lie on a sphere cap 0.5–1.3 m from the target, elevation 15°–75°, looking at
 it (±2 cm), with a random roll of ±30°; intrinsics are LINEMOD's (``LINEMOD_K``, 640×480).
 
-``room``: a 10 × 8 m room (floor, 4 walls, ceiling) with 8–12 objects: three chairs around a
-table, other furniture on the floor and small library objects on the tables. Cameras move on a
-loop 3–4.5 m around the room's centre at 1.2–1.8 m height, looking at the objects (2–6 m).
+``room``: a 12 × 10 m room (floor, 4 walls, ceiling) with 8–12 objects: three chairs around a
+table, 1–3 small library objects on the table and furniture on a ring 2.2–2.8 m around it
+(categories may repeat). Cameras move on a loop 3.5–4.9 m around the table at 1.2–1.8 m
+height, looking at the scene (objects 2–6 m away).
 """
 
 from __future__ import annotations
@@ -247,7 +248,7 @@ def camera_linemod(rng: np.random.Generator, layout: Layout, max_tries: int = 50
 
 # ---------------------------------------------------------------------- room
 
-_ROOM = (10.0, 8.0, 3.0)  # x, y, height (m)
+_ROOM = (12.0, 10.0, 3.0)  # x, y, height (m)
 
 
 def layout_room(rng: np.random.Generator, pool=None) -> Layout:
@@ -281,25 +282,17 @@ def layout_room(rng: np.random.Generator, pool=None) -> Layout:
         names.append(str(name))
         Rs.append(_rot_z(rng.uniform(0, 2 * np.pi)))
         ts.append(np.array([p[0], p[1], table_top - m.base_z]))
-    # Other furniture on the floor, away from the table.
+    # Other furniture on the floor, on a ring around the table, facing it.
     n_total = int(rng.integers(8, 13))
     n_furn = max(0, n_total - len(names))
-    circles = [(tc, 1.6)]
-    for name in rng.choice(furniture, size=min(n_furn, len(furniture)), replace=False):
+    kinds = rng.choice(furniture, size=n_furn, replace=n_furn > len(furniture))
+    angles = rng.permutation(np.linspace(0, 2 * np.pi, max(n_furn, 1), endpoint=False))
+    for name, ang in zip(kinds, angles, strict=False):
         m = models[str(name)]
-        rad = 0.5 * float(np.hypot(m.bbox_size[0], m.bbox_size[1]))
-        for _ in range(200):
-            p = rng.uniform(-2.0, 2.0, 2)
-            if np.linalg.norm(p) + rad < 2.3 and all(
-                np.linalg.norm(p - c) > rad + cr + 0.1 for c, cr in circles
-            ):
-                break
-        else:
-            continue
-        circles.append((p, rad))
+        ang = ang + rng.uniform(-0.2, 0.2)
+        p = tc + rng.uniform(2.2, 2.8) * np.array([np.cos(ang), np.sin(ang)])
         names.append(str(name))
-        # Face roughly towards the room's centre.
-        Rs.append(_rot_z(np.arctan2(-p[1], -p[0]) + rng.uniform(-0.4, 0.4)))
+        Rs.append(_rot_z(ang + np.pi + rng.uniform(-0.3, 0.3)))
         ts.append(np.array([p[0], p[1], -m.base_z]))
     parts, proxies = [], []
     insts = _place(models, names, Rs, ts, parts, proxies)
@@ -337,8 +330,8 @@ def layout_room(rng: np.random.Generator, pool=None) -> Layout:
 def camera_room(rng: np.random.Generator, layout: Layout, i: int, n: int):
     """View ``i`` of ``n`` on a loop around the room's centre (module docstring)."""
     a = 2 * np.pi * i / max(n, 1) + rng.normal(0, 0.03)
-    r = 3.75 + 0.75 * np.sin(3 * a) + rng.normal(0, 0.05)
+    r = 4.25 + 0.6 * np.sin(3 * a) + rng.normal(0, 0.05)
     c = layout.center
-    eye = np.array([c[0] + r * np.cos(a), c[1] + 0.8 * r * np.sin(a), 1.5 + 0.3 * np.sin(2 * a)])
+    eye = np.array([c[0] + r * np.cos(a), c[1] + 0.85 * r * np.sin(a), 1.5 + 0.3 * np.sin(2 * a)])
     look = c + rng.normal(0, 0.4, 3) * np.array([1.0, 1.0, 0.3])
     return _look(eye, look, roll=np.deg2rad(rng.normal(0, 3.0)))
