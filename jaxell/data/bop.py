@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import threading
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
@@ -42,7 +43,7 @@ from jaxell.data._files import (
 )
 from jaxell.data.ply import PlyData, read_ply, write_ply
 from jaxell.data.types import CalibratedImage
-from jaxell.io import write_bytes_atomic, write_json_atomic
+from jaxell.io import write_json_atomic
 
 __all__ = [
     "BopDataset",
@@ -520,6 +521,17 @@ def _mask_box(mask: np.ndarray) -> list[int]:
     return [int(xs.min()), int(ys.min()), int(xs.max() - xs.min()), int(ys.max() - ys.min())]
 
 
+def _write_file(path: Path, data: bytes) -> None:
+    """Write through a temporary file and a rename: a file is whole or absent after a crash of
+    the process. No fsync (it cost more than the PNG encoding): the JSON files, written with
+    `write_json_atomic`, are what marks an image as done.
+    """
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
 def _png(img: np.ndarray, level: int = 1) -> bytes:
     import cv2
 
@@ -574,10 +586,10 @@ class BopSceneWriter:
         in pixels including what falls outside the image (default: the in-image mask count).
         """
         name = f"{im_id:06d}"
-        write_bytes_atomic(self.dir / "rgb" / f"{name}.png", _png(rgb))
+        _write_file(self.dir / "rgb" / f"{name}.png", _png(rgb))
         if depth_mm is not None:
             raw = np.clip(np.round(depth_mm / depth_scale), 0, 65535).astype(np.uint16)
-            write_bytes_atomic(self.dir / "depth" / f"{name}.png", _png(raw))
+            _write_file(self.dir / "depth" / f"{name}.png", _png(raw))
         cam = {"cam_K": _flat(K), "depth_scale": float(depth_scale)}
         if R_w2c is not None:
             cam["cam_R_w2c"] = _flat(R_w2c)
@@ -586,12 +598,8 @@ class BopSceneWriter:
         valid = None if depth_mm is None else depth_mm > 0
         for i, o in enumerate(objects):
             mask, vis = np.asarray(o["mask"], bool), np.asarray(o["mask_visib"], bool)
-            write_bytes_atomic(
-                self.dir / "mask" / f"{name}_{i:06d}.png", _png(mask * np.uint8(255))
-            )
-            write_bytes_atomic(
-                self.dir / "mask_visib" / f"{name}_{i:06d}.png", _png(vis * np.uint8(255))
-            )
+            _write_file(self.dir / "mask" / f"{name}_{i:06d}.png", _png(mask * np.uint8(255)))
+            _write_file(self.dir / "mask_visib" / f"{name}_{i:06d}.png", _png(vis * np.uint8(255)))
             gts.append(
                 {
                     "cam_R_m2c": _flat(o["R"]),

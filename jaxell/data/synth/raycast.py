@@ -304,7 +304,7 @@ def value_noise(x):
 def _albedo_components(p, color, color2, kind, freq, axis):
     """Linear RGB (list of 3) of the procedural textures at local points ``p`` (list of 3)."""
     x = [c * freq for c in p]
-    n = 0.65 * value_noise(x) + 0.35 * value_noise([2.13 * c + 17.0 for c in x])
+    n = value_noise(x)
     along = jnp.where(axis == 0, x[0], jnp.where(axis == 1, x[1], x[2]))
     stripes = jnp.clip((jnp.sin(2 * jnp.pi * along) + 0.3) * 2.5, 0.0, 1.0)
     checker = jnp.mod(jnp.floor(x[0]) + jnp.floor(x[1]) + jnp.floor(x[2]), 2.0)
