@@ -4,6 +4,8 @@ Every reader yields `CalibratedImage`s (world→camera pose, metres, pixel-centr
 raises ``FileNotFoundError``/``ValueError`` naming the file and the key or line on bad input.
 """
 
+from jaxell.data.bop import BopDataset, BopFrame, BopObject, models_info
+from jaxell.data.colmap import load_cameras, run_sfm
 from jaxell.data.scene import (
     BoxAnnotation,
     EllipseLabel,
@@ -16,18 +18,26 @@ from jaxell.data.scene import (
     save_box_annotations,
     save_labels,
 )
+from jaxell.data.sevenscenes import SevenScenes
 from jaxell.data.types import CalibratedImage
 
 __all__ = [
+    "BopDataset",
+    "BopFrame",
+    "BopObject",
     "BoxAnnotation",
     "CalibratedImage",
     "EllipseLabel",
     "SceneModel",
+    "SevenScenes",
     "annotate",
     "build_scene_model",
     "estimate_up",
     "load_box_annotations",
+    "load_cameras",
     "load_labels",
+    "models_info",
+    "run_sfm",
     "save_box_annotations",
     "save_labels",
 ]

@@ -293,3 +293,86 @@ def test_calibrated_image_validation():
 def test_cli_usage_error():
     with pytest.raises(SystemExit):
         main([])
+
+
+def _truth_boxes(images, truth, object_ids, category_ids):
+    P = np.stack([im.P for im in images])[:, None]
+    e, valid = project_ellipsoid(truth[None], P)
+    assert np.asarray(valid).all()
+    boxes = np.asarray(ellipse_bbox(e))
+    return [
+        BoxAnnotation(im.name, int(o), int(c), tuple(boxes[m, n]))
+        for m, im in enumerate(images)
+        for n, (o, c) in enumerate(zip(object_ids, category_ids, strict=True))
+    ]
+
+
+def test_cli_build_and_annotate_from_a_colmap_model(tmp_path, capsys):
+    import pycolmap
+
+    from jaxell.data.colmap import load_cameras
+
+    o = pycolmap.SyntheticDatasetOptions()
+    o.num_rigs, o.num_cameras_per_rig, o.num_frames_per_rig, o.num_points3D = 1, 1, 5, 20
+    o.camera_model_id = pycolmap.CameraModelId.PINHOLE
+    o.camera_params = [1280.0, 1280.0, 512.0, 384.0]
+    rec = pycolmap.synthesize_dataset(o)
+    rec.write(tmp_path)
+    images = load_cameras(tmp_path)
+    # Two objects near the scene's points, boxes in the first three images only.
+    pts = np.array([p.xyz for p in rec.points3D.values()])
+    c = np.stack([np.median(pts, 0), np.median(pts, 0) + 0.3 * pts.std(0)])
+    truth = Ellipsoid(c, np.array([[0.4, 0.25, 0.2], [0.2, 0.2, 0.3]]), np.stack([np.eye(3)] * 2))
+    boxes = _truth_boxes(images[:3], truth, [5, 9], [1, 2])
+    save_box_annotations(tmp_path / "boxes.json", boxes, {1: "mug", 2: "vase"})
+    out = tmp_path / "scene.json"
+    assert main(["build", "--cameras", str(tmp_path), "--boxes", str(tmp_path / "boxes.json"),
+                 "--out", str(out), "--up", "0,0,1"]) == 0  # fmt: skip
+    model = SceneModel.load(out)
+    assert model.object_ids.tolist() == [5, 9] and model.category_id_to_label[2] == "vase"
+    np.testing.assert_allclose(model.up, [0, 0, 1])
+    err = np.linalg.norm(model.ellipsoids.center - c, axis=1) / truth.axes.max(1)
+    assert err.max() < 0.2
+    labels_path = tmp_path / "labels.json"
+    assert main(["annotate", "--scene", str(out), "--cameras", str(tmp_path),
+                 "--out", str(labels_path)]) == 0  # fmt: skip
+    labels = load_labels(labels_path)
+    assert {lab.image for lab in labels} <= {im.name for im in images}
+    assert len(labels) >= 2 * 3  # at least the annotated views
+    assert "labels in 5 images" in capsys.readouterr().out
+
+
+def test_cli_on_a_bop_scene(tmp_path):
+    from jaxell.data.bop import BopSceneWriter, write_camera
+
+    root = tmp_path / "bop"
+    write_camera(root, K640, 640, 480)
+    writer = BopSceneWriter(root / "test" / "000001")
+    centre = np.zeros(3)
+    images = ring_cameras(centre, 4, radius=1.0, heights=(0.3, 0.8))
+    blank = np.zeros((480, 640), bool)
+    for i, im in enumerate(images):
+        obj = {"obj_id": 3, "R": im.R, "t": im.t, "mask": blank, "mask_visib": blank}
+        writer.add(i, np.zeros((480, 640, 3), np.uint8), K640, [obj])
+    writer.flush()
+    truth = Ellipsoid(centre[None], np.array([[0.1, 0.06, 0.05]]), np.eye(3)[None])
+    # BOP names images "<scene>/rgb/<file>"; the object's frame is the world (single object).
+    bop_images = [
+        CalibratedImage(f"000001/rgb/{i:06d}.png", im.K, im.R, im.t, 640, 480)
+        for i, im in enumerate(images)
+    ]
+    boxes = _truth_boxes(bop_images[:3], truth, [0], [3])
+    save_box_annotations(tmp_path / "boxes.json", boxes)
+    out = tmp_path / "scene.json"
+    scene_dir = str(root / "test" / "000001")
+    main(["build", "--cameras", scene_dir, "--boxes", str(tmp_path / "boxes.json"),
+          "--out", str(out)])  # fmt: skip
+    model = SceneModel.load(out)
+    np.testing.assert_allclose(model.ellipsoids.center[0], centre, atol=0.02)
+    assert model.up is not None and model.up[2] > 0.9  # estimated from the cameras
+    main(
+        ["annotate", "--scene", str(out), "--cameras", scene_dir, "--out", str(tmp_path / "l.json")]
+    )
+    assert len(load_labels(tmp_path / "l.json")) == 4
+    with pytest.raises(ValueError, match="neither a COLMAP model"):
+        main(["annotate", "--scene", str(out), "--cameras", str(tmp_path), "--out", "x.json"])
