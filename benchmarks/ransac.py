@@ -232,8 +232,8 @@ def main(argv=None) -> dict:
         )
         del first
     print(
-        f"localisation, {args.frames} frames per scene ({args.dtype}, budget {args.budget}); loop on "
-        f"{args.loop_frames}; {machine()['processor']}, jax {jax.__version__}"
+        f"localisation, {args.frames} frames per scene ({args.dtype}, budget {args.budget}); "
+        f"loop on {args.loop_frames}; {machine()['processor']}, jax {jax.__version__}"
     )
     print(
         table(

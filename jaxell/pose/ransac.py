@@ -212,7 +212,7 @@ def _score(R, t, pose_ok, minimal, E, det_ok, cand, cand_ok, q, K, top_k, presco
     """Best pose among ``R (P, 3, 3), t (P, 3)``; ``minimal (P, k)`` objects that must be in
     front. Returns R, t, cost, assignment (D,), IoU (D,) of the winner."""
     valid = det_ok[None, :, None] & cand_ok[None]
-    n_det = jnp.sum(det_ok)
+    n_det = jnp.sum(det_ok).astype(E.center.dtype)
     if prescore:
         # Ranking only: each detection takes its best candidate (objects may repeat); the
         # one-to-one greedy matching is applied to the exact IoU of the top_k below.
@@ -453,6 +453,7 @@ def _finish(out, detections, scene, solver, K, config, E, cand, cand_ok, det_ok,
                 False,
             )
             cost, assign, iou = (np.asarray(x) for x in out2[2:])
+    R, t = np.asarray(R, np.float64), np.asarray(t, np.float64)
     ids = np.asarray(scene.object_ids)
     inliers = np.where(assign[:D] >= 0, ids[np.maximum(assign[:D], 0)], -1)
     reason = "" if ok else "no hypothesis gave a pose with its objects in front of the camera"
@@ -584,7 +585,8 @@ def localize_batch(
         )
     )
     det_ok, cand, cand_ok = stack(1), stack(2), stack(3)
-    keys = jax.random.split(jax.random.key(config.seed), len(frames))
+    # The same key as ``localize`` for every frame: batched and frame-by-frame results agree.
+    keys = jnp.stack([jax.random.key(config.seed)] * len(frames))
     args = (E, det_ok, cand, cand_ok)
     if sharding is not None:
         args = jax.device_put(args, sharding)

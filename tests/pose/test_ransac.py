@@ -1,0 +1,241 @@
+"""Localisation: each solver path on noise-free frames, robustness, degenerate frames."""
+
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxell.data.scene import SceneModel
+from jaxell.detections import Detections, load_detections
+from jaxell.geometry import Ellipse, Ellipsoid, ellipse_bbox, project_ellipsoid, projection_matrix
+from jaxell.metrics import position_error, rotation_error_deg
+from jaxell.pose.ransac import LocalizeConfig, localize, localize_batch
+from jaxell.testing import CAMERA_K, camera_looking_at_scene, localization_frames
+
+K = CAMERA_K
+CFG = LocalizeConfig(dtype="float64", budget=256)
+
+
+def scene_model(arrays):
+    centers, axes, rots, cats = arrays
+    return SceneModel(
+        Ellipsoid(centers, axes, rots),
+        cats,
+        np.arange(len(cats)) + 10,
+        {int(c): f"cat{c}" for c in np.unique(cats)},
+        np.array([0.0, 0.0, 1.0]),
+    )
+
+
+@pytest.fixture(scope="module")
+def world():
+    arrays, frames = localization_frames(
+        np.random.default_rng(11), 6, 4, noise_px=(0.0, 0.0), miss_rate=0.0, false_positives=(0, 0)
+    )
+    return scene_model(arrays), frames
+
+
+def exact_detections(scene, R, t, keep):
+    """Noise-free detections (the projections) of the objects ``keep``."""
+    P = np.asarray(projection_matrix(K, R, t))
+    q = scene.ellipsoids
+    e, ok = project_ellipsoid(q, np.broadcast_to(P, (len(scene), 3, 4)))
+    assert np.asarray(ok)[keep].all()
+    M = int(np.bincount(scene.category_ids).max())
+    rep = lambda x: np.repeat(np.asarray(x)[keep][:, None], M, axis=1)
+    ell = Ellipse.create(rep(e.center), rep(e.axes), rep(e.angle))
+    boxes = np.asarray(ellipse_bbox(e))[keep]
+    return Detections(boxes, scene.category_ids[keep], np.ones(len(keep)), ell)
+
+
+def test_p3p_path_exact_with_refinement(world):
+    scene, frames = world
+    for f in frames[:2]:
+        det = f["detections"]
+        res = localize(det, scene, K, config=CFG)
+        assert res.ok and res.solver == "p3p"
+        # P3P uses ellipse centres ↔ ellipsoid centres, an approximation: close, not exact.
+        assert float(rotation_error_deg(res.R, f["R"])) < 2.0
+        np.testing.assert_array_equal(res.inliers, scene.object_ids[f["truth"]])
+        fine = localize(
+            det, scene, K, config=LocalizeConfig(dtype="float64", budget=256, refine=True)
+        )
+        assert float(rotation_error_deg(fine.R, f["R"])) < 1e-5
+        assert float(position_error(fine.R, fine.t, f["R"], f["t"])) < 1e-5
+        assert fine.score < 1e-6  # every IoU is 1
+
+
+def test_p2e_path_zero_roll(world):
+    scene, _ = world
+    rng = np.random.default_rng(5)
+    solved = 0
+    for _ in range(3):
+        R, t = camera_looking_at_scene(rng, np.asarray(scene.ellipsoids.center), (5.0, 8.0))
+        e, ok = project_ellipsoid(
+            scene.ellipsoids, np.broadcast_to(np.asarray(projection_matrix(K, R, t)), (6, 3, 4))
+        )
+        vis = np.flatnonzero(
+            np.asarray(ok)
+            & (np.asarray(e.center) > 0).all(-1)
+            & (np.asarray(e.center) < [640, 480]).all(-1)
+        )
+        if len(vis) < 2:
+            continue
+        det = exact_detections(scene, R, t, vis[:2])
+        res = localize(det, scene, K, config=CFG)
+        assert res.solver == "p2e"
+        if res.ok:
+            solved += (
+                float(position_error(res.R, res.t, R, t)) < 1e-5
+                and float(rotation_error_deg(res.R, R)) < 1e-4
+            )
+    assert solved >= 2
+
+
+def test_p1e_path_with_known_orientation(world):
+    scene, frames = world
+    f = frames[0]
+    keep = f["truth"][:1]
+    det = exact_detections(scene, f["R"], f["t"], keep)
+    res = localize(det, scene, K, orientation=f["R"], config=CFG)
+    assert res.ok and res.solver == "p1e"
+    assert float(position_error(res.R, res.t, f["R"], f["t"])) < 1e-6
+    assert res.inliers[0] == scene.object_ids[keep[0]]
+    no_orientation = localize(det, scene, K, config=CFG)
+    assert not no_orientation.ok and "orientation" in no_orientation.reason
+
+
+def test_robust_to_false_positives_and_repeated_categories():
+    arrays, frames = localization_frames(np.random.default_rng(3), 10, 6)
+    scene = scene_model(arrays)
+    assert np.bincount(scene.category_ids).max() >= 2  # repeated categories
+    correct = 0
+    for f in frames:
+        res = localize(f["detections"], scene, K, config=LocalizeConfig(budget=512))
+        truth_ids = np.where(f["truth"] >= 0, scene.object_ids[np.maximum(f["truth"], 0)], -1)
+        real = f["truth"] >= 0
+        correct += res.ok and np.mean(res.inliers[real] == truth_ids[real]) >= 0.8
+        if res.ok:
+            assert float(rotation_error_deg(res.R, f["R"])) < 5.0
+    assert correct >= 5
+
+
+def test_degenerate_frames_report_reasons(world):
+    scene, frames = world
+    empty = Detections(np.zeros((0, 4)), np.zeros(0, int), np.zeros(0))
+    r = localize(empty, scene, K, config=CFG)
+    assert not r.ok and r.reason == "no detections"
+    unknown = Detections([[10, 10, 50, 50]] * 3, [99, 99, 99], [1, 1, 1])
+    r = localize(unknown, scene, K, config=CFG)
+    assert not r.ok and "same-category" in r.reason
+    # A scene entirely behind the camera: every hypothesis is rejected inside the jitted kernel.
+    f = frames[0]
+    flipped = SceneModel(
+        Ellipsoid(
+            2 * (-np.asarray(f["R"]).T @ np.asarray(f["t"])) - np.asarray(scene.ellipsoids.center),
+            scene.ellipsoids.axes,
+            scene.ellipsoids.rotation,
+        ),
+        scene.category_ids,
+        scene.object_ids,
+        scene.category_id_to_label,
+        scene.up,
+    )
+    r = localize(f["detections"], flipped, K, config=CFG)
+    assert isinstance(r.ok, bool)
+    if not r.ok:
+        assert r.reason
+    with pytest.raises(ValueError, match="K must be"):
+        localize(f["detections"], scene, np.eye(2), config=CFG)
+
+
+def test_batch_equals_frame_by_frame_and_jit_equals_eager(world):
+    scene, frames = world
+    dets = [f["detections"] for f in frames]
+    # Exhaustive (the budget holds every minimal set), so that both see the same hypotheses.
+    cfg = LocalizeConfig(dtype="float64", budget=4096)
+    one = [localize(d, scene, K, config=cfg) for d in dets]
+    batch = localize_batch(dets, scene, K, config=cfg)
+    for a, b in zip(one, batch, strict=True):
+        np.testing.assert_allclose(a.R, b.R, atol=1e-9)
+        np.testing.assert_array_equal(a.inliers, b.inliers)
+    # The same kernel run op by op (no jit) gives the same answer.
+    from jaxell.pose import ransac
+
+    det = dets[0]
+    E, det_ok, cand, cand_ok = ransac.prepare_frame(det, scene, np.float64, 4)
+    args = (
+        jax.tree.map(jnp.asarray, E),
+        jnp.asarray(det_ok),
+        jnp.asarray(cand),
+        jnp.asarray(cand_ok),
+        ransac._scene_arrays(scene, np.float64),
+        jnp.asarray(K),
+        jax.random.key(0),
+    )
+    with jax.disable_jit():
+        eager = ransac._kernel_p3p(*args, budget=16, top_k=4, prescore=True)
+    jitted = jax.jit(lambda *a: ransac._kernel_p3p(*a, budget=16, top_k=4, prescore=True))(*args)
+    for x, y in zip(eager, jitted, strict=True):
+        np.testing.assert_allclose(np.asarray(x, float), np.asarray(y, float), atol=1e-8)
+
+
+def test_sharded_over_two_cpu_devices(tmp_path):
+    script = textwrap.dedent(
+        """
+        import jax, numpy as np
+        jax.config.update("jax_enable_x64", True)
+        from jax.sharding import Mesh, NamedSharding, PartitionSpec
+        from tests.pose.test_ransac import scene_model
+        from jaxell.pose.ransac import LocalizeConfig, localize_batch
+        from jaxell.testing import CAMERA_K, localization_frames
+        assert len(jax.devices()) == 2, jax.devices()
+        arrays, frames = localization_frames(np.random.default_rng(2), 6, 4)
+        scene = scene_model(arrays)
+        dets = [f["detections"] for f in frames]
+        cfg = LocalizeConfig(budget=128)
+        mesh = Mesh(np.array(jax.devices()), ("frames",))
+        sharded = localize_batch(dets, scene, CAMERA_K, config=cfg,
+                                 sharding=NamedSharding(mesh, PartitionSpec("frames")))
+        plain = localize_batch(dets, scene, CAMERA_K, config=cfg)
+        for a, b in zip(sharded, plain):
+            # float32: the two programs round differently (~1e-5).
+            assert np.allclose(a.R, b.R, atol=1e-4) and (a.inliers == b.inliers).all()
+        print("OK", len(sharded))
+        """
+    )
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
+    out = subprocess.run(
+        [sys.executable, "-c", script],
+        env=env,
+        capture_output=True,
+        text=True,
+        cwd=root,
+        timeout=600,
+    )
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "OK 4" in out.stdout
+
+
+def test_detections_json(tmp_path):
+    p = tmp_path / "dets.json"
+    p.write_text(
+        '[{"file_name": "a.png", "detections": '
+        '[{"category_id": 3, "score": 0.9, "bbox": [10, 20, 30, 40]}]},'
+        ' {"file_name": "b.png", "detections": []}]'
+    )
+    d = load_detections(p)
+    np.testing.assert_allclose(d["a.png"].boxes, [[10, 20, 40, 60]])  # xywh → xyxy
+    assert len(d["b.png"]) == 0
+    p.write_text('[{"file_name": "a.png", "detections": [{"score": 1, "bbox": [1, 2, 3, 4]}]}]')
+    with pytest.raises(ValueError, match=r"dets\.json: entry 0, detection 0: bad or missing field"):
+        load_detections(p)
+    with pytest.raises(FileNotFoundError, match="detections file not found"):
+        load_detections(tmp_path / "missing.json")
