@@ -105,6 +105,9 @@ def models_info(root: str | os.PathLike, models_dir: str = "models") -> dict[int
         d = float(get(info, "diameter", path, key, (int, float)))
         mins = [float(get(info, f"min_{a}", path, key, (int, float))) for a in "xyz"]
         sizes = [float(get(info, f"size_{a}", path, key, (int, float))) for a in "xyz"]
+        for sym in ("symmetries_discrete", "symmetries_continuous"):
+            if not isinstance(info.get(sym, []), list):
+                raise ValueError(f"{path}: {key}.{sym} must be a list")
         sym_d = tuple(
             as_array(s, (4, 4), path, key_path(key, "symmetries_discrete", i)) * [1, 1, 1, _MM]
             for i, s in enumerate(info.get("symmetries_discrete", []))
@@ -277,7 +280,11 @@ def _read_scene(scene_dir: Path, size, known_ids) -> list[BopFrame]:
         im_id = as_int(key, cam_path, f"key {key!r}")
         cam = cams[key]
         K = as_array(get(cam, "cam_K", cam_path, key), (3, 3), cam_path, f"{key}.cam_K")
-        depth_scale = float(cam.get("depth_scale", 1.0))
+        depth_scale = 1.0
+        if "depth_scale" in cam:
+            depth_scale = float(get(cam, "depth_scale", cam_path, key, (int, float)))
+        if not depth_scale > 0:
+            raise ValueError(f"{cam_path}: {key}.depth_scale must be positive")
         R_w2c = t_w2c = None
         if "cam_R_w2c" in cam:
             R_w2c = _rotation(cam["cam_R_w2c"], cam_path, f"{key}.cam_R_w2c")

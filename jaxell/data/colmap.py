@@ -11,6 +11,7 @@ with distortion raises unless ``ignore_distortion=True`` (its distortion is then
 from __future__ import annotations
 
 import os
+import struct
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +24,106 @@ __all__ = ["load_cameras", "run_sfm", "UNDISTORTED_MODELS"]
 UNDISTORTED_MODELS = ("SIMPLE_PINHOLE", "PINHOLE")
 
 
+class _Cursor:
+    """Bounds-checked little-endian reads over a file's bytes."""
+
+    def __init__(self, path: Path):
+        self.path, self.data, self.pos = path, path.read_bytes(), 0
+
+    def take(self, fmt: str, what: str):
+        size = struct.calcsize("<" + fmt)
+        if self.pos + size > len(self.data):
+            raise ValueError(
+                f"{self.path}: truncated at byte {self.pos} (reading {what}, file has "
+                f"{len(self.data)} bytes)"
+            )
+        out = struct.unpack_from("<" + fmt, self.data, self.pos)
+        self.pos += size
+        return out
+
+    def skip(self, n: int, size: int, what: str):
+        if n < 0 or self.pos + n * size > len(self.data):
+            raise ValueError(
+                f"{self.path}: {what}: {n} entries of {size} bytes do not fit in the "
+                f"{len(self.data) - self.pos} bytes left at byte {self.pos} (truncated?)"
+            )
+        self.pos += n * size
+
+    def name(self, what: str):
+        end = self.data.find(b"\0", self.pos)
+        if end < 0:
+            raise ValueError(f"{self.path}: unterminated name in {what} at byte {self.pos}")
+        self.pos = end + 1
+
+    def done(self):
+        if self.pos != len(self.data):
+            raise ValueError(
+                f"{self.path}: {len(self.data) - self.pos} unexpected bytes after byte {self.pos}"
+            )
+
+
+def _num_params() -> dict[int, int]:
+    import pycolmap
+
+    out = {}
+    for m in pycolmap.CameraModelId.__members__.values():
+        if m.name != "INVALID":
+            out[int(m)] = len(pycolmap.Camera.create_from_model_id(1, m, 1.0, 1, 1).params)
+    return out
+
+
+def _check_binary(model_dir: Path) -> None:
+    """Walk COLMAP's binary files (formats of COLMAP 3.x/4.x) before pycolmap reads them.
+
+    pycolmap's reader trusts the counts in the files: a truncated or damaged file can make it
+    loop forever or allocate without bound (a name read past the end of ``images.bin`` grew
+    to 15 GB here). This walk checks that every count fits in the bytes present.
+    """
+    pose = 7 * 8  # quaternion + translation, doubles
+    path = model_dir / "rigs.bin"
+    if path.is_file():
+        c = _Cursor(path)
+        for i in range(c.take("Q", "the number of rigs")[0]):
+            _, n = c.take("II", f"rig {i}")
+            if n > 0:
+                c.take("iI", f"rig {i} reference sensor")
+            for j in range(max(n - 1, 0)):
+                c.take("iI", f"rig {i} sensor {j}")
+                if c.take("B", f"rig {i} sensor {j}")[0]:
+                    c.skip(1, pose, f"rig {i} sensor {j} pose")
+        c.done()
+    c = _Cursor(model_dir / "cameras.bin")
+    params = _num_params()
+    for i in range(c.take("Q", "the number of cameras")[0]):
+        _, model, _, _ = c.take("IiQQ", f"camera {i}")
+        if model not in params:
+            raise ValueError(f"{c.path}: camera {i} has unknown model id {model}")
+        c.skip(params[model], 8, f"camera {i} parameters")
+    c.done()
+    path = model_dir / "frames.bin"
+    if path.is_file():
+        c = _Cursor(path)
+        for i in range(c.take("Q", "the number of frames")[0]):
+            c.take("II", f"frame {i}")
+            c.skip(1, pose, f"frame {i} pose")
+            c.skip(c.take("I", f"frame {i}")[0], 16, f"frame {i} data ids")
+        c.done()
+    c = _Cursor(model_dir / "images.bin")
+    for i in range(c.take("Q", "the number of images")[0]):
+        c.take("I", f"image {i} id")
+        c.skip(1, pose + 4, f"image {i} pose")
+        c.name(f"image {i}")
+        c.skip(c.take("Q", f"image {i}")[0], 24, f"image {i} 2D points")
+    c.done()
+    path = model_dir / "points3D.bin"
+    if path.is_file():
+        c = _Cursor(path)
+        for i in range(c.take("Q", "the number of 3D points")[0]):
+            c.skip(1, 8 + 24 + 3 + 8, f"point {i}")
+            c.skip(c.take("Q", f"point {i}")[0], 8, f"point {i} track")
+        c.done()
+
+
 def _read(model_dir: Path):
     import pycolmap
 
@@ -31,6 +132,8 @@ def _read(model_dir: Path):
         raise FileNotFoundError(
             f"{model_dir}: not a COLMAP model (needs cameras.bin/images.bin or .txt files)"
         )
+    if {"cameras.bin", "images.bin"} <= names:
+        _check_binary(model_dir)
     try:
         return pycolmap.Reconstruction(str(model_dir))
     except Exception as e:  # pycolmap raises ValueError/RuntimeError with C++ messages
@@ -72,17 +175,20 @@ def load_cameras(
         K = _intrinsics(cam, model_dir, ignore_distortion)
         T = image.cam_from_world()
         path = None if image_dir is None else Path(image_dir) / image.name
-        out.append(
-            CalibratedImage(
-                image.name,
-                K,
-                np.asarray(T.rotation.matrix()),
-                np.asarray(T.translation),
-                cam.width,
-                cam.height,
-                path,
+        try:
+            out.append(
+                CalibratedImage(
+                    image.name,
+                    K,
+                    np.asarray(T.rotation.matrix()),
+                    np.asarray(T.translation),
+                    cam.width,
+                    cam.height,
+                    path,
+                )
             )
-        )
+        except ValueError as e:  # e.g. a zero focal length read from a damaged file
+            raise ValueError(f"{model_dir}: camera {image.camera_id}: {e}") from None
     return sorted(out, key=lambda im: im.name)
 
 

@@ -54,11 +54,13 @@ class CalibratedImage:
                 f"image {self.name!r}: K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]] "
                 f"with fx, fy > 0, got {K.tolist()}"
             )
-        err = np.abs(R.T @ R - np.eye(3)).max()
-        if err > 1e-6 or np.linalg.det(R) < 0:
+        with np.errstate(over="ignore", invalid="ignore"):  # huge entries fail below anyway
+            err = np.abs(R.T @ R - np.eye(3)).max()
+            det = np.linalg.det(R)
+        if not err <= 1e-6 or not det > 0:
             raise ValueError(
                 f"image {self.name!r}: R must be a rotation matrix (|RᵀR - I| = {err:.1e}, "
-                f"det = {np.linalg.det(R):.3f})"
+                f"det = {det:.3f})"
             )
         for field in ("width", "height"):
             v = getattr(self, field)
