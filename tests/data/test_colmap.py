@@ -55,7 +55,7 @@ def test_missing_and_corrupted_models(tmp_path):
     synthetic(3).write(tmp_path)
     data = (tmp_path / "images.bin").read_bytes()
     (tmp_path / "images.bin").write_bytes(data[: len(data) // 2])
-    with pytest.raises(ValueError, match="cannot read the COLMAP model"):
+    with pytest.raises(ValueError, match=r"images\.bin: image \d+ 2D points: .* \(truncated\?\)"):
         load_cameras(tmp_path)
 
 
