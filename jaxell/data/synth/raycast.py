@@ -261,20 +261,6 @@ def _entry_face(A, b, w, lo, hi, o, d):
     return face
 
 
-def _point_normal(A, b, w, o, d, t, face):
-    """World point ``X``, local point ``p`` and world unit normal ``n`` at the entry."""
-    X = [o[i] + t * d[i] for i in range(3)]
-    p = _matvec(A, X, b)
-    dp = _matvec(A, d)
-    # The quadric's gradient w ⊙ p, or the entered slab's outward axis, mapped by Aᵀ.
-    nl = [jnp.where(face == 0, w[i] * p[i], jnp.where(face == i + 1, -jnp.sign(dp[i]), 0.0))
-          for i in range(3)]  # fmt: skip
-    n = [A[0][j] * nl[0] + A[1][j] * nl[1] + A[2][j] * nl[2] for j in range(3)]
-    inv_len = jax.lax.rsqrt(jnp.maximum(n[0] * n[0] + n[1] * n[1] + n[2] * n[2], 1e-30))
-    facing = jnp.where(n[0] * d[0] + n[1] * d[1] + n[2] * d[2] > 0, -inv_len, inv_len)
-    return X, p, [n[i] * facing for i in range(3)]
-
-
 # ---------------------------------------------------------------------- texture
 
 
@@ -301,16 +287,32 @@ def value_noise(x):
     return out
 
 
-def _albedo_components(p, color, color2, kind, freq, axis):
-    """Linear RGB (list of 3) of the procedural textures at local points ``p`` (list of 3)."""
+def _wave(x):
+    """A smooth periodic wave in [0, 1] (0 at integers, 1 halfway): smoothstep of a parabola,
+    as cheap as a few multiplications where ``sin`` costs ~20 ns an element on this CPU.
+    """
+    f = x - jnp.floor(x)
+    u = 4.0 * f * (1.0 - f)
+    return u * u * (3.0 - 2.0 * u)
+
+
+def _mix(p, kind, freq, axis, n):
+    """The texture's mix factor in [0, 1] between its two colours; ``n`` is the value noise."""
     x = [c * freq for c in p]
-    n = value_noise(x)
     along = jnp.where(axis == 0, x[0], jnp.where(axis == 1, x[1], x[2]))
-    stripes = jnp.clip((jnp.sin(2 * jnp.pi * along) + 0.3) * 2.5, 0.0, 1.0)
+    stripes = jnp.clip((_wave(along) - 0.35) * 3.3, 0.0, 1.0)
     checker = jnp.mod(jnp.floor(x[0]) + jnp.floor(x[1]) + jnp.floor(x[2]), 2.0)
-    wood = 0.5 + 0.5 * jnp.sin(2 * jnp.pi * (along + 0.8 * n))
+    wood = _wave(along + 0.8 * n)
     m = jnp.where(kind == 1, stripes, jnp.where(kind == 2, n, jnp.where(kind == 3, checker, wood)))
-    m = jnp.where(kind == 0, 0.0, m)
+    return jnp.where(kind == 0, 0.0, m)
+
+
+def _albedo_components(p, color, color2, kind, freq, axis, n=None, m=None):
+    """Linear RGB (list of 3) of the procedural textures at local points ``p`` (list of 3);
+    ``n`` (value noise at ``p · freq``) and ``m`` (`_mix`) when already computed.
+    """
+    n = value_noise([c * freq for c in p]) if n is None else n
+    m = _mix(p, kind, freq, axis, n) if m is None else m
     grain = 0.9 + 0.2 * n
     return [(color[i] * (1.0 - m) + color2[i] * m) * grain for i in range(3)]
 
@@ -464,9 +466,12 @@ def _select(scene: SceneArrays, which):
     return jax.tree.map(lambda x: x[which], _cat_tables(scene.solids, scene.planes))
 
 
-def _ray_dirs(Kmat, R, tile, width, height, supersample):
+@functools.partial(jax.jit, static_argnames=("width", "height", "tile", "supersample"))
+def _ray_dirs(Kmat, R, *, width, height, tile, supersample):
+    """The rays' world directions, three ``(N,)`` arrays (computed once, used by three stages)."""
+    Kmat, R = jnp.asarray(Kmat, _F), jnp.asarray(R, _F)
     ty, tx = -(-height // tile), -(-width // tile)
-    return [x.reshape(-1) for x in _rays(Kmat, R, ty, tx, tile, supersample)]
+    return tuple(x.reshape(-1) for x in _rays(Kmat, R, ty, tx, tile, supersample))
 
 
 def _unpack(sel: Solids):
@@ -475,51 +480,83 @@ def _unpack(sel: Solids):
     return A, vec(sel.b), vec(sel.w), vec(sel.lo), vec(sel.hi)
 
 
-@functools.partial(jax.jit, static_argnames=("width", "height", "tile", "supersample"))
-def _face(sel: Solids, Kmat, R, t, *, width, height, tile, supersample):
+@jax.jit
+def _face(sel: Solids, R, t, d):
     """The entered face per ray (see `_entry_face`), ``(N,)`` int32."""
-    Kmat, R, t, o = _camera(Kmat, R, t)
-    d = _ray_dirs(Kmat, R, tile, width, height, supersample)
+    o = _camera(jnp.eye(3), R, t)[3]
+    d = list(d)
     A, b, w, lo, hi = _unpack(sel)
     return _entry_face(A, b, w, lo, hi, o, d)
 
 
-@functools.partial(jax.jit, static_argnames=("width", "height", "tile", "supersample"))
-def _geometry(sel: Solids, Kmat, R, t, t_hit, hit, face, *, width, height, tile, supersample):
-    """Entry points ``X``, local points ``p`` and normals ``n`` (tuples of three ``(N,)``)."""
-    Kmat, R, t, o = _camera(Kmat, R, t)
-    d = _ray_dirs(Kmat, R, tile, width, height, supersample)
-    A, b, w, _, _ = _unpack(sel)
+@jax.jit
+def _points(sel: Solids, R, t, d, t_hit, hit):
+    """World entry points ``X`` and local points ``p`` (tuples of three ``(N,)``)."""
+    o = _camera(jnp.eye(3), R, t)[3]
+    A, b, _, _, _ = _unpack(sel)
     tr = jnp.where(hit, t_hit, 1.0)
-    X, p, n = _point_normal(A, b, w, o, d, tr, face)
-    return tuple(X), tuple(p), tuple(n)
+    X = [o[i] + tr * d[i] for i in range(3)]
+    return tuple(X), tuple(_matvec(A, X, b))
 
 
 @jax.jit
-def _surface(sel: Solids, hit, p):
+def _normal(sel: Solids, d, p, face):
+    """World normals ``(3, N)``, unnormalised, facing the camera: the quadric's gradient
+    ``w ⊙ p`` or the entered slab's outward axis, mapped by ``Aᵀ``.
+    """
+    A, _, w, _, _ = _unpack(sel)
+    dp = _matvec(A, d)
+    nl = [jnp.where(face == 0, w[i] * p[i], jnp.where(face == i + 1, -jnp.sign(dp[i]), 0.0))
+          for i in range(3)]  # fmt: skip
+    # Aᵀ nl; the entered face always faces the ray, so n · d < 0 already.
+    return tuple(A[0][j] * nl[0] + A[1][j] * nl[1] + A[2][j] * nl[2] for j in range(3))
+
+
+@jax.jit
+def _noise(sel: Solids, p):
+    """`value_noise` of each hit's texture coordinates, ``(N,)``."""
+    return value_noise([c * sel.tex_freq for c in p])
+
+
+@jax.jit
+def _mix_stage(sel: Solids, p, noise):
+    return _mix(list(p), sel.texture, sel.tex_freq, sel.tex_axis, noise)
+
+
+@jax.jit
+def _surface(sel: Solids, hit, p, noise, mix):
     """Albedo ``(3, N)`` and instance ``(N,)`` (−1: background) of each ray's hit."""
     vec = lambda x: [x[:, i] for i in range(3)]
     albedo = _albedo_components(
-        list(p), vec(sel.color), vec(sel.color2), sel.texture, sel.tex_freq, sel.tex_axis
-    )
+        list(p), vec(sel.color), vec(sel.color2), sel.texture, sel.tex_freq, sel.tex_axis,
+        noise, mix,
+    )  # fmt: skip
     return tuple(albedo), jnp.where(hit, sel.obj, -1)
 
 
-@jax.jit
-def _light(scene: SceneArrays, hit, X, n, albedo, own):
-    """Linear RGB ``(N, 3)``: ambient + Lambert point lights, light 0 shadowed by the proxies."""
+@functools.partial(jax.jit, static_argnames=("light",))
+def _irradiance(scene: SceneArrays, X, n, own, *, light):
+    """Lambert factor ``(N,)`` of one point light (with falloff; light 0 with shadows)."""
     X, n = list(X), list(n)
     lt = scene.lights
-    light = [jnp.full(hit.shape, lt.ambient[i]) for i in range(3)]
-    for li in range(lt.pos.shape[0]):
-        L = [lt.pos[li, i] - X[i] for i in range(3)]
-        dist2 = jnp.maximum(L[0] * L[0] + L[1] * L[1] + L[2] * L[2], 1e-12)
-        ndl = jnp.maximum(n[0] * L[0] + n[1] * L[1] + n[2] * L[2], 0.0) * jax.lax.rsqrt(dist2)
-        fall = jnp.minimum(1.0, lt.radius[li] * lt.radius[li] / dist2)
-        vis = _shadow(scene, X, L, own) if li == 0 else 1.0
-        g = ndl * fall * vis
-        light = [light[i] + lt.color[li, i] * g for i in range(3)]
-    return tuple(jnp.where(hit, albedo[i] * light[i], scene.background[i]) for i in range(3))
+    L = [lt.pos[light, i] - X[i] for i in range(3)]
+    dist2 = jnp.maximum(L[0] * L[0] + L[1] * L[1] + L[2] * L[2], 1e-12)
+    n2 = jnp.maximum(n[0] * n[0] + n[1] * n[1] + n[2] * n[2], 1e-30)
+    ndl = jnp.maximum(n[0] * L[0] + n[1] * L[1] + n[2] * L[2], 0.0) * jax.lax.rsqrt(dist2 * n2)
+    fall = jnp.minimum(1.0, lt.radius[light] * lt.radius[light] / dist2)
+    vis = _shadow(scene, X, L, own) if light == 0 else 1.0
+    return ndl * fall * vis
+
+
+@jax.jit
+def _compose(scene: SceneArrays, hit, albedo, irradiance):
+    """Linear RGB (tuple of three ``(N,)``): albedo × (ambient + Σ light colour × factor)."""
+    lt = scene.lights
+    out = []
+    for i in range(3):
+        light = lt.ambient[i] + sum(lt.color[k, i] * g for k, g in enumerate(irradiance))
+        out.append(jnp.where(hit, albedo[i] * light, scene.background[i]))
+    return tuple(out)
 
 
 def _tiles_to_image(x, width, height, tile, S):
@@ -560,20 +597,26 @@ def render(scene: SceneArrays, Kmat, R, t, *, width, height, tile=16, K=12, supe
     `instance (H, W)` int32 (−1: background), `hits (H, W)` int32 bit mask of instances on the
     ray, `overflow` the number of tiles with more than `K` candidate solids.
 
-    Separate jitted stages (trace, geometry, surface, light, images) materialise each stage's
-    output, and vectors leave a stage as tuples of arrays, never stacked: within one program XLA
-    fused, and so repeated, expensive producers into each of their consumers (each channel of a
-    stacked colour recomputed the whole lighting), measured 10–30× slower.
+    The work is split into small jitted stages (trace, nearest, planes, select, rays, face,
+    points, normal, noise, mix, surface, one irradiance per light, compose, images), each with
+    outputs that are cheap to compute from its inputs, and vectors leave a stage as tuples of
+    arrays, never stacked: within one program XLA fused, and so repeated, expensive producers
+    into each of their consumers (each channel of a stacked colour recomputed the whole
+    lighting), measured 10–30× slower.
     """
     geo = dict(width=width, height=height, tile=tile, supersample=supersample)
     tt, idx, overflow = _trace(scene, Kmat, R, t, K=K, **geo)
     prim, t_best, hits = _nearest(scene, tt, idx)
     which, t_hit, hit = _hit(scene, Kmat, R, t, prim, t_best, **geo)
     sel = _select(scene, which)
-    face = _face(sel, Kmat, R, t, **geo)
-    X, p, n = _geometry(sel, Kmat, R, t, t_hit, hit, face, **geo)
-    albedo, inst = _surface(sel, hit, p)
-    rgb = _light(scene, hit, X, n, albedo, inst)
+    d = _ray_dirs(Kmat, R, **geo)
+    face = _face(sel, R, t, d)
+    X, p = _points(sel, R, t, d, t_hit, hit)
+    n = _normal(sel, d, p, face)
+    noise = _noise(sel, p)
+    albedo, inst = _surface(sel, hit, p, noise, _mix_stage(sel, p, noise))
+    g = [_irradiance(scene, X, n, inst, light=k) for k in range(scene.lights.pos.shape[0])]
+    rgb = _compose(scene, hit, albedo, g)
     out = _images(rgb, jnp.where(hit, t_hit, 0.0), inst, hits, **geo)
     out["overflow"] = overflow
     return out
