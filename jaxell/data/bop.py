@@ -192,6 +192,11 @@ class BopFrame:
     R_w2c: np.ndarray | None = None
     t_w2c: np.ndarray | None = None
 
+    @property
+    def name(self) -> str:
+        """``"<scene>/<rgb|gray>/<file>"``: the frame's name as a `CalibratedImage`."""
+        return f"{self.scene_id:06d}/{self.image_path.parent.name}/{self.image_path.name}"
+
     def image(self) -> np.ndarray:
         """RGB ``(H, W, 3)`` uint8 (or gray ``(H, W)``)."""
         return read_image(self.image_path)
@@ -213,7 +218,6 @@ class BopFrame:
         """As a `CalibratedImage`: world = ``cam_*_w2c`` if present, else ``world_obj``'s frame
         (or the single annotated object's).
         """
-        name = f"{self.scene_id:06d}/{self.image_path.parent.name}/{self.image_path.name}"
         if world_obj is not None:
             o = self.object(world_obj)
             R, t = o.R, o.t
@@ -226,7 +230,7 @@ class BopFrame:
                 f"scene {self.scene_id} image {self.im_id}: no cam_R_w2c and "
                 f"{len(self.objects)} objects: pass world_obj to choose the world frame"
             )
-        return CalibratedImage(name, self.K, R, t, self.width, self.height, self.image_path)
+        return CalibratedImage(self.name, self.K, R, t, self.width, self.height, self.image_path)
 
 
 def _list_images(folder: Path) -> dict[int, Path]:
@@ -422,6 +426,26 @@ class BopDataset(Sequence[BopFrame]):
 
     def calibrated_images(self, world_obj: int | None = None) -> list[CalibratedImage]:
         return [f.calibrated(world_obj) for f in self.frames]
+
+    def box_annotations(self, indices: Iterable[int] | None = None, min_visib: float = 0.1):
+        """The ground-truth visible boxes as `jaxell.data.scene.BoxAnnotation`s, for building a
+        scene model: ``image`` is the frame's `CalibratedImage` name, ``object_id`` the
+        instance's index in ``scene_gt`` (an instance id across the frames of a scene, as
+        jaxell's synthetic scenes write them), ``category_id`` its ``obj_id``. Instances less
+        visible than ``min_visib`` are skipped.
+        """
+        from jaxell.data.scene import BoxAnnotation
+
+        frames = self.frames if indices is None else [self.frames[i] for i in indices]
+        out = []
+        for f in frames:
+            for o in f.objects:
+                if o.bbox_visib is None or (o.visib_fract or 0.0) < min_visib:
+                    continue
+                out.append(
+                    BoxAnnotation(f.name, o.gt_index, o.obj_id, tuple(o.bbox_visib.tolist()))
+                )
+        return out
 
 
 def calibrated_images(scene_dir: str | os.PathLike, world_obj: int | None = None):

@@ -286,3 +286,11 @@ def test_writer_round_trip_and_resume(tmp_path, rng):
     assert o.visib_fract == 0.5 and o.px_count_visib == 75
     np.testing.assert_array_equal(cv2.imread(str(o.mask_visib_path), 0) > 0, vis)
     np.testing.assert_allclose(f.t_w2c, [0, 0, 1])
+    boxes = ds.box_annotations([0, 2])
+    assert [(b.image, b.object_id, b.category_id) for b in boxes] == [
+        ("000001/rgb/000000.png", 0, 3),
+        ("000001/rgb/000002.png", 0, 3),
+    ]
+    assert boxes[0].bbox == (29.5, 14.5, 44.5, 19.5)
+    assert boxes[0].image == ds[0].calibrated().name
+    assert ds.box_annotations(min_visib=0.6) == []
