@@ -7,11 +7,14 @@
 masks, the enlarged silhouette render for objects cut by the border, and writing the BOP files
 (PNG encoding included), sequentially (``1``) or, as the generator runs, with the writing of
 image i in a thread while image i + 1 renders (``1 + writer``). ``threads 2`` renders two views
-concurrently (XLA releases the GIL). Compile time is reported apart (first call).
+concurrently (XLA releases the GIL). Compile time is reported apart (first call). "images per
+CPU s" divides by the CPU time this process used: on a machine shared with other jobs it is
+what one free core would give.
 """
 
 from __future__ import annotations
 
+import os
 import tempfile
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -62,31 +65,38 @@ def _generate_one(view, spec, writer, i, supersample, pool=None):
     return gen._write_image(*job) if pool is None else pool.submit(gen._write_image, *job)
 
 
-def _pipelined(views, spec, writer, repeats):
-    """As `generate` does: image i is written in a thread while image i + 1 renders."""
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        with ThreadPoolExecutor(1) as pool:
-            futures = [_generate_one(v, spec, writer, i, 1, pool) for i, v in enumerate(views)]
-            for f in futures:
-                f.result()
-        best = min(best, time.perf_counter() - t0)
-    return len(views) / best
-
-
 def _rate(fn, views, threads, repeats):
-    best = float("inf")
+    """Best images/s over ``repeats`` runs, wall clock, and the same run's images per CPU
+    second (this process's threads), which other load on the machine hardly changes.
+    """
+    best, cpu = float("inf"), float("inf")
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         if threads == 1:
             for i, v in enumerate(views):
                 fn(i, v)
         else:
             with ThreadPoolExecutor(threads) as pool:
                 list(pool.map(lambda a: fn(*a), enumerate(views)))
-        best = min(best, time.perf_counter() - t0)
-    return len(views) / best
+        wall, used = time.perf_counter() - t0, time.process_time() - c0
+        if wall < best:
+            best, cpu = wall, used
+    return len(views) / best, len(views) / cpu
+
+
+def _pipelined(views, spec, writer, repeats):
+    """As `generate` does: image i is written in a thread while image i + 1 renders."""
+    best, cpu = float("inf"), float("inf")
+    for _ in range(repeats):
+        t0, c0 = time.perf_counter(), time.process_time()
+        with ThreadPoolExecutor(1) as pool:
+            futures = [_generate_one(v, spec, writer, i, 1, pool) for i, v in enumerate(views)]
+            for f in futures:
+                f.result()
+        wall, used = time.perf_counter() - t0, time.process_time() - c0
+        if wall < best:
+            best, cpu = wall, used
+    return len(views) / best, len(views) / cpu
 
 
 def main(argv=None) -> dict:
@@ -104,23 +114,23 @@ def main(argv=None) -> dict:
             compile_s = time.perf_counter() - t0
             for threads in (1, 2):
                 fn = lambda i, v, spec=spec, ss=ss: _render(v, spec, ss)
-                rate = _rate(fn, views, threads, args.repeats)
+                rate, cpu = _rate(fn, views, threads, args.repeats)
                 rows.append(
                     {"preset": preset, "stage": "render", "supersample": ss, "threads": threads,
-                     "images_per_s": rate, "compile_s": compile_s}
+                     "images_per_s": rate, "images_per_cpu_s": cpu, "compile_s": compile_s}
                 )  # fmt: skip
         with tempfile.TemporaryDirectory() as tmp:
             writer = bop.BopSceneWriter(f"{tmp}/test/000001", flush_every=10**9)
             # Warm the silhouette render's compile before timing.
             _generate_one(views[0], spec, writer, 0, 1)
             fn = lambda i, v, spec=spec, w=writer: _generate_one(v, spec, w, i, 1)
-            for threads, rate in (
+            for threads, (rate, cpu) in (
                 (1, _rate(fn, views, 1, args.repeats)),
                 ("1 + writer", _pipelined(views, spec, writer, args.repeats)),
             ):
                 rows.append(
                     {"preset": preset, "stage": "generate", "supersample": 1, "threads": threads,
-                     "images_per_s": rate}
+                     "images_per_s": rate, "images_per_cpu_s": cpu}
                 )  # fmt: skip
     cols = [
         ("preset", "preset", "s"),
@@ -128,10 +138,19 @@ def main(argv=None) -> dict:
         ("supersample", "supersample", "d"),
         ("threads", "threads", ""),
         ("images_per_s", "images/s (640×480)", ".1f"),
+        ("images_per_cpu_s", "images per CPU s", ".1f"),
         ("compile_s", "compile (s)", ".1f"),
     ]
     print(table(rows, cols))
-    result = {"benchmark": "render", "machine": machine(), "views": args.views, "rows": rows}
+    load = os.getloadavg()
+    print(f"load average during the run: {load[0]:.2f} (1 min), {load[1]:.2f} (5 min)")
+    result = {
+        "benchmark": "render",
+        "machine": machine(),
+        "load_average": load,
+        "views": args.views,
+        "rows": rows,
+    }
     write_json(args.json, result)
     return result
 
