@@ -41,7 +41,7 @@ def _views(preset: str, n: int, seed: int):
         if preset == "linemod":
             R, t = scenes.camera_linemod(rng, layouts[k])
         else:
-            R, t = scenes.camera_room(rng, layouts[k], i, n)
+            R, t = scenes.camera_room(rng, layouts[k], 5 * i)
         views.append((layouts[k], arrays[k], R, t))
     return views
 

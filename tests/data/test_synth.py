@@ -193,7 +193,7 @@ def test_room_layout_has_repeated_categories(rng):
     assert len(layout.solids) <= scenes.PRESETS["room"]["n_solids"] + 6
     dists = []
     for i in range(12):
-        R, t = scenes.camera_room(rng, layout, i, 12)
+        R, t = scenes.camera_room(rng, layout, 10 * i)
         C = -R.T @ t
         dists += [np.linalg.norm(C - inst.t) for inst in layout.instances]
     assert 2.0 <= np.median(dists) <= 6.0

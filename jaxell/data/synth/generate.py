@@ -250,7 +250,7 @@ def generate(
                 if preset == "linemod":
                     R, t = scenes.camera_linemod(irng, layout)
                 else:
-                    R, t = scenes.camera_room(irng, layout, i, images)
+                    R, t = scenes.camera_room(irng, layout, i)
                 rendered = render_view(arrays, layout, view, R, t, supersample)
                 objs = _frame_objects(layout, rendered, R, t)
                 px_all = [int(o["mask"].sum()) for o in objs]

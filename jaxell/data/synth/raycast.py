@@ -88,6 +88,8 @@ def prepare(
     """
     from jaxell.data.synth.primitives import concat, empty
 
+    if np.max(solids.obj, initial=-1) >= MAX_INSTANCES:
+        raise ValueError(f"instance ids must be below {MAX_INSTANCES} (one bit each in `hits`)")
     bounded = solids.bounded()
     finite = solids[bounded]
     planes = solids[~bounded]

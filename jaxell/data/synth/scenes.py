@@ -263,14 +263,13 @@ def layout_room(rng: np.random.Generator, pool=None) -> Layout:
     names.append("table")
     Rs.append(_rot_z(ta))
     ts.append(np.array([tc[0], tc[1], -models["table"].base_z]))
-    for k, side in enumerate(rng.permutation(4)[:3]):
+    for side in rng.permutation(4)[:3]:
         ang = ta + side * np.pi / 2
         off = (1.0 if side % 2 == 0 else 0.75) + rng.uniform(-0.05, 0.1)
         p = tc + off * np.array([np.cos(ang), np.sin(ang)])
         names.append("chair")
         Rs.append(_rot_z(ang + rng.uniform(-0.3, 0.3)))
         ts.append(np.array([p[0], p[1], -models["chair"].base_z]))
-        del k
     table_top = ts[0][2] + models["table"].bbox_min[2] + models["table"].bbox_size[2]
     # Small objects on the table.
     n_small = int(rng.integers(1, 4))
@@ -327,9 +326,16 @@ def layout_room(rng: np.random.Generator, pool=None) -> Layout:
     )
 
 
-def camera_room(rng: np.random.Generator, layout: Layout, i: int, n: int):
-    """View ``i`` of ``n`` on a loop around the room's centre (module docstring)."""
-    a = 2 * np.pi * i / max(n, 1) + rng.normal(0, 0.03)
+#: Views per loop of the ``room`` trajectory; a view's pose depends only on its index, so a
+#: dataset extended with more images keeps the poses of the ones it has.
+ROOM_LOOP = 120
+
+
+def camera_room(rng: np.random.Generator, layout: Layout, i: int):
+    """View ``i`` on the loop around the room's centre (module docstring); the loop repeats
+    every `ROOM_LOOP` views with fresh jitter.
+    """
+    a = 2 * np.pi * i / ROOM_LOOP + rng.normal(0, 0.03)
     r = 4.25 + 0.6 * np.sin(3 * a) + rng.normal(0, 0.05)
     c = layout.center
     eye = np.array([c[0] + r * np.cos(a), c[1] + 0.85 * r * np.sin(a), 1.5 + 0.3 * np.sin(2 * a)])
