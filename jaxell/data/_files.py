@@ -70,7 +70,9 @@ def get(obj: Any, key: str | int, path: Path, where: str, kind: type | tuple = o
         if key not in obj:
             raise ValueError(f"{path}: missing key {name}")
         value = obj[key]
-    if not isinstance(value, kind) or (kind in (int, float) and isinstance(value, bool)):
+    kinds = kind if isinstance(kind, tuple) else (kind,)
+    numeric = int in kinds or float in kinds
+    if not isinstance(value, kind) or (numeric and isinstance(value, bool)):
         names = kind.__name__ if isinstance(kind, type) else " or ".join(k.__name__ for k in kind)
         raise ValueError(f"{path}: {name} must be {names}, got {type(value).__name__}")
     return value
