@@ -2,42 +2,44 @@
 
 Every reader yields `CalibratedImage`s (world→camera pose, metres, pixel-centre origin) and
 raises ``FileNotFoundError``/``ValueError`` naming the file and the key or line on bad input.
+
+Names are imported on first use (PEP 562), so that ``python -m jaxell.data.scene`` runs its
+module once and importing ``jaxell.data`` stays cheap.
 """
 
-from jaxell.data.bop import BopDataset, BopFrame, BopObject, models_info
-from jaxell.data.colmap import load_cameras, run_sfm
-from jaxell.data.scene import (
-    BoxAnnotation,
-    EllipseLabel,
-    SceneModel,
-    annotate,
-    build_scene_model,
-    estimate_up,
-    load_box_annotations,
-    load_labels,
-    save_box_annotations,
-    save_labels,
-)
-from jaxell.data.sevenscenes import SevenScenes
-from jaxell.data.types import CalibratedImage
+import importlib
 
-__all__ = [
-    "BopDataset",
-    "BopFrame",
-    "BopObject",
-    "BoxAnnotation",
-    "CalibratedImage",
-    "EllipseLabel",
-    "SceneModel",
-    "SevenScenes",
-    "annotate",
-    "build_scene_model",
-    "estimate_up",
-    "load_box_annotations",
-    "load_cameras",
-    "load_labels",
-    "models_info",
-    "run_sfm",
-    "save_box_annotations",
-    "save_labels",
-]
+_EXPORTS = {
+    "BopDataset": "bop",
+    "BopFrame": "bop",
+    "BopObject": "bop",
+    "models_info": "bop",
+    "load_cameras": "colmap",
+    "run_sfm": "colmap",
+    "BoxAnnotation": "scene",
+    "EllipseLabel": "scene",
+    "SceneModel": "scene",
+    "annotate": "scene",
+    "build_scene_model": "scene",
+    "estimate_up": "scene",
+    "load_box_annotations": "scene",
+    "load_labels": "scene",
+    "save_box_annotations": "scene",
+    "save_labels": "scene",
+    "SevenScenes": "sevenscenes",
+    "CalibratedImage": "types",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name):
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(f"jaxell.data.{_EXPORTS[name]}"), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'jaxell.data' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(list(globals()) + __all__)
