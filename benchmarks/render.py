@@ -3,7 +3,7 @@
     python -m benchmarks.render [--views 20] [--repeats 3] [--json PATH]
 
 ``render`` is the JAX ray caster alone (rgb, depth, instance and full-mask labels);
-``generate`` adds what `jaxell.data.synth.generate` does per image: the sensor model, the
+``generate`` adds what `jaxell.data.synth.dataset` does per image: the sensor model, the
 masks, the enlarged silhouette render for objects cut by the border, and writing the BOP files
 (PNG encoding included), sequentially (``1``) or, as the generator runs, with the writing of
 image i in a thread while image i + 1 renders (``1 + writer``). ``threads 2`` renders two views
@@ -24,7 +24,7 @@ import numpy as np
 
 from benchmarks._common import machine, parser, table, write_json
 from jaxell.data import bop
-from jaxell.data.synth import generate as gen
+from jaxell.data.synth import dataset as gen
 from jaxell.data.synth import scenes
 
 

@@ -7,7 +7,7 @@
 - `prepare` and `render` (`render_exact`) are the renderer.
 """
 
-from jaxell.data.synth.generate import generate, preset_intrinsics, render_view, sensor
+from jaxell.data.synth.dataset import generate, preset_intrinsics, render_view, sensor
 from jaxell.data.synth.objects import LINEMOD_NAMES, ROOM_NAMES, ObjectModel, library
 from jaxell.data.synth.raycast import Lights, SceneArrays, prepare, render, render_exact
 from jaxell.data.synth.scenes import (

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import argparse
 
-from jaxell.data.synth.generate import generate
+from jaxell.data.synth.dataset import generate
 
 
 def main(argv=None) -> int:
