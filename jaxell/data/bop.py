@@ -105,6 +105,9 @@ def models_info(root: str | os.PathLike, models_dir: str = "models") -> dict[int
         d = float(get(info, "diameter", path, key, (int, float)))
         mins = [float(get(info, f"min_{a}", path, key, (int, float))) for a in "xyz"]
         sizes = [float(get(info, f"size_{a}", path, key, (int, float))) for a in "xyz"]
+        for sym in ("symmetries_discrete", "symmetries_continuous"):
+            if not isinstance(info.get(sym, []), list):
+                raise ValueError(f"{path}: {key}.{sym} must be a list")
         sym_d = tuple(
             as_array(s, (4, 4), path, key_path(key, "symmetries_discrete", i)) * [1, 1, 1, _MM]
             for i, s in enumerate(info.get("symmetries_discrete", []))
@@ -189,6 +192,11 @@ class BopFrame:
     R_w2c: np.ndarray | None = None
     t_w2c: np.ndarray | None = None
 
+    @property
+    def name(self) -> str:
+        """``"<scene>/<rgb|gray>/<file>"``: the frame's name as a `CalibratedImage`."""
+        return f"{self.scene_id:06d}/{self.image_path.parent.name}/{self.image_path.name}"
+
     def image(self) -> np.ndarray:
         """RGB ``(H, W, 3)`` uint8 (or gray ``(H, W)``)."""
         return read_image(self.image_path)
@@ -210,7 +218,6 @@ class BopFrame:
         """As a `CalibratedImage`: world = ``cam_*_w2c`` if present, else ``world_obj``'s frame
         (or the single annotated object's).
         """
-        name = f"{self.scene_id:06d}/{self.image_path.parent.name}/{self.image_path.name}"
         if world_obj is not None:
             o = self.object(world_obj)
             R, t = o.R, o.t
@@ -223,7 +230,7 @@ class BopFrame:
                 f"scene {self.scene_id} image {self.im_id}: no cam_R_w2c and "
                 f"{len(self.objects)} objects: pass world_obj to choose the world frame"
             )
-        return CalibratedImage(name, self.K, R, t, self.width, self.height, self.image_path)
+        return CalibratedImage(self.name, self.K, R, t, self.width, self.height, self.image_path)
 
 
 def _list_images(folder: Path) -> dict[int, Path]:
@@ -277,7 +284,11 @@ def _read_scene(scene_dir: Path, size, known_ids) -> list[BopFrame]:
         im_id = as_int(key, cam_path, f"key {key!r}")
         cam = cams[key]
         K = as_array(get(cam, "cam_K", cam_path, key), (3, 3), cam_path, f"{key}.cam_K")
-        depth_scale = float(cam.get("depth_scale", 1.0))
+        depth_scale = 1.0
+        if "depth_scale" in cam:
+            depth_scale = float(get(cam, "depth_scale", cam_path, key, (int, float)))
+        if not depth_scale > 0:
+            raise ValueError(f"{cam_path}: {key}.depth_scale must be positive")
         R_w2c = t_w2c = None
         if "cam_R_w2c" in cam:
             R_w2c = _rotation(cam["cam_R_w2c"], cam_path, f"{key}.cam_R_w2c")
@@ -415,6 +426,26 @@ class BopDataset(Sequence[BopFrame]):
 
     def calibrated_images(self, world_obj: int | None = None) -> list[CalibratedImage]:
         return [f.calibrated(world_obj) for f in self.frames]
+
+    def box_annotations(self, indices: Iterable[int] | None = None, min_visib: float = 0.1):
+        """The ground-truth visible boxes as `jaxell.data.scene.BoxAnnotation`s, for building a
+        scene model: ``image`` is the frame's `CalibratedImage` name, ``object_id`` the
+        instance's index in ``scene_gt`` (an instance id across the frames of a scene, as
+        jaxell's synthetic scenes write them), ``category_id`` its ``obj_id``. Instances less
+        visible than ``min_visib`` are skipped.
+        """
+        from jaxell.data.scene import BoxAnnotation
+
+        frames = self.frames if indices is None else [self.frames[i] for i in indices]
+        out = []
+        for f in frames:
+            for o in f.objects:
+                if o.bbox_visib is None or (o.visib_fract or 0.0) < min_visib:
+                    continue
+                out.append(
+                    BoxAnnotation(f.name, o.gt_index, o.obj_id, tuple(o.bbox_visib.tolist()))
+                )
+        return out
 
 
 def calibrated_images(scene_dir: str | os.PathLike, world_obj: int | None = None):
