@@ -1,0 +1,92 @@
+"""Training losses of the ellipse regressor, in crop-normalised coordinates ([0, 1]², y down).
+
+- ``sampling_loss``: the paper's loss (Eq. 3). Each ellipse is represented by an implicit
+  function Φ(x) = (x−c)ᵀ R(θ) M R(θ)ᵀ (x−c) (``jaxell.geometry.embedding``) and two ellipses
+  are compared by Σᵢ (Φ_pred(xᵢ) − Φ_gt(xᵢ))² over a 25×25 grid covering the crop with a 20 %
+  margin. Φ depends on θ only through R(θ) M R(θ)ᵀ, so the loss has no angular discontinuity
+  and is indifferent to the angle of a circle.
+- ``multibin_loss``: the conference version's loss, kept as a baseline. The orientation is
+  classified into bins over [−π/2, π/2) (cross-entropy) and a residual inside the true bin is
+  regressed; centre and semi-axes are regressed with an L1 loss.
+
+Both return one value per pair and are pure, jit-able, loop-free JAX.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from jaxell.geometry import EMBEDDING_FORMS, Ellipse, canonical, embedding, sampling_grid
+
+__all__ = ["sampling_loss", "multibin_loss", "multibin_targets", "GRID_N", "GRID_MARGIN"]
+
+#: The reference's grid: linspace(-2, 12, 25) on a crop scaled to 10, i.e. 25 points over
+#: [-0.2, 1.2] in crop-normalised coordinates.
+GRID_N = 25
+GRID_MARGIN = 0.2
+
+
+def sampling_loss(
+    pred: Ellipse, gt: Ellipse, form: str = "ab", n: int = GRID_N, margin: float = GRID_MARGIN
+) -> Float[Array, "*batch"]:
+    """d² = Σ over the ``n × n`` grid of (Φ_pred − Φ_gt)², one value per pair.
+
+    **Arguments:**
+    - `pred`, `gt`: ellipses of the same batch shape, crop-normalised (the crop is [0, 1]²).
+    - `form`: the central matrix of Φ, one of ``EMBEDDING_FORMS`` (``"ab"`` is the paper's).
+    - `n`, `margin`: the grid, ``linspace(-margin, 1 + margin, n)`` on both axes.
+
+    **Returns:** `d² (*batch)` in the dtype of `pred`.
+    """
+    if form not in EMBEDDING_FORMS:
+        raise ValueError(f"form must be one of {EMBEDDING_FORMS}, got {form!r}")
+    if pred.shape != gt.shape:
+        raise ValueError(
+            f"pred and gt must have the same batch shape, got {pred.shape} and {gt.shape}"
+        )
+    grid = sampling_grid(n, margin, dtype=pred.dtype)
+    points = jnp.broadcast_to(grid, pred.shape + grid.shape)
+    diff = embedding(pred, points, form) - embedding(gt, points.astype(gt.dtype), form).astype(
+        pred.dtype
+    )
+    return jnp.sum(diff * diff, axis=-1)
+
+
+def multibin_targets(gt: Ellipse, bins: int):
+    """Bin index ``(*batch,) int32`` and residual in [−1, 1] (fraction of half a bin) of θ_gt.
+
+    θ is taken from the canonical form (major axis first, θ ∈ [−π/2, π/2)).
+    """
+    g = canonical(gt)
+    width = jnp.pi / bins
+    t = (g.angle + jnp.pi / 2) / width
+    idx = jnp.clip(jnp.floor(t), 0, bins - 1).astype(jnp.int32)
+    res = 2.0 * (t - idx.astype(t.dtype)) - 1.0
+    return idx, res, g
+
+
+def multibin_loss(
+    out: Float[Array, "*batch k"], gt: Ellipse, bins: int, angle_weight: float = 1.0
+) -> Float[Array, "*batch"]:
+    """Loss of the multibin head (``out = (cx, cy, a, b, logits[bins], residuals[bins])``).
+
+    L = |centre − c_gt|₁ + |axes − axes_gt|₁ + w · (CE(logits, bin_gt) + smooth-L1(residual of
+    the true bin − residual_gt)), with the canonical ground truth (a ≥ b, θ ∈ [−π/2, π/2)).
+    """
+    if out.shape[-1] != 4 + 2 * bins:
+        raise ValueError(f"out must have {4 + 2 * bins} values for {bins} bins, got {out.shape}")
+    idx, res, g = multibin_targets(gt, bins)
+    g_center = g.center.astype(out.dtype)
+    g_axes = g.axes.astype(out.dtype)
+    res = res.astype(out.dtype)
+    reg = jnp.sum(jnp.abs(out[..., 0:2] - g_center), -1) + jnp.sum(
+        jnp.abs(out[..., 2:4] - g_axes), -1
+    )
+    logits = out[..., 4 : 4 + bins]
+    ce = -jnp.take_along_axis(jax.nn.log_softmax(logits, axis=-1), idx[..., None], axis=-1)[..., 0]
+    r = jnp.take_along_axis(out[..., 4 + bins :], idx[..., None], axis=-1)[..., 0]
+    d = jnp.abs(r - res)
+    smooth = jnp.where(d < 1.0, 0.5 * d * d, d - 0.5)
+    return reg + angle_weight * (ce + smooth)

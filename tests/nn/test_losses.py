@@ -1,0 +1,166 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxell.geometry import EMBEDDING_FORMS, Ellipse, canonical
+from jaxell.nn.losses import multibin_loss, multibin_targets, sampling_loss
+from jaxell.nn.model import ModelConfig, decode
+
+#: One compiled loss per (form, shapes): eager op-by-op dispatch is slow on this CPU.
+loss = jax.jit(sampling_loss, static_argnames="form")
+
+
+def random_crop_ellipses(rng, n, dtype):
+    """Ellipses that a crop would hold: centre inside, semi-axes 5 %–60 % of the side."""
+    return Ellipse.create(
+        rng.uniform(0.2, 0.8, (n, 2)),
+        rng.uniform(0.05, 0.6, (n, 2)),
+        rng.uniform(-np.pi / 2, np.pi / 2, n),
+        dtype=dtype,
+    )
+
+
+def brute_force(pred, gt, form):
+    """Σ over the 25×25 grid of (Φ_pred − Φ_gt)², with explicit matrices and Python loops."""
+    g = np.linspace(-0.2, 1.2, 25)
+
+    def mat(e, i):
+        a, b = (float(v) for v in np.asarray(e.axes[i], np.float64))
+        m = {"ab": (a, b), "ab2": (a * a, b * b), "inv_ab": (1 / a, 1 / b)}.get(
+            form, (1 / a**2, 1 / b**2)
+        )
+        t = float(e.angle[i])
+        R = np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]])
+        return R @ np.diag(m) @ R.T, np.asarray(e.center[i], np.float64)
+
+    out = []
+    for i in range(pred.shape[0]):
+        (Mp, cp), (Mg, cg) = mat(pred, i), mat(gt, i)
+        s = 0.0
+        for y in g:
+            for x in g:
+                p = np.array([x, y])
+                s += ((p - cp) @ Mp @ (p - cp) - (p - cg) @ Mg @ (p - cg)) ** 2
+        out.append(s)
+    return np.array(out)
+
+
+@pytest.mark.parametrize("form", EMBEDDING_FORMS)
+def test_matches_brute_force(form, rng):
+    pred = random_crop_ellipses(rng, 4, jnp.float64)
+    gt = random_crop_ellipses(rng, 4, jnp.float64)
+    got = np.asarray(jax.jit(sampling_loss, static_argnames="form")(pred, gt, form=form))
+    np.testing.assert_allclose(got, brute_force(pred, gt, form), rtol=1e-10)
+
+
+@pytest.mark.parametrize("form", EMBEDDING_FORMS)
+def test_zero_for_identical_and_symmetric_invariances(form, dtype, rng):
+    e = random_crop_ellipses(rng, 64, dtype)
+    other = random_crop_ellipses(rng, 64, dtype)
+    assert np.all(np.asarray(loss(e, e, form=form)) == 0)
+    base = np.asarray(loss(e, other, form=form), np.float64)
+    assert base.min() > 0
+    a, b = e.axes[:, 0], e.axes[:, 1]
+    variants = [
+        Ellipse(e.center, e.axes, e.angle + jnp.pi),
+        Ellipse(e.center, e.axes, e.angle - jnp.pi),
+        Ellipse(e.center, jnp.stack([b, a], -1), e.angle + jnp.pi / 2),
+        canonical(e),
+    ]
+    rtol = 1e-9 if dtype == np.float64 else 2e-4
+    for v in variants:
+        np.testing.assert_allclose(np.asarray(loss(v, other, form=form)), base, rtol=rtol)
+        scale = np.asarray(loss(e, other, form=form), np.float64).mean()
+        assert np.abs(np.asarray(loss(v, e, form=form))).max() <= rtol * scale
+
+
+@pytest.mark.parametrize("form", EMBEDDING_FORMS)
+def test_finite_gradients_near_circles_and_tiny_ellipses(form, dtype):
+    gt = Ellipse.create([[0.5, 0.5]] * 4, [[0.3, 0.2]] * 4, [0.3] * 4, dtype=dtype)
+    cases = [
+        ([0.3, 0.3], 0.0),  # circle: angle undefined
+        ([0.3, 0.3 * (1 + 1e-7)], 1.0),  # near-circle
+        ([1e-4, 1e-4], 0.5),  # tiny (0.03 px of a 256-pixel crop)
+        ([1e-4, 0.2], -1.2),  # degenerate needle
+    ]
+    pred = Ellipse.create(
+        [[0.4, 0.6]] * 4, [c[0] for c in cases], [c[1] for c in cases], dtype=dtype
+    )
+    g = jax.jit(jax.grad(lambda p: jnp.sum(sampling_loss(p, gt, form))))(pred)
+    for leaf in jax.tree.leaves(g):
+        assert np.all(np.isfinite(np.asarray(leaf))), (form, leaf)
+    # Through the network's angle decoding too, at sin θ = ±1 where arcsin's slope is infinite.
+    cfg = ModelConfig(depth=11, input_size=32)
+    out = jnp.array(
+        [[0.5, 0.5, 0.3, 0.2, 1.0], [0.5, 0.5, 0.3, 0.2, -1.0], [0.5, 0.5, 0.3, 0.3, 0.3]] * 1,
+        dtype,
+    )
+    gt3 = gt[:3]
+    g = jax.jit(jax.grad(lambda o: jnp.sum(sampling_loss(decode(o, cfg), gt3, form))))(out)
+    assert np.all(np.isfinite(np.asarray(g)))
+
+
+@pytest.mark.parametrize("form", EMBEDDING_FORMS)
+@pytest.mark.parametrize("deform", ["shift", "scale_a", "scale_b", "scale_both"])
+def test_strictly_increasing_along_deformations(form, deform, rng):
+    # (Not rotations: the loss grows as sin² of the rotation times a factor that depends on the
+    # square grid's anisotropy, so it need not be monotone all the way to 90°.)
+    n, steps = 16, 40
+    gt = random_crop_ellipses(rng, n, jnp.float64)
+    direction = rng.normal(size=(n, 2))
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    s = np.linspace(0.0, 1.0, steps)[None, :]  # deformation parameter, (1, steps)
+    c, ax, ang = (np.asarray(v, np.float64)[:, None] for v in (gt.center, gt.axes, gt.angle))
+    c = np.broadcast_to(c, (n, steps, 2))
+    ax = np.broadcast_to(ax, (n, steps, 2))
+    ang = np.broadcast_to(ang, (n, steps))
+    if deform == "shift":
+        c = c + 0.3 * s[..., None] * direction[:, None, :]
+    else:
+        k = np.array({"scale_a": [1, 0], "scale_b": [0, 1], "scale_both": [1, 1]}[deform])
+        ax = ax * (1 + s[..., None] * k)
+    gts = Ellipse.create(
+        *(
+            np.broadcast_to(np.asarray(v)[:, None], w.shape)
+            for v, w in ((gt.center, c), (gt.axes, ax), (gt.angle, ang))
+        )
+    )
+    vals = np.asarray(loss(Ellipse.create(c, ax, ang), gts, form=form))  # (n, steps)
+    assert np.all(vals[:, 0] == 0)
+    assert np.all(np.diff(vals, axis=1) > 0), (form, deform)
+
+
+def test_batch_shapes_and_jit(rng):
+    e1 = random_crop_ellipses(rng, 6, jnp.float32)
+    e2 = random_crop_ellipses(rng, 6, jnp.float32)
+    r = lambda e: jax.tree.map(lambda x: x.reshape((2, 3) + x.shape[1:]), e)
+    eager = np.asarray(sampling_loss(e1, e2))
+    jitted = np.asarray(jax.jit(sampling_loss)(r(e1), r(e2)))
+    assert jitted.shape == (2, 3)
+    np.testing.assert_allclose(jitted.ravel(), eager, rtol=1e-6)
+    with pytest.raises(ValueError, match="form"):
+        sampling_loss(e1, e2, "abc")
+    with pytest.raises(ValueError, match="batch shape"):
+        sampling_loss(e1, e2[:3])
+
+
+def test_multibin_targets_decode_back_and_loss_is_minimal_there(rng):
+    bins = 8
+    cfg = ModelConfig(depth=11, input_size=32, head="multibin", bins=bins)
+    gt = canonical(random_crop_ellipses(rng, 32, jnp.float32))
+    idx, res, g = multibin_targets(gt, bins)
+    assert np.all((np.asarray(res) >= -1) & (np.asarray(res) <= 1))
+    logits = 20.0 * jax.nn.one_hot(idx, bins, dtype=jnp.float32)
+    residuals = jnp.broadcast_to(res[:, None], (32, bins))
+    out = jnp.concatenate([g.center, g.axes, logits, residuals], axis=-1)
+    back = decode(out, cfg)
+    np.testing.assert_allclose(np.asarray(back.angle), np.asarray(g.angle), atol=1e-5)
+    best = np.asarray(multibin_loss(out, gt, bins))
+    assert best.max() < 1e-6
+    # Any wrong bin, residual, centre or axis costs more.
+    for k, delta in [(0, 0.05), (2, 0.05), (4 + int(idx[0]), -20.0), (4 + bins + int(idx[0]), 0.5)]:
+        worse = np.asarray(multibin_loss(out.at[:, k].add(delta), gt, bins))
+        assert worse[0] > best[0] + 1e-3
+    with pytest.raises(ValueError, match="bins"):
+        multibin_loss(out, gt, bins + 1)
