@@ -1,0 +1,320 @@
+"""The 3D-aware ellipse regressor: VGG features, a small MLP and two heads (Flax NNX).
+
+Architecture (paper, "Network architecture"; DESIGN.md, facts from the reference):
+VGG-11/16/19 convolutional features (3×3 convolutions + ReLU, five 2×2 max-pools, no
+batch-norm) → adaptive average pool to 2×2 → Linear 4·C → 256 → 256 → 64, each followed by a
+normalisation and ReLU → two heads 64 → 32 → k:
+
+- ``head="sampling"`` (the paper): centre (2) and semi-axes (2) with a sigmoid, read as
+  fractions of the crop side, and one value with tanh read as sin θ, cos θ ≥ 0, so that
+  θ ∈ [−π/2, π/2]. Output ``(B, 5)``: ``(cx, cy, a, b, sin θ)``.
+- ``head="multibin"`` (the conference version, a baseline): the same 4 sigmoid values, then
+  ``bins`` orientation logits and ``bins`` residuals in [−1, 1] (fractions of half a bin).
+  Output ``(B, 4 + 2·bins)``.
+
+Inputs are ``(B, S, S, 3)`` images with values in [0, 1] (uint8 / 255, no ImageNet
+normalisation, as in the reference). Layout NHWC; see ``benchmarks/train_step.py`` for the
+measurements behind that and the other speed choices.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from jaxell.geometry import Ellipse
+
+__all__ = [
+    "ModelConfig",
+    "EllipseRegressor",
+    "PRESETS",
+    "VGG_CONFIGS",
+    "decode",
+    "load_torchvision_vgg",
+]
+
+#: Channels per convolution, "M" for a 2×2 max-pool (torchvision's cfgs A, D, E).
+VGG_CONFIGS = {
+    11: (64, "M", 128, "M", 256, 256, "M", 512, 512, "M", 512, 512, "M"),
+    16: (64, 64, "M", 128, 128, "M", 256, 256, 256, "M", 512, 512, 512, "M", 512, 512, 512, "M"),
+    19: (
+        *(64, 64, "M", 128, 128, "M", 256, 256, 256, 256, "M"),
+        *(512, 512, 512, 512, "M", 512, 512, 512, 512, "M"),
+    ),
+}
+
+HEADS = ("sampling", "multibin")
+NORMS = ("batch", "layer", "none")
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    """Network shape.
+
+    **Fields:**
+    - `depth`: 11, 16 or 19 (VGG variant).
+    - `width`: multiplier of every convolution's channels (1.0 is the real VGG).
+    - `input_size`: side of the square input crop, pixels (a multiple of 32 is not required).
+    - `norm`: normalisation after each hidden Linear: ``"batch"`` (the reference), ``"layer"``
+      or ``"none"``.
+    - `head`: ``"sampling"`` or ``"multibin"``; `bins`: orientation bins of the latter.
+    - `dtype`: computation dtype of the convolutions (``"float32"`` or ``"bfloat16"``);
+      parameters, the MLP and the heads stay float32.
+    """
+
+    depth: int = 19
+    width: float = 1.0
+    input_size: int = 256
+    norm: str = "batch"
+    head: str = "sampling"
+    bins: int = 8
+    dtype: str = "float32"
+
+    def __post_init__(self):
+        if self.depth not in VGG_CONFIGS:
+            raise ValueError(f"depth must be one of {sorted(VGG_CONFIGS)}, got {self.depth!r}")
+        if not (self.width > 0 and math.isfinite(self.width)):
+            raise ValueError(f"width must be positive, got {self.width!r}")
+        if not (isinstance(self.input_size, int) and self.input_size >= 8):
+            raise ValueError(f"input_size must be an integer >= 8, got {self.input_size!r}")
+        if self.norm not in NORMS:
+            raise ValueError(f"norm must be one of {NORMS}, got {self.norm!r}")
+        if self.head not in HEADS:
+            raise ValueError(f"head must be one of {HEADS}, got {self.head!r}")
+        if not (isinstance(self.bins, int) and self.bins >= 2):
+            raise ValueError(f"bins must be an integer >= 2, got {self.bins!r}")
+        if self.dtype not in ("float32", "bfloat16"):
+            raise ValueError(f"dtype must be 'float32' or 'bfloat16', got {self.dtype!r}")
+
+    @property
+    def channels(self) -> tuple:
+        return tuple(
+            c if c == "M" else max(1, int(round(c * self.width))) for c in VGG_CONFIGS[self.depth]
+        )
+
+    @property
+    def outputs(self) -> int:
+        return 5 if self.head == "sampling" else 4 + 2 * self.bins
+
+
+#: Named network shapes; the training schedule of each preset is in ``jaxell.nn.train``.
+PRESETS = {
+    # The paper's network: VGG-19 on 256×256 crops. For a GPU.
+    "paper": ModelConfig(depth=19, width=1.0, input_size=256, norm="batch"),
+    # Chosen by measurement on the 2-core CPU (see jaxell.nn.train.TRAIN_PRESETS).
+    "cpu": ModelConfig(depth=11, width=0.25, input_size=64, norm="batch"),
+}
+
+
+# Initialisation draws from NumPy: on this CPU, compiling one ``jax.random.normal`` takes
+# 2–4 s per distinct shape, which made building a network slower than training it a step.
+
+
+class Conv3x3(nnx.Module):
+    """3×3 convolution, stride 1, zero padding 1, + bias, NHWC with an HWIO kernel."""
+
+    def __init__(self, cin: int, cout: int, rng: np.random.Generator):
+        # He-normal fan-out init, as torchvision's VGG (kaiming_normal_, mode="fan_out").
+        std = math.sqrt(2.0 / (9 * cout))
+        self.kernel = nnx.Param(jnp.asarray(rng.normal(0.0, std, (3, 3, cin, cout)), jnp.float32))
+        self.bias = nnx.Param(jnp.zeros((cout,), jnp.float32))
+
+    def __call__(self, x):
+        k = self.kernel[...].astype(x.dtype)
+        y = jax.lax.conv_general_dilated(
+            x, k, (1, 1), ((1, 1), (1, 1)), dimension_numbers=("NHWC", "HWIO", "NHWC")
+        )
+        return y + self.bias[...].astype(x.dtype).reshape(1, 1, 1, -1)
+
+
+class Linear(nnx.Module):
+    """``x @ kernel + bias``, initialised as torch's ``nn.Linear`` (U(±1/√fan_in))."""
+
+    def __init__(self, cin: int, cout: int, rng: np.random.Generator):
+        bound = 1.0 / math.sqrt(cin)
+        self.kernel = nnx.Param(jnp.asarray(rng.uniform(-bound, bound, (cin, cout)), jnp.float32))
+        self.bias = nnx.Param(jnp.asarray(rng.uniform(-bound, bound, (cout,)), jnp.float32))
+
+    def __call__(self, x):
+        return x @ self.kernel[...] + self.bias[...][None, :]
+
+
+def _max_pool2(x):
+    """2×2 max-pool, stride 2, floor (torch's default): odd trailing rows/cols are dropped."""
+    B, H, W, C = x.shape
+    h, w = H // 2, W // 2
+    x = x[:, : 2 * h, : 2 * w].reshape(B, h, 2, w, 2, C)
+    return x.max(axis=(2, 4))
+
+
+def _adaptive_avg_pool(x, out: int = 2):
+    """torch's ``AdaptiveAvgPool2d(out)``: bin i spans [⌊i·H/out⌋, ⌈(i+1)·H/out⌉)."""
+    B, H, W, C = x.shape
+
+    def bounds(n):
+        return [(i * n // out, -((-(i + 1) * n) // out)) for i in range(out)]
+
+    if H % out == 0 and W % out == 0:
+        return x.reshape(B, out, H // out, out, W // out, C).mean(axis=(2, 4))
+    rows = []
+    for y0, y1 in bounds(H):
+        rows.append(
+            jnp.stack([x[:, y0:y1, x0:x1].mean(axis=(1, 2)) for x0, x1 in bounds(W)], axis=1)
+        )
+    return jnp.stack(rows, axis=1)
+
+
+class Dense(nnx.Module):
+    """Linear + normalisation + ReLU."""
+
+    def __init__(self, cin: int, cout: int, norm: str, rng: np.random.Generator):
+        self.linear = Linear(cin, cout, rng)
+        rngs = nnx.Rngs(0)  # unused: the norms' parameters start at ones and zeros
+        if norm == "batch":
+            # torch's BatchNorm1d defaults: momentum 0.1 (0.9 here), eps 1e-5.
+            self.norm = nnx.BatchNorm(cout, momentum=0.9, epsilon=1e-5, rngs=rngs)
+        elif norm == "layer":
+            self.norm = nnx.LayerNorm(cout, epsilon=1e-5, rngs=rngs)
+        else:
+            self.norm = None
+
+    def __call__(self, x):
+        x = self.linear(x)
+        if self.norm is not None:
+            x = self.norm(x)
+        return jax.nn.relu(x)
+
+
+class EllipseRegressor(nnx.Module):
+    """VGG features → 2×2 adaptive pool → MLP → heads. ``model(x (B, S, S, 3)) -> (B, k)``.
+
+    ``seed`` draws the initial weights (NumPy). Training and evaluation modes follow NNX
+    (``model.train()`` / ``model.eval()``): with ``norm="batch"`` evaluation uses the running
+    statistics.
+    """
+
+    def __init__(self, config: ModelConfig, seed: int = 0):
+        self.config = config
+        rng = np.random.default_rng(seed)
+        convs = []
+        cin = 3
+        for c in config.channels:
+            if c != "M":
+                convs.append(Conv3x3(cin, c, rng))
+                cin = c
+        self.convs = nnx.List(convs)
+        self.mlp = nnx.List(
+            [
+                Dense(4 * cin, 256, config.norm, rng),
+                Dense(256, 256, config.norm, rng),
+                Dense(256, 64, config.norm, rng),
+            ]
+        )
+        n_angle = 1 if config.head == "sampling" else 2 * config.bins
+        self.shape_head = nnx.List([Linear(64, 32, rng), Linear(32, 4, rng)])
+        self.angle_head = nnx.List([Linear(64, 32, rng), Linear(32, n_angle, rng)])
+
+    def features(self, x):
+        """VGG features ``(B, S/32, S/32, C)`` of images ``(B, S, S, 3)`` in [0, 1]."""
+        x = x.astype(jnp.dtype(self.config.dtype))
+        i = 0
+        for c in self.config.channels:
+            if c == "M":
+                x = _max_pool2(x)
+            else:
+                x = jax.nn.relu(self.convs[i](x))
+                i += 1
+        return x.astype(jnp.float32)
+
+    def __call__(self, x):
+        f = _adaptive_avg_pool(self.features(x), 2)
+        # Flatten in torch's (C, H, W) order so that torchvision-shaped weights line up.
+        h = jnp.transpose(f, (0, 3, 1, 2)).reshape(f.shape[0], -1)
+        for layer in self.mlp:
+            h = layer(h)
+        shape = self.shape_head[1](jax.nn.relu(self.shape_head[0](h)))
+        angle = self.angle_head[1](jax.nn.relu(self.angle_head[0](h)))
+        shape = jax.nn.sigmoid(shape)
+        if self.config.head == "sampling":
+            return jnp.concatenate([shape, jnp.tanh(angle)], axis=-1)
+        k = self.config.bins
+        return jnp.concatenate([shape, angle[:, :k], jnp.tanh(angle[:, k:])], axis=-1)
+
+
+def multibin_centers(bins: int, dtype=jnp.float32):
+    """Centres of ``bins`` equal orientation bins covering [−π/2, π/2)."""
+    width = jnp.pi / bins
+    return (-jnp.pi / 2 + width * (jnp.arange(bins, dtype=dtype) + 0.5)).astype(dtype)
+
+
+def decode(out, config: ModelConfig) -> Ellipse:
+    """Ellipses in crop-normalised coordinates ([0, 1]², y down) from network outputs ``(B, k)``.
+
+    Sampling head: θ = arcsin(s), evaluated as arctan2(s, √(1 − s²)) with a square root whose
+    gradient is finite at s = ±1 (``arcsin``'s is not). Multibin head: θ is the centre of the
+    most likely bin plus its residual times half a bin.
+    """
+    center = out[..., 0:2]
+    axes = out[..., 2:4]
+    if config.head == "sampling":
+        s = out[..., 4]
+        c2 = jnp.maximum(1.0 - s * s, 0.0)
+        pos = c2 > 0
+        c = jnp.where(pos, jnp.sqrt(jnp.where(pos, c2, 1.0)), 0.0)
+        angle = jnp.arctan2(s, c)
+    else:
+        k = config.bins
+        logits, res = out[..., 4 : 4 + k], out[..., 4 + k :]
+        best = jnp.argmax(logits, axis=-1)
+        r = jnp.take_along_axis(res, best[..., None], axis=-1)[..., 0]
+        angle = multibin_centers(k, out.dtype)[best] + r * (jnp.pi / (2 * k))
+    return Ellipse(center, axes, angle)
+
+
+def load_torchvision_vgg(model: EllipseRegressor, path: str | Path) -> int:
+    """Copy the convolution weights of a local torchvision VGG ``state_dict`` into ``model``.
+
+    ``path`` is a ``.pth``/``.pt`` file saved by ``torch.save(vgg.state_dict())`` (read with
+    torch, from the ``bench`` extra) or an ``.npz`` with the same keys. Keys ``features.{i}.
+    weight`` (O, I, 3, 3) and ``features.{i}.bias`` are taken in order of ``i``; their number
+    and shapes must match the model's convolutions. Returns the number of layers copied.
+    Nothing is downloaded.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"init weights: no file at {str(path)!r}")
+    if path.suffix == ".npz":
+        with np.load(path) as z:
+            sd = {k: np.asarray(z[k]) for k in z.files}
+    else:
+        import torch
+
+        sd = {
+            k: v.detach().cpu().numpy()
+            for k, v in torch.load(path, map_location="cpu", weights_only=True).items()
+        }
+    idx = sorted(
+        {int(k.split(".")[1]) for k in sd if k.startswith("features.") and k.endswith(".weight")}
+    )
+    if len(idx) != len(model.convs):
+        raise ValueError(
+            f"init weights: {path} has {len(idx)} convolutions, the model has {len(model.convs)}"
+        )
+    for conv, i in zip(model.convs, idx, strict=True):
+        w = sd[f"features.{i}.weight"]
+        b = sd[f"features.{i}.bias"]
+        want = conv.kernel.shape
+        if w.shape != (want[3], want[2], 3, 3):
+            raise ValueError(
+                f"init weights: features.{i}.weight has shape {w.shape}, "
+                f"expected {(want[3], want[2], 3, 3)}"
+            )
+        conv.kernel[...] = jnp.asarray(np.transpose(w, (2, 3, 1, 0)), jnp.float32)
+        conv.bias[...] = jnp.asarray(b, jnp.float32)
+    return len(idx)

@@ -1,0 +1,122 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from jaxell.nn.model import (
+    PRESETS,
+    EllipseRegressor,
+    ModelConfig,
+    _adaptive_avg_pool,
+    decode,
+    load_torchvision_vgg,
+)
+
+TINY = dict(depth=11, width=0.125, input_size=32)
+
+
+#: Jitted calls: op-by-op eager execution compiles every primitive once, slowly on this CPU.
+forward = nnx.jit(lambda m, x: m(x))
+features = nnx.jit(lambda m, x: m.features(x))
+
+
+def _images(rng, n, size):
+    return jnp.asarray(rng.uniform(0, 1, (n, size, size, 3)), jnp.float32)
+
+
+@pytest.mark.parametrize("head", ["sampling", "multibin"])
+def test_output_layout_and_ranges(head, rng):
+    cfg = ModelConfig(**TINY, head=head, bins=6)
+    model = EllipseRegressor(cfg, seed=0)
+    model.eval()
+    out = np.asarray(forward(model, _images(rng, 3, 32)))
+    assert out.shape == (3, cfg.outputs)
+    assert np.all((out[:, :4] > 0) & (out[:, :4] < 1))
+    tail = out[:, 4:] if head == "sampling" else out[:, 4 + 6 :]
+    assert np.all(np.abs(tail) <= 1)
+    e = jax.jit(decode, static_argnums=1)(jnp.asarray(out), cfg)
+    assert e.shape == (3,)
+    assert np.all(np.abs(np.asarray(e.angle)) <= np.pi / 2 + 1e-6)
+    if head == "sampling":
+        np.testing.assert_allclose(np.sin(np.asarray(e.angle)), out[:, 4], atol=1e-6)
+
+
+def test_channels_follow_depth_and_width():
+    assert ModelConfig(depth=19).channels.count("M") == 5
+    convs = [c for c in ModelConfig(depth=16, width=0.25).channels if c != "M"]
+    assert len(convs) == 13 and convs[0] == 16 and convs[-1] == 128
+    with pytest.raises(ValueError, match="depth"):
+        ModelConfig(depth=13)
+    with pytest.raises(ValueError, match="norm"):
+        ModelConfig(norm="group")
+    assert PRESETS["paper"].depth == 19 and PRESETS["paper"].input_size == 256
+
+
+@pytest.mark.parametrize("h", [1, 2, 3, 5, 8])
+def test_adaptive_pool_matches_torch(h, rng):
+    torch = pytest.importorskip("torch")
+    x = rng.normal(size=(2, h, h + 1, 3)).astype(np.float32)
+    ours = np.asarray(_adaptive_avg_pool(jnp.asarray(x), 2))
+    ref = torch.nn.functional.adaptive_avg_pool2d(torch.from_numpy(x).permute(0, 3, 1, 2), 2)
+    np.testing.assert_allclose(ours, ref.permute(0, 2, 3, 1).numpy(), rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("norm", ["batch", "layer"])
+def test_same_network_as_the_torch_twin(norm, rng):
+    """The benchmark's PyTorch network computes what jaxell's does, in both modes."""
+    torch = pytest.importorskip("torch")
+    from benchmarks.train_step import copy_weights, torch_regressor
+
+    cfg = ModelConfig(depth=11, width=0.125, input_size=48, norm=norm)
+    model = EllipseRegressor(cfg, seed=1)
+    net = torch_regressor(cfg)
+    copy_weights(model, net)
+    x = rng.uniform(0, 1, (4, 48, 48, 3)).astype(np.float32)
+    tx = torch.from_numpy(x.transpose(0, 3, 1, 2).copy())
+    # Eval first: a train-mode pass updates the running statistics, and torch's running
+    # variance is the unbiased one (n / (n - 1)), flax's the biased one.
+    for train in (False, True):
+        model.train() if train else model.eval()
+        net.train(train)
+        with torch.no_grad():
+            ref = net(tx).numpy()
+        np.testing.assert_allclose(np.asarray(forward(model, jnp.asarray(x))), ref, atol=1e-4)
+
+
+def test_init_weights_from_a_torchvision_state_dict(tmp_path, rng):
+    torch = pytest.importorskip("torch")
+    from benchmarks.train_step import torch_regressor
+
+    cfg = ModelConfig(depth=11, width=0.125, input_size=32)
+    net = torch_regressor(cfg)
+    # torchvision's vgg state_dict names: features.{i}.weight / .bias, classifier.* (ignored).
+    sd = {k: v for k, v in net.state_dict().items() if k.startswith("features.")}
+    sd["classifier.0.weight"] = torch.zeros(3, 3)
+    torch.save(sd, tmp_path / "vgg.pth")
+    np.savez(tmp_path / "vgg.npz", **{k: v.numpy() for k, v in sd.items()})
+    x = rng.uniform(0, 1, (2, 32, 32, 3)).astype(np.float32)
+    with torch.no_grad():
+        ref = net.features(torch.from_numpy(x.transpose(0, 3, 1, 2).copy())).numpy()
+    for f in ("vgg.pth", "vgg.npz"):
+        model = EllipseRegressor(cfg, seed=5)
+        assert load_torchvision_vgg(model, tmp_path / f) == 8
+        got = np.asarray(features(model, jnp.asarray(x)))
+        np.testing.assert_allclose(got, ref.transpose(0, 2, 3, 1), atol=2e-5)
+    with pytest.raises(ValueError, match="convolutions"):
+        load_torchvision_vgg(
+            EllipseRegressor(ModelConfig(**{**TINY, "depth": 16}), seed=0),
+            tmp_path / "vgg.npz",
+        )
+    with pytest.raises(ValueError, match="no file"):
+        load_torchvision_vgg(model, tmp_path / "missing.pth")
+
+
+def test_bfloat16_features_stay_close(rng):
+    cfg = ModelConfig(**TINY)
+    m32 = EllipseRegressor(cfg, seed=0)
+    m16 = EllipseRegressor(ModelConfig(**TINY, dtype="bfloat16"), seed=0)
+    x = _images(rng, 2, 32)
+    a, b = np.asarray(features(m32, x)), np.asarray(features(m16, x))
+    assert b.dtype == np.float32
+    assert np.abs(a - b).max() <= 0.05 * np.abs(a).max()
