@@ -1,0 +1,108 @@
+"""Ellipse prediction at test time: crop each detection, run each candidate network, map back.
+
+``predict_ellipses(image, boxes, networks)`` returns one ellipse per (box, network) in image
+pixels: the pose solvers try each detection against every object of a compatible category,
+so every candidate object's network is run on every box (paper, "Data association").
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from jaxell.geometry import Ellipse
+from jaxell.nn.crops import crop_images, from_crop
+from jaxell.nn.model import EllipseRegressor, ModelConfig, decode
+
+__all__ = ["Network", "load_network", "predict_ellipses"]
+
+
+class Network:
+    """A trained regressor in evaluation mode: ``net(crops (N, S, S, 3) uint8) -> Ellipse``."""
+
+    def __init__(self, config: ModelConfig, params, stats):
+        self.config = config
+        abstract = nnx.eval_shape(lambda: EllipseRegressor(config))
+        abstract.eval()
+        self.graphdef, p0, s0 = nnx.split(abstract, nnx.Param, ...)
+        self.params, self.stats = params, stats
+
+        def fwd(params, stats, images):
+            model = nnx.merge(self.graphdef, params, stats, copy=True)
+            return model(images.astype(jnp.float32) / 255.0)
+
+        self._fwd = jax.jit(fwd)
+
+    @staticmethod
+    def from_trainer(trainer) -> Network:
+        return Network(trainer.cfg.model, trainer.state["params"], trainer.state["stats"])
+
+    def outputs(self, crops: np.ndarray) -> np.ndarray:
+        """Raw outputs ``(N, k)``; batches are padded to a power of two to bound recompiles."""
+        n = len(crops)
+        m = 1 << max(0, (n - 1).bit_length())
+        if m > n:
+            crops = np.concatenate([crops, np.zeros((m - n, *crops.shape[1:]), crops.dtype)])
+        return np.asarray(self._fwd(self.params, self.stats, jnp.asarray(crops)))[:n]
+
+    def __call__(self, crops: np.ndarray) -> Ellipse:
+        """Crop-normalised ellipses ``(N,)`` for uint8 crops ``(N, S, S, 3)``."""
+        out = decode(jnp.asarray(self.outputs(crops)), self.config)
+        return Ellipse(*(np.asarray(v) for v in (out.center, out.axes, out.angle)))
+
+
+def load_network(path: str | Path) -> Network:
+    """A network from a checkpoint folder written by ``jaxell.nn.train`` (``best`` or ``last``)."""
+    import orbax.checkpoint as ocp
+
+    from jaxell.nn.train import TrainConfig, Trainer
+
+    path = Path(path).absolute()
+    if not (path / "train.json").is_file():
+        raise ValueError(f"no jaxell checkpoint at {str(path)!r} (train.json missing)")
+    cfg = TrainConfig.from_json(json.loads((path / "train.json").read_text())["config"])
+    trainer = Trainer(cfg, steps_per_epoch=1, devices=jax.devices()[:1])
+    target = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype), trainer.state)
+    ckpt = ocp.StandardCheckpointer()
+    state = ckpt.restore(path, target)
+    ckpt.close()
+    return Network(cfg.model, state["params"], state["stats"])
+
+
+def predict_ellipses(image: np.ndarray, boxes, networks: Network | Sequence[Network]) -> Ellipse:
+    """Ellipses ``(n_boxes, n_networks)`` in image pixels (float64 NumPy fields).
+
+    **Arguments:**
+    - `image`: ``(H, W, 3)`` uint8, in the channel order the networks were trained on.
+    - `boxes`: ``(n_boxes, 4)`` detections, xyxy pixels.
+    - `networks`: one ``Network`` or a sequence of them (the candidate objects).
+
+    Crops are made once per input size and each network runs once on all boxes.
+    """
+    nets = [networks] if isinstance(networks, Network) else list(networks)
+    boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
+    if image.ndim != 3 or image.shape[-1] != 3 or image.dtype != np.uint8:
+        raise ValueError(f"image must be (H, W, 3) uint8, got {image.shape} {image.dtype}")
+    if not nets:
+        raise ValueError("networks must hold at least one network")
+    crops: dict[int, np.ndarray] = {}
+    parts = []
+    for net in nets:
+        s = net.config.input_size
+        if s not in crops:
+            crops[s] = crop_images(image, boxes, s)
+        parts.append(
+            net(crops[s])
+            if len(boxes)
+            else Ellipse(*(np.zeros((0,) + t) for t in ((2,), (2,), ())))
+        )
+    crop_e = Ellipse(
+        *(np.stack([getattr(p, f) for p in parts], axis=1) for f in ("center", "axes", "angle"))
+    )
+    return from_crop(crop_e, boxes[:, None, :])

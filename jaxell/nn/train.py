@@ -1,0 +1,582 @@
+"""Training of one object's ellipse regressor: optax Adam, orbax checkpoints, resume, sharding.
+
+    python -m jaxell.nn.train --preset cpu --out runs/obj1 --toy 240   # a synthetic object
+    python -m jaxell.nn.train --preset cpu --data train.npz --val val.npz --out runs/obj1
+
+``train(train_data, val_data, config, out_dir)`` is the library entry point the experiments
+call (one call per object: networks are per object instance, as in the paper). It
+
+- draws each epoch's order and each batch's augmentation from ``(seed, epoch, batch)`` alone,
+  so a run is deterministic for its seed and a resumed run sees the same batches;
+- prepares batches on a background thread (``cv2`` releases the GIL) while the device computes;
+- runs one jitted step (forward, loss, backward, Adam) with the batch sharded over the given
+  devices and the parameters replicated (``jax.sharding``; with batch-norm, the statistics
+  are those of the whole global batch, so the trajectory does not depend on the device count);
+- evaluates the validation mean IoU and the fraction of IoU > 0.8 every ``eval_every`` epochs
+  (exact ``ellipse_iou``), keeps the best and the last checkpoint (orbax), and appends one JSON
+  line of metrics per epoch to ``metrics.jsonl``;
+- resumes from ``last`` when ``out_dir`` holds one, truncating the metrics to that epoch.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import queue
+import shutil
+import threading
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import nnx
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from jaxell.geometry import Ellipse, ellipse_iou
+from jaxell.io import write_json_atomic
+from jaxell.nn.augment import (
+    MASKINGS,
+    NO_AUGMENT,
+    AugmentConfig,
+    Backgrounds,
+    EllipseData,
+    make_batch,
+)
+from jaxell.nn.losses import multibin_loss, sampling_loss
+from jaxell.nn.model import PRESETS, EllipseRegressor, ModelConfig, decode, load_torchvision_vgg
+
+__all__ = [
+    "TrainConfig",
+    "TRAIN_PRESETS",
+    "TrainResult",
+    "Trainer",
+    "train",
+    "evaluate",
+    "Interrupted",
+]
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """One object's training run.
+
+    **Fields:**
+    - `model`: the network (``jaxell.nn.model.ModelConfig``).
+    - `epochs`, `batch_size` (the last incomplete batch of an epoch is dropped, as the
+      reference's ``drop_last``), `lr` (Adam), `lr_halve_at` (epoch after which the rate is
+      halved, or None).
+    - `eval_every`: validation period in epochs (the last epoch is always evaluated).
+    - `form`: embedding of the sampling loss (``jaxell.geometry.EMBEDDING_FORMS``); the
+      multibin head uses ``multibin_loss`` instead.
+    - `augment`, `masking` (``"none"``, ``"ellipse"``, ``"mask"``): see ``jaxell.nn.augment``.
+    - `checkpoint_every`: period of the ``last`` checkpoint in epochs (the last epoch is
+      always saved); a resumed run restarts after the latest saved epoch.
+    - `seed`: initialisation, data order and augmentation.
+    """
+
+    model: ModelConfig = PRESETS["cpu"]
+    epochs: int = 30
+    batch_size: int = 16
+    lr: float = 5e-5
+    lr_halve_at: int | None = None
+    eval_every: int = 1
+    form: str = "ab"
+    augment: AugmentConfig = AugmentConfig()
+    masking: str = "none"
+    checkpoint_every: int = 1
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.masking not in MASKINGS:
+            raise ValueError(f"masking must be one of {MASKINGS}, got {self.masking!r}")
+        for name in ("epochs", "batch_size", "eval_every", "checkpoint_every"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v >= 1):
+                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+
+    def to_json(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @staticmethod
+    def from_json(d: dict) -> TrainConfig:
+        d = dict(d)
+        d["model"] = ModelConfig(**d["model"])
+        aug = dict(d["augment"])
+        aug["blur_sigma"] = tuple(aug["blur_sigma"])
+        aug["jitter"] = tuple(aug["jitter"])
+        d["augment"] = AugmentConfig(**aug)
+        return TrainConfig(**d)
+
+
+#: Training schedules. ``paper``: the reference's (VGG-19, 256 px, batch 16, Adam 5e-5 halved
+#: after 50 of 100 epochs), for a GPU. ``cpu``: chosen by measurement on this project's 2-core
+#: CPU so that one object with ~200 training images reaches its best validation IoU within
+#: 5 minutes (see the ``TRAIN_PRESETS`` note in README / the issue report for the run).
+TRAIN_PRESETS = {
+    "paper": TrainConfig(
+        model=PRESETS["paper"], epochs=100, batch_size=16, lr=5e-5, lr_halve_at=50, eval_every=1
+    ),
+    "cpu": TrainConfig(
+        model=PRESETS["cpu"], epochs=40, batch_size=16, lr=1e-3, lr_halve_at=30, eval_every=2
+    ),
+}
+
+
+class Interrupted(Exception):
+    """Raised by an ``on_epoch_end`` callback to stop a run (the checkpoint is already saved)."""
+
+
+@dataclasses.dataclass
+class TrainResult:
+    """What a run leaves: its per-step losses, per-epoch metrics and where the weights are."""
+
+    losses: list[float]
+    metrics: list[dict]
+    best_iou: float
+    out_dir: Path | None
+    trainer: Trainer
+
+
+def _masked_mean(values, valid):
+    w = valid.astype(values.dtype)
+    return jnp.sum(values * w) / jnp.maximum(jnp.sum(w), 1.0)
+
+
+def _loss_values(out, labels: Ellipse, cfg: TrainConfig):
+    if cfg.model.head == "sampling":
+        return sampling_loss(decode(out, cfg.model), labels, cfg.form)
+    return multibin_loss(out, labels, cfg.model.bins)
+
+
+@functools.lru_cache(maxsize=16)
+def _compiled(cfg: TrainConfig, steps_per_epoch: int, devices: tuple):
+    """Graph definitions, optimiser and jitted functions for one (config, devices).
+
+    Cached, so that every ``Trainer`` of the same configuration in a process (a resumed run,
+    the tests) shares one compilation.
+    """
+    mesh = Mesh(np.array(devices), ("data",))
+    replicated = NamedSharding(mesh, PartitionSpec())
+    sharded = NamedSharding(mesh, PartitionSpec("data"))
+    abstract = nnx.eval_shape(lambda: EllipseRegressor(cfg.model))
+    abstract.eval()
+    graph_eval = nnx.graphdef(abstract)
+    abstract.train()
+    graph_train = nnx.graphdef(abstract)
+    boundaries = {}
+    if cfg.lr_halve_at is not None:
+        boundaries[cfg.lr_halve_at * steps_per_epoch] = 0.5
+    schedule = optax.piecewise_constant_schedule(cfg.lr, boundaries)
+    tx = optax.adam(schedule)
+
+    def train_step(state, images, labels: Ellipse, valid):
+        x = images.astype(jnp.float32) / 255.0
+
+        def loss_fn(params, stats):
+            model = nnx.merge(graph_train, params, stats, copy=True)
+            loss = _masked_mean(_loss_values(model(x), labels, cfg), valid)
+            return loss, nnx.split(model, nnx.Param, ...)[2]
+
+        (loss, stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+            state["params"], state["stats"]
+        )
+        # optax mixes Python floats with int32 counts, which strict promotion (jaxell's test
+        # setting) rejects; jaxell's own arithmetic stays strict.
+        with jax.numpy_dtype_promotion("standard"):
+            updates, opt = tx.update(grads, state["opt"], state["params"])
+            params = optax.apply_updates(state["params"], updates)
+        return {"params": params, "stats": stats, "opt": opt}, loss
+
+    def predict(state, images):
+        model = nnx.merge(graph_eval, state["params"], state["stats"], copy=True)
+        return model(images.astype(jnp.float32) / 255.0)
+
+    step = jax.jit(train_step, donate_argnums=0, out_shardings=replicated)
+
+    def init_opt(params):
+        with jax.numpy_dtype_promotion("standard"):
+            return tx.init(params)
+
+    init_opt = jax.jit(init_opt, out_shardings=replicated)
+    return dict(
+        replicated=replicated,
+        sharded=sharded,
+        graph_train=graph_train,
+        schedule=schedule,
+        tx=tx,
+        step=step,
+        init_opt=init_opt,
+        predict=jax.jit(predict, out_shardings=replicated),
+    )
+
+
+class Trainer:
+    """A network, its optimiser state and the compiled, sharded step and evaluation."""
+
+    def __init__(self, cfg: TrainConfig, steps_per_epoch: int, devices=None, init_weights=None):
+        self.cfg = cfg
+        devices = tuple(jax.devices() if devices is None else devices)
+        if cfg.batch_size % len(devices):
+            raise ValueError(
+                f"batch_size {cfg.batch_size} must be a multiple of the {len(devices)} devices"
+            )
+        fns = _compiled(cfg, steps_per_epoch, devices)
+        self.replicated, self.sharded = fns["replicated"], fns["sharded"]
+        self.schedule, self.tx = fns["schedule"], fns["tx"]
+        self._step, self._predict = fns["step"], fns["predict"]
+        model = EllipseRegressor(cfg.model, seed=cfg.seed)
+        if init_weights is not None:
+            load_torchvision_vgg(model, init_weights)
+        model.train()
+        graph, params, stats = nnx.split(model, nnx.Param, ...)
+        assert graph == fns["graph_train"]
+        params, stats = jax.device_put((params, stats), self.replicated)
+        self.state = {"params": params, "stats": stats, "opt": fns["init_opt"](params)}
+
+    # -- host-side wrappers ----------------------------------------------------------------
+
+    def step(self, images, labels: Ellipse, valid):
+        """One optimisation step on a host batch; returns the loss (a device scalar)."""
+        put = lambda a: jax.device_put(a, self.sharded)
+        labels = jax.tree.map(lambda a: put(np.asarray(a, np.float32)), labels)
+        self.state, loss = self._step(self.state, put(images), labels, put(valid))
+        return loss
+
+    def predict(self, images: np.ndarray, chunk: int | None = None) -> np.ndarray:
+        """Raw network outputs ``(N, k)`` for uint8 crops ``(N, S, S, 3)``, in eval mode.
+
+        Runs in fixed-size chunks (padded), so that any ``N`` reuses one compiled program.
+        """
+        chunk = chunk or self.cfg.batch_size
+        n = len(images)
+        outs = []
+        for i in range(0, n, chunk):
+            part = images[i : i + chunk]
+            pad = chunk - len(part)
+            if pad:
+                part = np.concatenate([part, np.zeros((pad, *part.shape[1:]), part.dtype)])
+            out = self._predict(self.state, jax.device_put(part, self.sharded))
+            outs.append(np.asarray(out)[: chunk - pad])
+        return np.concatenate(outs) if outs else np.zeros((0, self.cfg.model.outputs))
+
+    def params_numpy(self) -> dict:
+        return jax.tree.map(np.asarray, nnx.to_pure_dict(self.state["params"]))
+
+    # -- checkpoints ----------------------------------------------------------------------
+
+    def save(self, path: Path, extra: dict) -> None:
+        import orbax.checkpoint as ocp
+
+        path = Path(path).absolute()
+        tmp = path.with_name(path.name + ".tmp")
+        if tmp.exists():
+            shutil.rmtree(tmp)
+        ckpt = ocp.StandardCheckpointer()
+        ckpt.save(tmp, self.state)
+        ckpt.wait_until_finished()
+        ckpt.close()
+        write_json_atomic(tmp / "train.json", {"config": self.cfg.to_json(), **extra})
+        old = path.with_name(path.name + ".old")
+        if path.exists():
+            path.rename(old)
+        tmp.rename(path)
+        if old.exists():
+            shutil.rmtree(old)
+
+    def restore(self, path: Path) -> dict:
+        import orbax.checkpoint as ocp
+
+        path = Path(path).absolute()
+        target = jax.tree.map(
+            lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=self.replicated), self.state
+        )
+        ckpt = ocp.StandardCheckpointer()
+        self.state = ckpt.restore(path, target)
+        ckpt.close()
+        return json.loads((path / "train.json").read_text())
+
+
+def evaluate(trainer: Trainer, crops: np.ndarray, labels: Ellipse) -> dict:
+    """Mean IoU and fraction of IoU > 0.8 of the network's ellipses on prepared crops."""
+    out = trainer.predict(crops)
+    pred = decode(jnp.asarray(out), trainer.cfg.model)
+    lab = Ellipse.create(labels.center, labels.axes, labels.angle, dtype=jnp.float32)
+    iou = np.asarray(ellipse_iou(pred, lab), np.float64)
+    return {
+        "val_mean_iou": float(iou.mean()),
+        "val_frac_iou_gt_0.8": float((iou > 0.8).mean()),
+        "val_n": len(iou),
+    }
+
+
+class _Prefetch:
+    """Batches of one epoch made on a thread, at most ``depth`` ahead of the consumer."""
+
+    def __init__(self, make, n: int, depth: int = 2):
+        self.q: queue.Queue = queue.Queue(maxsize=depth)
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, args=(make, n), daemon=True)
+        self.thread.start()
+
+    def _run(self, make, n):
+        try:
+            for b in range(n):
+                item = make(b)
+                while not self.stop.is_set():
+                    try:
+                        self.q.put(item, timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+                if self.stop.is_set():
+                    return
+        except BaseException as e:  # handed to the consumer
+            self.q.put(e)
+
+    def get(self):
+        item = self.q.get()
+        if isinstance(item, BaseException):
+            raise item
+        return item
+
+    def close(self):
+        self.stop.set()
+        self.thread.join()
+
+
+def _lr(schedule, step: int) -> float:
+    with jax.numpy_dtype_promotion("standard"):
+        return float(schedule(step))
+
+
+def _epoch_order(seed: int, epoch: int, n: int) -> np.ndarray:
+    return np.random.default_rng((seed, epoch, 0)).permutation(n)
+
+
+def _batch_rng(seed: int, epoch: int, b: int) -> np.random.Generator:
+    return np.random.default_rng((seed, epoch, 1, b))
+
+
+def train(
+    train_data: EllipseData,
+    val_data: EllipseData | None,
+    config: TrainConfig,
+    out_dir: str | Path | None = None,
+    *,
+    resume: bool = True,
+    devices=None,
+    init_weights: str | Path | None = None,
+    backgrounds: Backgrounds | None = None,
+    progress: bool = True,
+    on_epoch_end=None,
+) -> TrainResult:
+    """Train one object's network (see the module docstring). Returns a ``TrainResult``.
+
+    ``out_dir`` receives ``last/`` and ``best/`` (orbax, with ``train.json``: the config and
+    the epoch's metrics) and ``metrics.jsonl``; None keeps everything in memory.
+    ``on_epoch_end(epoch, metrics)`` is called after each epoch's checkpoint; raising
+    ``Interrupted`` from it stops the run as an interruption would.
+    """
+    from tqdm import tqdm
+
+    cfg = config
+    n = len(train_data)
+    steps = n // cfg.batch_size
+    if steps == 0:
+        raise ValueError(f"batch_size {cfg.batch_size} exceeds the {n} training samples")
+    size = cfg.model.input_size
+    trainer = Trainer(cfg, steps, devices=devices, init_weights=init_weights)
+    out = Path(out_dir) if out_dir is not None else None
+    metrics: list[dict] = []
+    start, best = 0, -1.0
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        if resume and (out / "last").exists():
+            info = trainer.restore(out / "last")
+            start, best = info["epoch"] + 1, info["best_iou"]
+            lines = (out / "metrics.jsonl").read_text().splitlines()
+            metrics = [json.loads(s) for s in lines if s.strip()]
+            metrics = [m for m in metrics if m["epoch"] <= info["epoch"]]
+        (out / "metrics.jsonl").write_text("".join(json.dumps(m) + "\n" for m in metrics))
+
+    val = None
+    if val_data is not None and len(val_data):
+        crops, labels, _, _ = make_batch(
+            val_data, np.arange(len(val_data)), size, np.random.default_rng(0), NO_AUGMENT
+        )
+        val = (crops, labels)
+
+    def make(epoch):
+        order = _epoch_order(cfg.seed, epoch, n)
+
+        def f(b):
+            idx = order[b * cfg.batch_size : (b + 1) * cfg.batch_size]
+            imgs, lab, _, valid = make_batch(
+                train_data,
+                idx,
+                size,
+                _batch_rng(cfg.seed, epoch, b),
+                cfg.augment,
+                cfg.masking,
+                backgrounds,
+            )
+            return imgs, lab, valid
+
+        return f
+
+    losses: list[float] = []
+    bar = tqdm(
+        total=cfg.epochs * steps,
+        initial=start * steps,
+        disable=not progress,
+        unit="step",
+        dynamic_ncols=True,
+    )
+    last_iou = float("nan")
+    t_run = time.perf_counter()
+    elapsed0 = metrics[-1]["elapsed_s"] if metrics else 0.0
+    try:
+        for epoch in range(start, cfg.epochs):
+            t0 = time.perf_counter()
+            pre = _Prefetch(make(epoch), steps)
+            epoch_losses = []
+            try:
+                pending = None
+                for _ in range(steps):
+                    imgs, lab, valid = pre.get()
+                    loss = trainer.step(imgs, lab, valid)
+                    if pending is not None:  # read the previous loss: the device stays busy
+                        epoch_losses.append(float(pending))
+                        bar.update(1)
+                        dt = time.perf_counter() - t0
+                        bar.set_postfix(
+                            loss=f"{epoch_losses[-1]:.4g}",
+                            iou=f"{last_iou:.3f}",
+                            img_s=f"{len(epoch_losses) * cfg.batch_size / dt:.1f}",
+                        )
+                    pending = loss
+                epoch_losses.append(float(pending))
+                bar.update(1)
+            finally:
+                pre.close()
+            dt = time.perf_counter() - t0
+            losses.extend(epoch_losses)
+            m = {
+                "epoch": epoch,
+                "step": (epoch + 1) * steps,
+                "loss": float(np.mean(epoch_losses)),
+                "lr": _lr(trainer.schedule, epoch * steps),
+                "images_per_s": steps * cfg.batch_size / dt,
+                "epoch_s": dt,
+            }
+            if val is not None and ((epoch + 1) % cfg.eval_every == 0 or epoch + 1 == cfg.epochs):
+                m.update(evaluate(trainer, *val))
+                last_iou = m["val_mean_iou"]
+                m["best"] = last_iou > best
+                if m["best"]:
+                    best = last_iou
+                    if out is not None:
+                        trainer.save(out / "best", {"epoch": epoch, "best_iou": best, **m})
+            m["elapsed_s"] = elapsed0 + time.perf_counter() - t_run
+            metrics.append(m)
+            if out is not None:
+                with open(out / "metrics.jsonl", "a") as f:
+                    f.write(json.dumps(m) + "\n")
+                if (epoch + 1) % cfg.checkpoint_every == 0 or epoch + 1 == cfg.epochs:
+                    trainer.save(out / "last", {"epoch": epoch, "best_iou": best, **m})
+            bar.set_postfix(
+                loss=f"{m['loss']:.4g}", iou=f"{last_iou:.3f}", img_s=f"{m['images_per_s']:.1f}"
+            )
+            if on_epoch_end is not None:
+                on_epoch_end(epoch, m)
+    finally:
+        bar.close()
+    return TrainResult(losses, metrics, best, out, trainer)
+
+
+# ----------------------------------------------------------------------------- CLI
+
+
+def _parser():
+    import argparse
+
+    p = argparse.ArgumentParser(
+        prog="python -m jaxell.nn.train", description="Train one object's ellipse regressor."
+    )
+    p.add_argument("--preset", choices=sorted(TRAIN_PRESETS), default="cpu")
+    p.add_argument("--out", required=True, help="run folder (checkpoints, metrics.jsonl)")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--data", help="training data .npz (EllipseData.save)")
+    src.add_argument("--toy", type=int, metavar="N", help="a synthetic object with N images")
+    p.add_argument("--val", help="validation data .npz (default with --toy: 60 new images)")
+    p.add_argument("--epochs", type=int)
+    p.add_argument("--batch-size", type=int)
+    p.add_argument("--lr", type=float)
+    p.add_argument("--eval-every", type=int)
+    p.add_argument("--form", choices=("ab", "ab2", "inv_ab", "inv_ab2"))
+    p.add_argument("--head", choices=("sampling", "multibin"))
+    p.add_argument("--masking", choices=MASKINGS)
+    p.add_argument("--backgrounds", help="folder of background images (default: procedural)")
+    p.add_argument("--no-augment", action="store_true")
+    p.add_argument("--init-weights", help="local torchvision vgg state_dict (.pth or .npz)")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--no-resume", action="store_true", help="start over even if --out has a run")
+    p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def main(argv=None) -> TrainResult:
+    from jaxell.nn.toy import toy_object_data
+
+    args = _parser().parse_args(argv)
+    cfg = TRAIN_PRESETS[args.preset]
+    over = {
+        k: getattr(args, k)
+        for k in ("epochs", "batch_size", "lr", "eval_every", "form", "masking", "seed")
+        if getattr(args, k) is not None
+    }
+    if args.no_augment:
+        over["augment"] = NO_AUGMENT
+    if args.head:
+        over["model"] = dataclasses.replace(cfg.model, head=args.head)
+    cfg = dataclasses.replace(cfg, **over)
+    if args.toy:
+        train_data = toy_object_data(np.random.default_rng(cfg.seed), args.toy)
+        val_data = toy_object_data(np.random.default_rng(cfg.seed + 1000), 60)
+    else:
+        train_data = EllipseData.load(args.data)
+        val_data = None
+    if args.val:
+        val_data = EllipseData.load(args.val)
+    if args.no_resume and Path(args.out).exists():
+        shutil.rmtree(args.out)
+    t0 = time.perf_counter()
+    res = train(
+        train_data,
+        val_data,
+        cfg,
+        args.out,
+        init_weights=args.init_weights,
+        backgrounds=Backgrounds(args.backgrounds) if args.backgrounds else None,
+        progress=not args.no_progress,
+    )
+    total = time.perf_counter() - t0
+    best = max(
+        (m for m in res.metrics if "val_mean_iou" in m),
+        key=lambda m: m["val_mean_iou"],
+        default=None,
+    )
+    summary = {"preset": args.preset, "wall_s": total, "best_iou": res.best_iou}
+    if best is not None:
+        summary.update(best_epoch=best["epoch"], best_frac_iou_gt_0_8=best["val_frac_iou_gt_0.8"])
+        summary["time_to_best_s"] = best["elapsed_s"]
+    print(json.dumps(summary))
+    return res
+
+
+if __name__ == "__main__":
+    main()

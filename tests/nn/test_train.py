@@ -1,0 +1,150 @@
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from jaxell.geometry import Ellipse, ellipse_iou
+from jaxell.nn.augment import AugmentConfig
+from jaxell.nn.predict import Network, load_network, predict_ellipses
+from jaxell.nn.train import Interrupted, train
+from tests.nn._toy import OVERFIT, toy
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def overfit(tmp_path_factory):
+    data = toy()
+    out = tmp_path_factory.mktemp("overfit")
+    t0 = time.perf_counter()
+    res = train(data, data, OVERFIT, out, progress=False)
+    return data, res, time.perf_counter() - t0, out
+
+
+def test_tiny_network_overfits_a_small_synthetic_set(overfit):
+    data, res, seconds, out = overfit
+    print(f"overfit: mean IoU {res.best_iou:.4f} in {seconds:.1f} s (compile included)")
+    assert res.best_iou >= 0.95
+    assert seconds < 60
+    assert res.losses[-1] < 1e-2 * res.losses[0]
+    lines = [json.loads(s) for s in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [m["epoch"] for m in lines] == list(range(OVERFIT.epochs))
+    assert lines[-1]["val_mean_iou"] == pytest.approx(res.best_iou)
+    assert {"loss", "images_per_s", "val_frac_iou_gt_0.8", "elapsed_s"} <= set(lines[-1])
+    assert (out / "best" / "train.json").is_file() and (out / "last" / "train.json").is_file()
+
+
+def test_predict_ellipses_in_image_pixels(overfit):
+    data, res, _, out = overfit
+    net = load_network(out / "best")
+    twin = Network.from_trainer(res.trainer)
+    ious = []
+    for i in range(4):
+        # Two boxes on the frame (its own and a shifted copy), two candidate networks.
+        boxes = np.stack([data.boxes[i], data.boxes[i] + [3, -2, 3, -2]])
+        pred = predict_ellipses(data.images[i], boxes, [net, twin])
+        assert pred.shape == (2, 2)
+        np.testing.assert_allclose(pred.center[:, 0], pred.center[:, 1], atol=1e-4)
+        np.testing.assert_allclose(pred.axes[:, 0], pred.axes[:, 1], atol=1e-4)
+        lab = data.ellipses[i]
+        e = Ellipse.create(pred.center[0, 0], pred.axes[0, 0], pred.angle[0, 0])
+        ious.append(float(ellipse_iou(e, Ellipse.create(lab.center, lab.axes, lab.angle))))
+    assert np.mean(ious) >= 0.9, ious
+    with pytest.raises(ValueError, match="no jaxell checkpoint"):
+        load_network(out)
+
+
+def _params(res):
+    return jax.tree.leaves(res.trainer.params_numpy())
+
+
+def test_resume_after_an_interruption_gives_the_same_weights(tmp_path):
+    data = toy(16, seed=3)
+    cfg = dataclasses.replace(
+        OVERFIT,
+        epochs=4,
+        batch_size=8,
+        eval_every=2,
+        augment=AugmentConfig(p=0.5),
+        seed=7,
+        checkpoint_every=1,
+    )
+    full = train(data, data, cfg, tmp_path / "a", progress=False)
+
+    def stop_after_1(epoch, metrics):
+        if epoch == 1:
+            raise Interrupted
+
+    with pytest.raises(Interrupted):
+        train(data, data, cfg, tmp_path / "b", progress=False, on_epoch_end=stop_after_1)
+    done = [json.loads(s)["epoch"] for s in (tmp_path / "b/metrics.jsonl").read_text().splitlines()]
+    assert done == [0, 1]
+    resumed = train(data, data, cfg, tmp_path / "b", progress=False)
+    assert len(resumed.losses) == 2 * 2  # only epochs 2 and 3 ran
+    for a, b in zip(_params(full), _params(resumed), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
+    la = [json.loads(s) for s in (tmp_path / "a/metrics.jsonl").read_text().split("\n") if s]
+    lb = [json.loads(s) for s in (tmp_path / "b/metrics.jsonl").read_text().split("\n") if s]
+    assert [m["epoch"] for m in lb] == [0, 1, 2, 3]
+    np.testing.assert_allclose([m["loss"] for m in la], [m["loss"] for m in lb], rtol=1e-6)
+    assert la[-1]["val_mean_iou"] == pytest.approx(lb[-1]["val_mean_iou"], abs=1e-6)
+
+
+_SHARDED = textwrap.dedent(
+    """
+    import dataclasses, json
+    import jax
+    from jaxell.nn.augment import AugmentConfig
+    from jaxell.nn.train import train
+    from tests.nn._toy import OVERFIT, toy
+
+    assert len(jax.devices()) == 2, jax.devices()
+    data = toy(16, seed=5)
+    # The paper's learning rate: Adam's first steps are ~lr·sign(g), so the summation-order
+    # rounding of two devices moves near-zero gradients by up to lr; a large rate amplifies it.
+    cfg = dataclasses.replace(OVERFIT, epochs=3, batch_size=8, lr=5e-5,
+                              augment=AugmentConfig(p=0.5))
+    one = train(data, None, cfg, None, devices=jax.devices()[:1], progress=False)
+    two = train(data, None, cfg, None, progress=False)
+    leaf = jax.tree.leaves(two.trainer.state["params"])[0]
+    print(json.dumps({
+        "one": one.losses, "two": two.losses,
+        "param_devices": len(leaf.sharding.device_set),
+        "replicated": leaf.sharding.is_fully_replicated,
+        "batch_sharded": two.trainer.sharded.spec == jax.sharding.PartitionSpec("data"),
+    }))
+    """
+)
+
+
+def test_data_parallel_over_two_devices_follows_the_same_trajectory():
+    env = dict(
+        os.environ,
+        XLA_FLAGS="--xla_force_host_platform_device_count=2",
+        PYTHONPATH=str(REPO),
+        JAX_PLATFORMS="cpu",
+    )
+    r = subprocess.run(
+        [sys.executable, "-c", _SHARDED],
+        env=env,
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert r.returncode == 0, r.stderr[-3000:]
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    assert out["param_devices"] == 2 and out["replicated"]
+    assert out["batch_sharded"]
+    assert len(out["one"]) == len(out["two"]) == 6
+    np.testing.assert_allclose(out["two"][0], out["one"][0], rtol=1e-5)
+    np.testing.assert_allclose(out["two"], out["one"], rtol=1e-3)
+    assert out["one"][-1] < out["one"][0]  # it is training
