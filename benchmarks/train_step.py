@@ -191,6 +191,7 @@ def measure(px: int, batch: int, depth: int, width: float, repeats: int, seed: i
         tt_.append(time.perf_counter() - t0)
     j, tr = min(tj), min(tt_)
     return {
+        "load1": os.getloadavg()[0],
         "px": px,
         "batch": batch,
         "jaxell_img_s": batch / j,
@@ -233,6 +234,7 @@ def main(argv=None) -> dict:
                 ("torch_img_s", "torch img/s", ".2f"),
                 ("ratio", "jaxell / torch", ".2f"),
                 ("jaxell_compile_s", "jaxell compile s", ".1f"),
+                ("load1", "load avg (1 min)", ".1f"),
             ],
         )
     )

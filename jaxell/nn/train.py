@@ -67,8 +67,8 @@ class TrainConfig:
     **Fields:**
     - `model`: the network (``jaxell.nn.model.ModelConfig``).
     - `epochs`, `batch_size` (the last incomplete batch of an epoch is dropped, as the
-      reference's ``drop_last``), `lr` (Adam), `lr_halve_at` (epoch after which the rate is
-      halved, or None).
+      reference's ``drop_last``), `lr` (Adam), `lr_halve_at` (epoch, or epochs, after which
+      the rate is halved; None for a constant rate).
     - `eval_every`: validation period in epochs (the last epoch is always evaluated).
     - `form`: embedding of the sampling loss (``jaxell.geometry.EMBEDDING_FORMS``); the
       multibin head uses ``multibin_loss`` instead.
@@ -82,7 +82,7 @@ class TrainConfig:
     epochs: int = 30
     batch_size: int = 16
     lr: float = 5e-5
-    lr_halve_at: int | None = None
+    lr_halve_at: int | tuple[int, ...] | None = None
     eval_every: int = 1
     form: str = "ab"
     augment: AugmentConfig = AugmentConfig()
@@ -109,19 +109,32 @@ class TrainConfig:
         aug["blur_sigma"] = tuple(aug["blur_sigma"])
         aug["jitter"] = tuple(aug["jitter"])
         d["augment"] = AugmentConfig(**aug)
+        if isinstance(d.get("lr_halve_at"), list):
+            d["lr_halve_at"] = tuple(d["lr_halve_at"])
         return TrainConfig(**d)
 
 
 #: Training schedules. ``paper``: the reference's (VGG-19, 256 px, batch 16, Adam 5e-5 halved
 #: after 50 of 100 epochs), for a GPU. ``cpu``: chosen by measurement on this project's 2-core
-#: CPU so that one object with ~200 training images reaches its best validation IoU within
-#: 5 minutes (see the ``TRAIN_PRESETS`` note in README / the issue report for the run).
+#: CPU (shared, load average ≈ 4 during the runs) with ``python -m jaxell.nn.train --preset cpu
+#: --toy 200`` (200 augmented training frames of the toy object, 60 validation frames):
+#: VGG-11 ×0.25 on 64-pixel crops at ~200 images/s; best validation mean IoU 0.915 (100 % of
+#: IoU > 0.8) at epoch 100, 122 s after the start (compilation included), 181 s for all 150
+#: epochs. Tried and rejected: 40 epochs at a constant-then-halved rate (0.869 in 73 s, still
+#: rising); 120 and 200 epochs with one halving (plateau at 0.89–0.907); width ×0.5 (4× the
+#: cost per image for the same curve: 0.896 after 263 s).
 TRAIN_PRESETS = {
     "paper": TrainConfig(
         model=PRESETS["paper"], epochs=100, batch_size=16, lr=5e-5, lr_halve_at=50, eval_every=1
     ),
     "cpu": TrainConfig(
-        model=PRESETS["cpu"], epochs=40, batch_size=16, lr=1e-3, lr_halve_at=30, eval_every=2
+        model=PRESETS["cpu"],
+        epochs=150,
+        batch_size=16,
+        lr=1e-3,
+        lr_halve_at=(60, 100, 130),
+        eval_every=4,
+        checkpoint_every=4,
     ),
 }
 
@@ -167,9 +180,9 @@ def _compiled(cfg: TrainConfig, steps_per_epoch: int, devices: tuple):
     graph_eval = nnx.graphdef(abstract)
     abstract.train()
     graph_train = nnx.graphdef(abstract)
-    boundaries = {}
-    if cfg.lr_halve_at is not None:
-        boundaries[cfg.lr_halve_at * steps_per_epoch] = 0.5
+    halve = cfg.lr_halve_at
+    halve = () if halve is None else (halve,) if isinstance(halve, int) else tuple(halve)
+    boundaries = {e * steps_per_epoch: 0.5 for e in halve}
     schedule = optax.piecewise_constant_schedule(cfg.lr, boundaries)
     tx = optax.adam(schedule)
 
@@ -516,6 +529,10 @@ def _parser():
     p.add_argument("--epochs", type=int)
     p.add_argument("--batch-size", type=int)
     p.add_argument("--lr", type=float)
+    p.add_argument("--lr-halve-at", type=int, nargs="+", help="epochs after which lr halves")
+    p.add_argument("--width", type=float, help="override the preset's width multiplier")
+    p.add_argument("--depth", type=int, choices=(11, 16, 19))
+    p.add_argument("--input-size", type=int)
     p.add_argument("--eval-every", type=int)
     p.add_argument("--form", choices=("ab", "ab2", "inv_ab", "inv_ab2"))
     p.add_argument("--head", choices=("sampling", "multibin"))
@@ -536,13 +553,29 @@ def main(argv=None) -> TrainResult:
     cfg = TRAIN_PRESETS[args.preset]
     over = {
         k: getattr(args, k)
-        for k in ("epochs", "batch_size", "lr", "eval_every", "form", "masking", "seed")
+        for k in (
+            "epochs",
+            "batch_size",
+            "lr",
+            "lr_halve_at",
+            "eval_every",
+            "form",
+            "masking",
+            "seed",
+        )
         if getattr(args, k) is not None
     }
+    if args.lr_halve_at is not None:
+        over["lr_halve_at"] = tuple(args.lr_halve_at)
     if args.no_augment:
         over["augment"] = NO_AUGMENT
-    if args.head:
-        over["model"] = dataclasses.replace(cfg.model, head=args.head)
+    model_over = {
+        k: getattr(args, k)
+        for k in ("head", "width", "depth", "input_size")
+        if getattr(args, k) is not None
+    }
+    if model_over:
+        over["model"] = dataclasses.replace(cfg.model, **model_over)
     cfg = dataclasses.replace(cfg, **over)
     if args.toy:
         train_data = toy_object_data(np.random.default_rng(cfg.seed), args.toy)
