@@ -7,7 +7,9 @@ network (``jaxell.nn.model.EllipseRegressor`` and its PyTorch twin ``TorchRegres
 with the same weights: ``tests/nn/test_model.py`` checks that they compute the same outputs)
 and the same batch. The two frameworks' steps are timed alternately in one process, so that
 a load change on the shared machine hits both; the best of ``--repeats`` is reported.
-Both use every core (``torch.set_num_threads(os.cpu_count())``; XLA's default).
+Both use every core of the process's affinity mask (``--threads 1`` pins it to one core:
+on a shared machine, a one-thread comparison is far less sensitive to other jobs, which hit
+torch's OpenMP barriers much harder than XLA's thread pool).
 """
 
 from __future__ import annotations
@@ -153,10 +155,28 @@ def jaxell_step(cfg: ModelConfig, seed: int = 0):
     return model, jax.jit(step, donate_argnums=0), (params, stats, tx.init(params))
 
 
-def measure(px: int, batch: int, depth: int, width: float, repeats: int, seed: int) -> dict:
+def measure(
+    px: int,
+    batch: int,
+    depth: int,
+    width: float,
+    repeats: int,
+    seed: int,
+    dtype: str = "float32",
+    conv: str = "auto",
+    torch_bf16: bool = False,
+) -> dict:
+    """Best step time of each framework over ``repeats`` alternated steps (after a warm-up).
+
+    ``dtype``/``conv``: jaxell's convolution precision and implementation (``ModelConfig``);
+    ``torch_bf16``: the torch step under ``torch.autocast("cpu", torch.bfloat16)``.
+    """
+    import contextlib
+
     import torch
 
-    cfg = ModelConfig(depth=depth, width=width, input_size=px, norm="batch")
+    cfg = ModelConfig(depth=depth, width=width, input_size=px, norm="batch", dtype=dtype,
+                      conv=conv)  # fmt: skip
     model, step, state = jaxell_step(cfg, seed)
     net = torch_regressor(cfg)
     copy_weights(model, net)
@@ -170,7 +190,10 @@ def measure(px: int, batch: int, depth: int, width: float, repeats: int, seed: i
 
     def torch_step():
         opt.zero_grad(set_to_none=True)
-        loss = torch_sampling_loss(net(tx_.float() / 255.0), tc, ta, tt)
+        ctx = torch.autocast("cpu", torch.bfloat16) if torch_bf16 else contextlib.nullcontext()
+        with ctx:
+            out = net(tx_.float() / 255.0)
+        loss = torch_sampling_loss(out.float(), tc, ta, tt)
         loss.backward()
         opt.step()
         return loss
@@ -211,17 +234,39 @@ def main(argv=None) -> dict:
     p.add_argument("--batch", type=int, nargs="+", help="batch per size (default 16, 8, 2)")
     p.add_argument("--depth", type=int, default=19)
     p.add_argument("--width", type=float, default=1.0)
+    p.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32",
+                   help="jaxell's convolution precision")  # fmt: skip
+    p.add_argument("--conv", choices=("auto", "im2col", "xla"), default="auto")
+    p.add_argument("--torch-bf16", action="store_true", help="torch under bfloat16 autocast")
+    p.add_argument("--threads", type=int, choices=(1, 2), default=2,
+                   help="1: pin the process to one core and give torch one thread")  # fmt: skip
     p.set_defaults(repeats=3)
     args = p.parse_args(argv)
-    torch.set_num_threads(os.cpu_count() or 1)
+    if args.threads == 1:
+        # Before XLA's CPU client exists: its thread pool follows the affinity mask.
+        os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
+    torch.set_num_threads(len(os.sched_getaffinity(0)))
     batches = args.batch or [DEFAULT_BATCH.get(s, 4) for s in args.sizes]
     rows = [
-        measure(px, b, args.depth, args.width, args.repeats, args.seed)
+        measure(
+            px,
+            b,
+            args.depth,
+            args.width,
+            args.repeats,
+            args.seed,
+            args.dtype,
+            args.conv,
+            args.torch_bf16,
+        )  # fmt: skip
         for px, b in zip(args.sizes, batches, strict=True)
     ]
+    torch_dtype = "bf16 autocast" if args.torch_bf16 else "f32"
     print(
         f"training step (forward, loss, backward, Adam), VGG-{args.depth} ×{args.width}, "
-        f"f32; {machine()['processor']}, {os.cpu_count()} cores, jax {jax.__version__}, "
+        f"jaxell {args.dtype} conv={args.conv}, torch {torch_dtype}; "
+        f"{machine()['processor']}, {len(os.sched_getaffinity(0))} cores, "
+        f"jax {jax.__version__}, "
         f"torch {torch.__version__}, XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}"
     )
     print(
@@ -238,7 +283,11 @@ def main(argv=None) -> dict:
             ],
         )
     )
-    out = {"depth": args.depth, "width": args.width, "machine": machine(), "sizes": rows}
+    out = {
+        "depth": args.depth, "width": args.width, "jaxell_dtype": args.dtype, "conv": args.conv,
+        "torch_bf16": args.torch_bf16, "threads": args.threads, "machine": machine(),
+        "sizes": rows,
+    }  # fmt: skip
     write_json(args.json, out)
     return out
 

@@ -64,8 +64,14 @@ class ModelConfig:
     - `norm`: normalisation after each hidden Linear: ``"batch"`` (the reference), ``"layer"``
       or ``"none"``.
     - `head`: ``"sampling"`` or ``"multibin"``; `bins`: orientation bins of the latter.
-    - `dtype`: computation dtype of the convolutions (``"float32"`` or ``"bfloat16"``);
-      parameters, the MLP and the heads stay float32.
+    - `dtype`: computation dtype of the convolutions (``"float32"`` or ``"bfloat16"``, with
+      float32 accumulation); parameters, the MLP, the heads and the loss stay float32.
+    - `conv`: how a 3×3 convolution is computed: ``"xla"`` (``lax.conv_general_dilated``;
+      cuDNN on a GPU), ``"im2col"`` (nine shifted copies side by side and one matrix product,
+      whose bfloat16 form runs on AMX on this CPU, where XLA's bfloat16 convolution is slower
+      than its float32 one) or ``"auto"``: ``im2col`` for bfloat16 on a CPU, else ``xla``
+      (measured with ``benchmarks/train_step.py``: in float32 both are equally fast and
+      ``xla`` compiles faster and needs no 9× copy). Same numbers either way, up to rounding.
     """
 
     depth: int = 19
@@ -75,6 +81,7 @@ class ModelConfig:
     head: str = "sampling"
     bins: int = 8
     dtype: str = "float32"
+    conv: str = "auto"
 
     def __post_init__(self):
         if self.depth not in VGG_CONFIGS:
@@ -91,6 +98,8 @@ class ModelConfig:
             raise ValueError(f"bins must be an integer >= 2, got {self.bins!r}")
         if self.dtype not in ("float32", "bfloat16"):
             raise ValueError(f"dtype must be 'float32' or 'bfloat16', got {self.dtype!r}")
+        if self.conv not in ("auto", "im2col", "xla"):
+            raise ValueError(f"conv must be 'auto', 'im2col' or 'xla', got {self.conv!r}")
 
     @property
     def channels(self) -> tuple:
@@ -116,21 +125,72 @@ PRESETS = {
 # 2–4 s per distinct shape, which made building a network slower than training it a step.
 
 
+@jax.custom_vjp
+def _matmul(a, b):
+    """``a @ b`` in the dtype of ``a`` with float32 accumulation, and so are its two gradients.
+
+    Without this, the cotangent of a float32 result would promote the backward products of a
+    bfloat16 network to float32 (4× slower on this CPU than bfloat16 on AMX).
+    """
+    return jnp.matmul(a, b.astype(a.dtype), preferred_element_type=jnp.float32)
+
+
+def _matmul_fwd(a, b):
+    return _matmul(a, b), (a, b)
+
+
+def _matmul_bwd(res, g):
+    a, b = res
+    g = g.astype(a.dtype)
+    da = jnp.matmul(g, b.astype(a.dtype).T, preferred_element_type=jnp.float32)
+    db = jnp.matmul(a.T, g, preferred_element_type=jnp.float32)
+    return da.astype(a.dtype), db.astype(b.dtype)
+
+
+_matmul.defvjp(_matmul_fwd, _matmul_bwd)
+
+
+def _im2col3x3(x):
+    """``(B, H, W, C)`` → ``(B·H·W, 9·C)``: the 3×3 neighbourhoods (zero padded), row-major."""
+    B, H, W, C = x.shape
+    xp = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)))
+    cols = jnp.concatenate(
+        [xp[:, i : i + H, j : j + W, :] for i in range(3) for j in range(3)], axis=-1
+    )
+    return cols.reshape(B * H * W, 9 * C)
+
+
+def conv3x3(x, kernel, impl: str = "auto"):
+    """3×3 convolution, stride 1, zero padding 1: ``x (B, H, W, C)``, ``kernel (3, 3, C, O)``.
+
+    Computed in ``x.dtype`` with float32 accumulation; returns float32 ``(B, H, W, O)``.
+    """
+    if impl == "auto":
+        cpu_bf16 = jax.default_backend() == "cpu" and x.dtype == jnp.bfloat16
+        impl = "im2col" if cpu_bf16 else "xla"
+    if impl == "xla":
+        return jax.lax.conv_general_dilated(
+            x, kernel.astype(x.dtype), (1, 1), ((1, 1), (1, 1)),
+            dimension_numbers=("NHWC", "HWIO", "NHWC"), preferred_element_type=jnp.float32,
+        )  # fmt: skip
+    B, H, W, _ = x.shape
+    y = _matmul(_im2col3x3(x), kernel.reshape(-1, kernel.shape[-1]))
+    return y.reshape(B, H, W, -1)
+
+
 class Conv3x3(nnx.Module):
     """3×3 convolution, stride 1, zero padding 1, + bias, NHWC with an HWIO kernel."""
 
-    def __init__(self, cin: int, cout: int, rng: np.random.Generator):
+    def __init__(self, cin: int, cout: int, rng: np.random.Generator, impl: str = "auto"):
         # He-normal fan-out init, as torchvision's VGG (kaiming_normal_, mode="fan_out").
         std = math.sqrt(2.0 / (9 * cout))
         self.kernel = nnx.Param(jnp.asarray(rng.normal(0.0, std, (3, 3, cin, cout)), jnp.float32))
         self.bias = nnx.Param(jnp.zeros((cout,), jnp.float32))
+        self.impl = impl
 
     def __call__(self, x):
-        k = self.kernel[...].astype(x.dtype)
-        y = jax.lax.conv_general_dilated(
-            x, k, (1, 1), ((1, 1), (1, 1)), dimension_numbers=("NHWC", "HWIO", "NHWC")
-        )
-        return y + self.bias[...].astype(x.dtype).reshape(1, 1, 1, -1)
+        y = conv3x3(x, self.kernel[...], self.impl) + self.bias[...].reshape(1, 1, 1, -1)
+        return y.astype(x.dtype)
 
 
 class Linear(nnx.Module):
@@ -206,7 +266,7 @@ class EllipseRegressor(nnx.Module):
         cin = 3
         for c in config.channels:
             if c != "M":
-                convs.append(Conv3x3(cin, c, rng))
+                convs.append(Conv3x3(cin, c, rng, config.conv))
                 cin = c
         self.convs = nnx.List(convs)
         self.mlp = nnx.List(

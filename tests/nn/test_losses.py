@@ -75,8 +75,7 @@ def test_zero_for_identical_and_symmetric_invariances(form, dtype, rng):
         assert np.abs(np.asarray(loss(v, e, form=form))).max() <= rtol * scale
 
 
-@pytest.mark.parametrize("form", EMBEDDING_FORMS)
-def test_finite_gradients_near_circles_and_tiny_ellipses(form, dtype):
+def test_finite_gradients_near_circles_and_tiny_ellipses(dtype):
     gt = Ellipse.create([[0.5, 0.5]] * 4, [[0.3, 0.2]] * 4, [0.3] * 4, dtype=dtype)
     cases = [
         ([0.3, 0.3], 0.0),  # circle: angle undefined
@@ -87,18 +86,25 @@ def test_finite_gradients_near_circles_and_tiny_ellipses(form, dtype):
     pred = Ellipse.create(
         [[0.4, 0.6]] * 4, [c[0] for c in cases], [c[1] for c in cases], dtype=dtype
     )
-    g = jax.jit(jax.grad(lambda p: jnp.sum(sampling_loss(p, gt, form))))(pred)
-    for leaf in jax.tree.leaves(g):
-        assert np.all(np.isfinite(np.asarray(leaf))), (form, leaf)
     # Through the network's angle decoding too, at sin θ = ±1 where arcsin's slope is infinite.
     cfg = ModelConfig(depth=11, input_size=32)
     out = jnp.array(
-        [[0.5, 0.5, 0.3, 0.2, 1.0], [0.5, 0.5, 0.3, 0.2, -1.0], [0.5, 0.5, 0.3, 0.3, 0.3]] * 1,
-        dtype,
+        [[0.5, 0.5, 0.3, 0.2, 1.0], [0.5, 0.5, 0.3, 0.2, -1.0], [0.5, 0.5, 0.3, 0.3, 0.3]], dtype
     )
-    gt3 = gt[:3]
-    g = jax.jit(jax.grad(lambda o: jnp.sum(sampling_loss(decode(o, cfg), gt3, form))))(out)
-    assert np.all(np.isfinite(np.asarray(g)))
+
+    @jax.jit  # every form in one compilation
+    def grads(pred, out):
+        return {
+            form: (
+                jax.grad(lambda p, f=form: jnp.sum(sampling_loss(p, gt, f)))(pred),
+                jax.grad(lambda o, f=form: jnp.sum(sampling_loss(decode(o, cfg), gt[:3], f)))(out),
+            )
+            for form in EMBEDDING_FORMS
+        }
+
+    for form, g in grads(pred, out).items():
+        for leaf in jax.tree.leaves(g):
+            assert np.all(np.isfinite(np.asarray(leaf))), (form, leaf)
 
 
 @pytest.mark.parametrize("form", EMBEDDING_FORMS)

@@ -120,3 +120,37 @@ def test_bfloat16_features_stay_close(rng):
     a, b = np.asarray(features(m32, x)), np.asarray(features(m16, x))
     assert b.dtype == np.float32
     assert np.abs(a - b).max() <= 0.05 * np.abs(a).max()
+
+
+@pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
+def test_im2col_and_xla_convolutions_agree_with_gradients(dtype, rng):
+    from jaxell.nn.model import conv3x3
+
+    x = jnp.asarray(rng.normal(size=(2, 7, 6, 5)), jnp.dtype(dtype))
+    k = jnp.asarray(rng.normal(size=(3, 3, 5, 4)), jnp.float32)
+    g = jnp.asarray(rng.normal(size=(2, 7, 6, 4)), jnp.float32)
+
+    @jax.jit
+    def both(x, k):
+        out = {}
+        for impl in ("xla", "im2col"):
+            f = lambda x, k, impl=impl: jnp.sum(conv3x3(x, k, impl) * g)
+            out[impl] = (conv3x3(x, k, impl), *jax.grad(f, argnums=(0, 1))(x, k))
+        return out
+
+    r = both(x, k)
+    tol = 1e-4 if dtype == "float32" else 3e-2
+    for a, b in zip(r["xla"], r["im2col"], strict=True):
+        assert a.dtype == b.dtype
+        a, b = np.asarray(a, np.float32), np.asarray(b, np.float32)
+        assert np.abs(a - b).max() <= tol * np.abs(a).max()
+    # An independent reference: the sum over the 3×3 window, written out.
+    xp = np.pad(np.asarray(x, np.float64), ((0, 0), (1, 1), (1, 1), (0, 0)))
+    kk = np.asarray(k.astype(x.dtype), np.float64)
+    ref = sum(
+        np.einsum("bhwc,co->bhwo", xp[:, i : i + 7, j : j + 6], kk[i, j])
+        for i in range(3)
+        for j in range(3)
+    )
+    got = np.asarray(r["im2col"][0], np.float64)
+    assert np.abs(got - ref).max() <= (1e-5 if dtype == "float32" else 1e-2) * np.abs(ref).max()

@@ -20,17 +20,13 @@ from tests.nn._toy import OVERFIT, toy
 REPO = Path(__file__).resolve().parents[2]
 
 
-@pytest.fixture(scope="module")
-def overfit(tmp_path_factory):
+def test_tiny_network_overfits_a_small_synthetic_set_then_predicts(tmp_path):
+    # One test, not a shared fixture: pytest-xdist would run the fixture once per worker.
     data = toy()
-    out = tmp_path_factory.mktemp("overfit")
+    out = tmp_path / "overfit"
     t0 = time.perf_counter()
     res = train(data, data, OVERFIT, out, progress=False)
-    return data, res, time.perf_counter() - t0, out
-
-
-def test_tiny_network_overfits_a_small_synthetic_set(overfit):
-    data, res, seconds, out = overfit
+    seconds = time.perf_counter() - t0
     print(f"overfit: mean IoU {res.best_iou:.4f} in {seconds:.1f} s (compile included)")
     assert res.best_iou >= 0.95
     assert seconds < 60
@@ -41,9 +37,7 @@ def test_tiny_network_overfits_a_small_synthetic_set(overfit):
     assert {"loss", "images_per_s", "val_frac_iou_gt_0.8", "elapsed_s"} <= set(lines[-1])
     assert (out / "best" / "train.json").is_file() and (out / "last" / "train.json").is_file()
 
-
-def test_predict_ellipses_in_image_pixels(overfit):
-    data, res, _, out = overfit
+    # Prediction in image pixels, from the checkpoint and from the trainer's own state.
     net = load_network(out / "best")
     twin = Network.from_trainer(res.trainer)
     ious = []
