@@ -7,6 +7,7 @@ so every candidate object's network is run on every box (paper, "Data associatio
 
 from __future__ import annotations
 
+import functools
 import json
 from collections.abc import Sequence
 from pathlib import Path
@@ -23,21 +24,27 @@ from jaxell.nn.model import EllipseRegressor, ModelConfig, decode
 __all__ = ["Network", "load_network", "predict_ellipses"]
 
 
+@functools.lru_cache(maxsize=32)
+def _forward(config: ModelConfig):
+    """The jitted evaluation-mode forward of one network shape (shared by every ``Network``)."""
+    abstract = nnx.eval_shape(lambda: EllipseRegressor(config))
+    abstract.eval()
+    graphdef = nnx.graphdef(abstract)
+
+    def fwd(params, stats, images):
+        model = nnx.merge(graphdef, params, stats, copy=True)
+        return model(images.astype(jnp.float32) / 255.0)
+
+    return jax.jit(fwd)
+
+
 class Network:
     """A trained regressor in evaluation mode: ``net(crops (N, S, S, 3) uint8) -> Ellipse``."""
 
     def __init__(self, config: ModelConfig, params, stats):
         self.config = config
-        abstract = nnx.eval_shape(lambda: EllipseRegressor(config))
-        abstract.eval()
-        self.graphdef, p0, s0 = nnx.split(abstract, nnx.Param, ...)
         self.params, self.stats = params, stats
-
-        def fwd(params, stats, images):
-            model = nnx.merge(self.graphdef, params, stats, copy=True)
-            return model(images.astype(jnp.float32) / 255.0)
-
-        self._fwd = jax.jit(fwd)
+        self._fwd = _forward(config)
 
     @staticmethod
     def from_trainer(trainer) -> Network:
@@ -61,16 +68,14 @@ def load_network(path: str | Path) -> Network:
     """A network from a checkpoint folder written by ``jaxell.nn.train`` (``best`` or ``last``)."""
     import orbax.checkpoint as ocp
 
-    from jaxell.nn.train import TrainConfig, Trainer
+    from jaxell.nn.train import TrainConfig, abstract_state
 
     path = Path(path).absolute()
     if not (path / "train.json").is_file():
         raise ValueError(f"no jaxell checkpoint at {str(path)!r} (train.json missing)")
     cfg = TrainConfig.from_json(json.loads((path / "train.json").read_text())["config"])
-    trainer = Trainer(cfg, steps_per_epoch=1, devices=jax.devices()[:1])
-    target = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype), trainer.state)
     ckpt = ocp.StandardCheckpointer()
-    state = ckpt.restore(path, target)
+    state = ckpt.restore(path, abstract_state(cfg))
     ckpt.close()
     return Network(cfg.model, state["params"], state["stats"])
 

@@ -227,6 +227,18 @@ def _compiled(cfg: TrainConfig, steps_per_epoch: int, devices: tuple):
     )
 
 
+def abstract_state(cfg: TrainConfig, sharding=None) -> dict:
+    """Shapes and dtypes (``jax.ShapeDtypeStruct``) of a run's checkpointed state, uncompiled."""
+    abstract = nnx.eval_shape(lambda: EllipseRegressor(cfg.model))
+    abstract.train()
+    _, params, stats = nnx.split(abstract, nnx.Param, ...)
+    tx = _compiled(cfg, 1, tuple(jax.devices()[:1]))["tx"]
+    with jax.numpy_dtype_promotion("standard"):
+        opt = jax.eval_shape(tx.init, params)
+    state = {"params": params, "stats": stats, "opt": opt}
+    return jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=sharding), state)
+
+
 class Trainer:
     """A network, its optimiser state and the compiled, sharded step and evaluation."""
 
@@ -304,9 +316,7 @@ class Trainer:
         import orbax.checkpoint as ocp
 
         path = Path(path).absolute()
-        target = jax.tree.map(
-            lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=self.replicated), self.state
-        )
+        target = abstract_state(self.cfg, self.replicated)
         ckpt = ocp.StandardCheckpointer()
         self.state = ckpt.restore(path, target)
         ckpt.close()

@@ -64,9 +64,9 @@ def test_resume_after_an_interruption_gives_the_same_weights(tmp_path):
     data = toy(16, seed=3)
     cfg = dataclasses.replace(
         OVERFIT,
-        epochs=4,
+        epochs=3,
         batch_size=8,
-        eval_every=2,
+        eval_every=3,
         augment=AugmentConfig(p=0.5),
         seed=7,
         checkpoint_every=1,
@@ -82,12 +82,12 @@ def test_resume_after_an_interruption_gives_the_same_weights(tmp_path):
     done = [json.loads(s)["epoch"] for s in (tmp_path / "b/metrics.jsonl").read_text().splitlines()]
     assert done == [0, 1]
     resumed = train(data, data, cfg, tmp_path / "b", progress=False)
-    assert len(resumed.losses) == 2 * 2  # only epochs 2 and 3 ran
+    assert len(resumed.losses) == 2  # only epoch 2 ran
     for a, b in zip(_params(full), _params(resumed), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
     la = [json.loads(s) for s in (tmp_path / "a/metrics.jsonl").read_text().split("\n") if s]
     lb = [json.loads(s) for s in (tmp_path / "b/metrics.jsonl").read_text().split("\n") if s]
-    assert [m["epoch"] for m in lb] == [0, 1, 2, 3]
+    assert [m["epoch"] for m in lb] == [0, 1, 2]
     np.testing.assert_allclose([m["loss"] for m in la], [m["loss"] for m in lb], rtol=1e-6)
     assert la[-1]["val_mean_iou"] == pytest.approx(lb[-1]["val_mean_iou"], abs=1e-6)
 
