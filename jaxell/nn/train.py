@@ -345,20 +345,22 @@ class _Prefetch:
         self.thread = threading.Thread(target=self._run, args=(make, n), daemon=True)
         self.thread.start()
 
+    def _put(self, item) -> bool:
+        while not self.stop.is_set():
+            try:
+                self.q.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
     def _run(self, make, n):
         try:
             for b in range(n):
-                item = make(b)
-                while not self.stop.is_set():
-                    try:
-                        self.q.put(item, timeout=0.1)
-                        break
-                    except queue.Full:
-                        continue
-                if self.stop.is_set():
+                if not self._put(make(b)):
                     return
         except BaseException as e:  # handed to the consumer
-            self.q.put(e)
+            self._put(e)
 
     def get(self):
         item = self.q.get()

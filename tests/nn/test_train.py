@@ -142,3 +142,26 @@ def test_data_parallel_over_two_devices_follows_the_same_trajectory():
     np.testing.assert_allclose(out["two"][0], out["one"][0], rtol=1e-5)
     np.testing.assert_allclose(out["two"], out["one"], rtol=1e-3)
     assert out["one"][-1] < out["one"][0]  # it is training
+
+
+def test_prefetch_keeps_order_and_hands_over_errors():
+    from jaxell.nn.train import _Prefetch
+
+    pre = _Prefetch(lambda b: b * b, 5)
+    assert [pre.get() for _ in range(5)] == [0, 1, 4, 9, 16]
+    pre.close()
+
+    def boom(b):
+        if b == 2:
+            raise RuntimeError("bad frame")
+        return b
+
+    pre = _Prefetch(boom, 5)
+    assert pre.get() == 0 and pre.get() == 1
+    with pytest.raises(RuntimeError, match="bad frame"):
+        pre.get()
+    pre.close()
+    # Closing early, with the producer blocked on a full queue, does not hang.
+    pre = _Prefetch(lambda b: b, 100, depth=1)
+    pre.close()
+    assert not pre.thread.is_alive()
