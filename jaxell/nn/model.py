@@ -67,11 +67,12 @@ class ModelConfig:
     - `dtype`: computation dtype of the convolutions (``"float32"`` or ``"bfloat16"``, with
       float32 accumulation); parameters, the MLP, the heads and the loss stay float32.
     - `conv`: how a 3×3 convolution is computed: ``"xla"`` (``lax.conv_general_dilated``;
-      cuDNN on a GPU), ``"im2col"`` (nine shifted copies side by side and one matrix product,
-      whose bfloat16 form runs on AMX on this CPU, where XLA's bfloat16 convolution is slower
-      than its float32 one) or ``"auto"``: ``im2col`` for bfloat16 on a CPU, else ``xla``
-      (measured with ``benchmarks/train_step.py``: in float32 both are equally fast and
-      ``xla`` compiles faster and needs no 9× copy). Same numbers either way, up to rounding.
+      cuDNN on a GPU), ``"im2col"`` (nine shifted copies side by side and matrix products with
+      a hand-written backward pass, see ``_conv_im2col_bwd``) or ``"auto"``: ``im2col`` for
+      bfloat16 on a CPU, else ``xla``. Measured with ``benchmarks/train_step.py`` (VGG-19, one
+      core): in bfloat16, im2col runs on AMX at 9.8 img/s at 64 px where XLA's bfloat16
+      convolution is slower than its float32 one (5.1 vs 7.7); in float32, ``xla`` is faster
+      (7.7 vs 5.3 img/s) and compiles faster. Same numbers either way, up to rounding.
     """
 
     depth: int = 19
@@ -125,29 +126,9 @@ PRESETS = {
 # 2–4 s per distinct shape, which made building a network slower than training it a step.
 
 
-@jax.custom_vjp
-def _matmul(a, b):
-    """``a @ b`` in the dtype of ``a`` with float32 accumulation, and so are its two gradients.
-
-    Without this, the cotangent of a float32 result would promote the backward products of a
-    bfloat16 network to float32 (4× slower on this CPU than bfloat16 on AMX).
-    """
-    return jnp.matmul(a, b.astype(a.dtype), preferred_element_type=jnp.float32)
-
-
-def _matmul_fwd(a, b):
-    return _matmul(a, b), (a, b)
-
-
-def _matmul_bwd(res, g):
-    a, b = res
-    g = g.astype(a.dtype)
-    da = jnp.matmul(g, b.astype(a.dtype).T, preferred_element_type=jnp.float32)
-    db = jnp.matmul(a.T, g, preferred_element_type=jnp.float32)
-    return da.astype(a.dtype), db.astype(b.dtype)
-
-
-_matmul.defvjp(_matmul_fwd, _matmul_bwd)
+def _dot(a, b, contract=((1,), (0,))):
+    """A matrix product in the inputs' dtype with float32 accumulation."""
+    return jax.lax.dot_general(a, b, (contract, ((), ())), preferred_element_type=jnp.float32)
 
 
 def _im2col3x3(x):
@@ -158,6 +139,47 @@ def _im2col3x3(x):
         [xp[:, i : i + H, j : j + W, :] for i in range(3) for j in range(3)], axis=-1
     )
     return cols.reshape(B * H * W, 9 * C)
+
+
+def _im2col3x3_t(x):
+    """The transpose of ``_im2col3x3(x)``, ``(9·C, B·H·W)``, built from a channel-major copy."""
+    B, H, W, C = x.shape
+    xc = jnp.pad(jnp.transpose(x, (3, 0, 1, 2)), ((0, 0), (0, 0), (1, 1), (1, 1)))
+    cols = jnp.concatenate(
+        [xc[:, :, i : i + H, j : j + W] for i in range(3) for j in range(3)], axis=0
+    )
+    return cols.reshape(9 * C, B * H * W)
+
+
+@jax.custom_vjp
+def _conv_im2col(x, kernel):
+    B, H, W, _ = x.shape
+    k = kernel.astype(x.dtype).reshape(-1, kernel.shape[-1])
+    return _dot(_im2col3x3(x), k).reshape(B, H, W, -1)
+
+
+def _conv_im2col_fwd(x, kernel):
+    return _conv_im2col(x, kernel), (x, kernel)
+
+
+def _conv_im2col_bwd(res, g):
+    # Each of the three products has the long B·H·W axis where XLA's CPU matrix kernels (and
+    # their bfloat16 AMX path) are fast: as rows of the left operand, or contracted as the
+    # minor axis of both. The naive kernel gradient, colsᵀ · g, contracts the major axis of
+    # both and runs 3–10× slower in bfloat16 (measured with benchmarks/train_step.py).
+    x, kernel = res
+    B, H, W, C = x.shape
+    O = kernel.shape[-1]
+    g = g.astype(x.dtype)
+    # Input gradient: the convolution of g with the flipped kernel, inputs and outputs swapped.
+    kf = jnp.flip(kernel, (0, 1)).transpose(0, 1, 3, 2).astype(x.dtype).reshape(9 * O, C)
+    dx = _dot(_im2col3x3(g), kf).reshape(B, H, W, C)
+    gt = jnp.transpose(g, (3, 0, 1, 2)).reshape(O, B * H * W)
+    dk = _dot(_im2col3x3_t(x), gt, ((1,), (1,))).reshape(3, 3, C, O)
+    return dx.astype(x.dtype), dk.astype(kernel.dtype)
+
+
+_conv_im2col.defvjp(_conv_im2col_fwd, _conv_im2col_bwd)
 
 
 def conv3x3(x, kernel, impl: str = "auto"):
@@ -173,9 +195,7 @@ def conv3x3(x, kernel, impl: str = "auto"):
             x, kernel.astype(x.dtype), (1, 1), ((1, 1), (1, 1)),
             dimension_numbers=("NHWC", "HWIO", "NHWC"), preferred_element_type=jnp.float32,
         )  # fmt: skip
-    B, H, W, _ = x.shape
-    y = _matmul(_im2col3x3(x), kernel.reshape(-1, kernel.shape[-1]))
-    return y.reshape(B, H, W, -1)
+    return _conv_im2col(x, kernel)
 
 
 class Conv3x3(nnx.Module):
