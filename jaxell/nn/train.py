@@ -545,6 +545,7 @@ def _parser():
     p.add_argument("--width", type=float, help="override the preset's width multiplier")
     p.add_argument("--depth", type=int, choices=(11, 16, 19))
     p.add_argument("--input-size", type=int)
+    p.add_argument("--dtype", choices=("float32", "bfloat16"), help="convolution precision")
     p.add_argument("--eval-every", type=int)
     p.add_argument("--form", choices=("ab", "ab2", "inv_ab", "inv_ab2"))
     p.add_argument("--head", choices=("sampling", "multibin"))
@@ -583,7 +584,7 @@ def main(argv=None) -> TrainResult:
         over["augment"] = NO_AUGMENT
     model_over = {
         k: getattr(args, k)
-        for k in ("head", "width", "depth", "input_size")
+        for k in ("head", "width", "depth", "input_size", "dtype")
         if getattr(args, k) is not None
     }
     if model_over:
