@@ -347,7 +347,7 @@ def transform_ellipse(
 
 def ellipse_points(ellipse: Ellipse, n: int) -> Float[Array, "*batch n 2"]:
     """``n`` boundary points per ellipse, at parameters ``2πk/n`` (counter-clockwise in x, y)."""
-    t = jnp.linspace(0.0, 2 * jnp.pi, n, endpoint=False, dtype=ellipse.center.dtype)
+    t = jnp.linspace(0.0, 2 * jnp.pi, n, endpoint=False, dtype=jnp.asarray(ellipse.center).dtype)
     u = jnp.stack([jnp.cos(t), jnp.sin(t)], axis=-1)  # (n, 2)
     L = shape_factor(ellipse)
     return ellipse.center[..., None, :] + jnp.einsum("...ij,nj->...ni", L, u)

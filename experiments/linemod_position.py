@@ -1,0 +1,303 @@
+"""Camera position from one object on LINEMOD (the paper's Tables 2–4): predicted vs inscribed.
+
+    python -m experiments.linemod_position                    # synthetic LINEMOD-like default
+    python -m experiments.linemod_position --data PATH/lm     # a real BOP LINEMOD dataset
+    python -m experiments.linemod_position --objects all --preset paper
+
+Per object: the frames are split ~50/50 into train and test; the object's ellipsoid is
+reconstructed from the ellipses inscribed in the boxes of 3 well-spread training views; every
+training image is labelled by projecting it; a regressor is trained (``--preset``); on the test
+images the ellipse is predicted from the box crop and the camera position computed by P1E from
+the true orientation perturbed by U(−2°, 2°) on each Euler angle. Baseline: the same with the
+ellipse inscribed in the box. Writes ``results.json``, ``report.md``, ``position_error.png``
+(cumulative curves) and ``crops_<object>.png`` (test crops, predicted ellipse in green, the
+projected ellipsoid in red) to ``--out``. Resumable: finished objects and training runs are
+reused.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from jaxell.io import write_json_atomic, write_text_atomic
+
+#: Objects of the default run: chosen by measurement to finish in ≤ 15 min on a 2-core CPU,
+#: and to span elongated with a handle (driller), compact (cat) and small (duck).
+DEFAULT_OBJECTS = ("driller", "cat", "duck")
+DEFAULT_DATA = Path("data/synth_linemod")
+DEFAULT_IMAGES = 160
+
+
+def _parser():
+    p = argparse.ArgumentParser(
+        prog="python -m experiments.linemod_position", description=__doc__.split("\n\n")[0]
+    )
+    p.add_argument(
+        "--data", type=Path, help="BOP LINEMOD root (default: generate the synthetic one)"
+    )
+    p.add_argument("--split", default="test", help="BOP split holding the object scenes")
+    p.add_argument(
+        "--objects",
+        nargs="+",
+        help=f"names or obj_ids, or 'all' (default {' '.join(DEFAULT_OBJECTS)})",
+    )
+    p.add_argument("--images", type=int, default=DEFAULT_IMAGES, help="synthetic images per object")
+    p.add_argument("--preset", choices=["cpu", "paper"], default="cpu")
+    p.add_argument("--epochs", type=int, help="override the preset's epochs")
+    p.add_argument("--out", type=Path, default=Path("results/linemod_position"))
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--noise-deg", type=float, default=2.0, help="orientation noise per Euler angle")
+    return p
+
+
+def _resolve_objects(root: Path, requested, synthetic: bool) -> list[tuple[int, str]]:
+    from jaxell.data.bop import models_info
+
+    ids = sorted(models_info(root))
+    if synthetic:
+        from jaxell.data.synth import objects as lib
+
+        names = {i: lib.by_id(i) for i in ids if _safe_name(lib, i)}
+    else:
+        names = {i: f"obj_{i:02d}" for i in ids}
+    if requested is None:
+        requested = list(DEFAULT_OBJECTS) if synthetic else [str(i) for i in ids]
+    if requested == ["all"]:
+        return [(i, names.get(i, str(i))) for i in ids if i in names]
+    out = []
+    for r in requested:
+        if str(r).isdigit():
+            out.append((int(r), names.get(int(r), str(r))))
+        else:
+            hit = [i for i, n in names.items() if n == r]
+            if not hit:
+                raise SystemExit(f"unknown object {r!r}; known: {sorted(names.values())}")
+            out.append((hit[0], r))
+    return out
+
+
+def _safe_name(lib, i):
+    try:
+        return lib.by_id(i) in lib.LINEMOD_NAMES
+    except (KeyError, ValueError):
+        return False
+
+
+def run_object(root: Path, split: str, obj_id: int, name: str, args, out: Path) -> dict:
+    """One object end to end; cached in ``out/objects/<name>.json``."""
+    from jaxell.data import BopDataset
+    from jaxell.data.bop import model_points, models_info
+    from jaxell.geometry import Ellipse, ellipse_from_box
+    from jaxell.nn.predict import load_network, predict_ellipses
+    from jaxell.nn.train import TRAIN_PRESETS, train
+    from jaxell.viz import GREEN, RED, crop_grid, save_png
+    from jaxell.workflow import (
+        ellipse_data,
+        euler_noise,
+        evaluate_positions,
+        object_frames,
+        project_labels,
+        reconstruct_from_boxes,
+        split_frames,
+        spread_views,
+        summarise_positions,
+    )
+
+    cache = out / "objects" / f"{name}.json"
+    if cache.is_file():
+        return json.loads(cache.read_text())
+    t0 = time.perf_counter()
+    ds = (
+        BopDataset(root, split, scenes=[obj_id])
+        if (root / split / f"{obj_id:06d}").is_dir()
+        else BopDataset(root, split)
+    )
+    frames = object_frames(ds, obj_id)
+    if len(frames) < 10:
+        raise SystemExit(
+            f"object {name} ({obj_id}): only {len(frames)} usable frames in {root}/{split}"
+        )
+    tr, te = split_frames(len(frames), args.seed)
+    train_f = [frames[i] for i in tr]
+    test_f = [frames[i] for i in te]
+    views = spread_views(train_f, 3)
+    ellipsoid = reconstruct_from_boxes([train_f[i] for i in views])
+    labels_tr, ok_tr = project_labels(ellipsoid, train_f)
+    labels_te, ok_te = project_labels(ellipsoid, test_f)
+    train_f = [f for f, k in zip(train_f, ok_tr, strict=True) if k]
+    labels_tr = labels_tr[ok_tr]
+    data = ellipse_data(train_f, labels_tr)
+    # A sixth of the training images validates (best checkpoint), as the reference does.
+    rng = np.random.default_rng(args.seed)
+    val_idx = np.sort(rng.permutation(len(data))[: max(4, len(data) // 6)])
+    fit_idx = np.setdiff1d(np.arange(len(data)), val_idx)
+    cfg = dataclasses.replace(TRAIN_PRESETS[args.preset], seed=args.seed)
+    if args.epochs:
+        cfg = dataclasses.replace(cfg, epochs=args.epochs)
+    result = train(data.subset(fit_idx), data.subset(val_idx), cfg, out / "runs" / name)
+    net = load_network(out / "runs" / name / "best")
+
+    keep = np.asarray(ok_te)
+    test_f = [f for f, k in zip(test_f, keep, strict=True) if k]
+    labels_te = labels_te[keep]
+    from jaxell.data._files import read_image
+
+    images = [read_image(f.image_path)[..., :3] for f in test_f]
+    boxes = np.stack([f.box for f in test_f])
+    pred = Ellipse(*(np.concatenate(x) for x in zip(*[
+        tuple(np.asarray(v)[:, 0] for v in (p.center, p.axes, p.angle))
+        for p in (predict_ellipses(im, b[None], net) for im, b in zip(images, boxes, strict=True))
+    ], strict=True)))  # fmt: skip
+    inscribed = ellipse_from_box(boxes)
+    inscribed = Ellipse(
+        *(np.asarray(x) for x in (inscribed.center, inscribed.axes, inscribed.angle))
+    )
+    R_noisy = euler_noise(np.random.default_rng([args.seed, obj_id]), len(test_f), args.noise_deg)
+    R_noisy = R_noisy @ np.stack([f.R for f in test_f])
+    pts = model_points(root, obj_id)
+    if len(pts) > 2000:
+        pts = pts[np.random.default_rng(0).choice(len(pts), 2000, replace=False)]
+    diameter = models_info(root)[obj_id].diameter
+    res = {}
+    per_frame = {}
+    for method, ell in (("predicted", pred), ("inscribed", inscribed)):
+        r = evaluate_positions(ell, ellipsoid, test_f, R_noisy, pts, labels_te)
+        res[method] = summarise_positions(r, diameter)
+        # Strict JSON: a frame where P1E found no position is null (an infinite error).
+        per_frame[method] = [float(v) if np.isfinite(v) else None for v in r.position_error]
+    grid = crop_grid(images[:24], boxes[:24], [(labels_te[:24], RED), (pred[:24], GREEN)])
+    save_png(out / f"crops_{name}.png", grid)
+    entry = {
+        "obj_id": obj_id,
+        "name": name,
+        "train_images": len(train_f),
+        "test_images": len(test_f),
+        "diameter_m": diameter,
+        "ellipsoid": {"center": ellipsoid.center.tolist(), "axes": ellipsoid.axes.tolist()},
+        "best_val_iou": float(result.best_iou),
+        "metrics": res,
+        "position_errors_m": per_frame,
+        "seconds": time.perf_counter() - t0,
+    }
+    write_json_atomic(cache, entry)
+    return entry
+
+
+def _table(rows: dict, method: str) -> str:
+    from jaxell.workflow import POSITION_METRICS
+
+    head = "| object | " + " | ".join(POSITION_METRICS) + " |"
+    rule = "|---" * (len(POSITION_METRICS) + 1) + "|"
+    lines = [head, rule]
+    for name, m in rows.items():
+        vals = [f"{m[method][k]:.3f}" for k in POSITION_METRICS]
+        lines.append(f"| {name} | " + " | ".join(vals) + " |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> dict:
+    args = _parser().parse_args(argv)
+    t0 = time.perf_counter()
+    out = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    synthetic = args.data is None
+    root = DEFAULT_DATA if synthetic else args.data
+    objects_req = args.objects
+    if synthetic:
+        from jaxell.data.synth import generate
+
+        names = (
+            list(DEFAULT_OBJECTS)
+            if objects_req is None
+            else (None if objects_req == ["all"] else objects_req)
+        )
+        generate(
+            "linemod", root, objects=names, images=args.images, seed=args.seed, split=args.split
+        )
+    objects = _resolve_objects(root, objects_req, synthetic)
+    from tqdm import tqdm
+
+    per_obj = {}
+    for obj_id, name in tqdm(objects, desc="objects", unit="obj"):
+        per_obj[name] = run_object(root, args.split, obj_id, name, args, out)
+    from jaxell.viz import cumulative_plot
+    from jaxell.workflow import POSITION_METRICS
+
+    metrics = {n: e["metrics"] for n, e in per_obj.items()}
+    mean = {
+        m: {k: float(np.mean([metrics[n][m][k] for n in metrics])) for k in POSITION_METRICS}
+        for m in ("predicted", "inscribed")
+    }
+    curves = {
+        m: np.array(
+            [np.inf if v is None else v for e in per_obj.values() for v in e["position_errors_m"][m]]
+        )
+        * 100
+        for m in ("predicted", "inscribed")
+    }
+    finite = np.concatenate(list(curves.values()))
+    cumulative_plot(
+        {f"{m} ellipse": c for m, c in curves.items()},
+        out / "position_error.png",
+        "camera position error (cm)",
+        xmax=float(np.percentile(finite[np.isfinite(finite)], 95)),
+        title=f"P1E with ±{args.noise_deg:g}° orientation noise, test images of all objects",
+    )
+    seconds = time.perf_counter() - t0
+    results = {
+        "objects": metrics,
+        "mean": mean,
+        "seconds": seconds,
+        "preset": args.preset,
+        "synthetic": synthetic,
+    }
+    write_json_atomic(out / "results.json", results)
+    beats = all(
+        metrics[n]["predicted"]["add_10"] >= metrics[n]["inscribed"]["add_10"] for n in metrics
+    )
+    report = [
+        "# Camera position from one object (LINEMOD, the paper's Tables 2–4)",
+        "",
+        f"Data: {'synthetic LINEMOD-like (jaxell.data.synth)' if synthetic else root}; "
+        f"preset `{args.preset}`; "
+        f"orientation noise U(−{args.noise_deg:g}°, {args.noise_deg:g}°) per Euler angle; "
+        f"{seconds / 60:.1f} min.",
+        "",
+        "## Predicted ellipses (3D-aware regressor)",
+        "",
+        _table(metrics, "predicted"),
+        "",
+        "## Inscribed ellipses (baseline)",
+        "",
+        _table(metrics, "inscribed"),
+        "",
+        "## Mean over objects",
+        "",
+        "| method | " + " | ".join(POSITION_METRICS) + " |",
+        "|---" * (len(POSITION_METRICS) + 1) + "|",
+        *(
+            f"| {m} | " + " | ".join(f"{mean[m][k]:.3f}" for k in POSITION_METRICS) + " |"
+            for m in mean
+        ),
+        "",
+        f"Predicted beats inscribed in ADD-10 % on every object: {'yes' if beats else 'no'}.",
+        "",
+        "![cumulative position error](position_error.png)",
+        "",
+        *(f"![{n}](crops_{n}.png)" for n in per_obj),
+        "",
+    ]
+    write_text_atomic(out / "report.md", "\n".join(report))
+    print("\n".join(report[6 : -3 - len(per_obj)]))
+    print(f"wrote {out}/results.json, report.md and figures in {seconds / 60:.1f} min")
+    return results
+
+
+if __name__ == "__main__":
+    main()

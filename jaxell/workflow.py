@@ -1,0 +1,224 @@
+"""The paper's per-object procedure as library functions, shared by the experiments.
+
+From a BOP dataset (real LINEMOD or jaxell's synthetic one): the frames of one object
+(``object_frames``), three well-spread views (``spread_views``), the ellipsoid reconstructed
+from the ellipses inscribed in their boxes (``reconstruct_from_boxes``), the training labels by
+projection (``project_labels``), the training data of the regressor (``ellipse_data``), and the
+camera-position evaluation of the paper's Tables 2–4 (``evaluate_positions``).
+
+World frame = the object's model frame: BOP's ``cam_R_m2c``/``cam_t_m2c`` are then the
+world→camera poses.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+
+from jaxell.data._files import read_image
+from jaxell.geometry import (
+    Ellipse,
+    Ellipsoid,
+    camera_center,
+    ellipse_from_box,
+    ellipse_iou,
+    project_ellipsoid,
+    projection_matrix,
+    reconstruct_ellipsoid,
+)
+from jaxell.metrics import add, position_error, proj_2d
+from jaxell.pose import position_from_ellipse
+
+__all__ = [
+    "ObjectFrame",
+    "object_frames",
+    "split_frames",
+    "spread_views",
+    "reconstruct_from_boxes",
+    "project_labels",
+    "ellipse_data",
+    "euler_noise",
+    "PositionResult",
+    "evaluate_positions",
+    "summarise_positions",
+    "POSITION_METRICS",
+]
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class ObjectFrame:
+    """One view of one object: the image, its intrinsics, the world(=model)→camera pose,
+    the object's visible box (xyxy pixels, what a detector reports) and its visible mask."""
+
+    image_path: Path
+    K: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    box: np.ndarray
+    mask_path: Path | None
+    visib_fract: float
+
+
+def object_frames(dataset, obj_id: int, min_visib: float = 0.5) -> list[ObjectFrame]:
+    """Every frame of ``dataset`` (``jaxell.data.BopDataset``) where ``obj_id`` is annotated with
+    a visible box and at least ``min_visib`` of it visible."""
+    out = []
+    for f in dataset:
+        for o in f.objects:
+            if o.obj_id != obj_id or o.bbox_visib is None:
+                continue
+            vis = 1.0 if o.visib_fract is None else float(o.visib_fract)
+            if vis < min_visib:
+                continue
+            out.append(
+                ObjectFrame(
+                    f.image_path,
+                    f.K,
+                    o.R,
+                    o.t,
+                    np.asarray(o.bbox_visib, float),
+                    o.mask_visib_path,
+                    vis,
+                )
+            )
+    return out
+
+
+def split_frames(n: int, seed: int, test_fraction: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """A seeded random split of ``range(n)`` into sorted train and test indices (~50/50)."""
+    perm = np.random.default_rng(seed).permutation(n)
+    n_test = int(round(n * test_fraction))
+    return np.sort(perm[n_test:]), np.sort(perm[:n_test])
+
+
+def spread_views(frames: Sequence[ObjectFrame], k: int = 3) -> list[int]:
+    """``k`` views whose directions from the object are far apart (greedy farthest point on the
+    sphere of viewing directions, starting from the most visible view): reconstruction needs
+    diverse viewpoints."""
+    dirs = np.stack([np.asarray(camera_center(f.R, f.t)) for f in frames])
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    chosen = [int(np.argmax([f.visib_fract for f in frames]))]
+    while len(chosen) < k:
+        cos = dirs @ dirs[chosen].T
+        chosen.append(int(np.argmin(cos.max(axis=1))))
+    return chosen
+
+
+def reconstruct_from_boxes(frames: Sequence[ObjectFrame]) -> Ellipsoid:
+    """The paper's scene-model step for one object: ellipses inscribed in the boxes of ≥ 3
+    views → ``reconstruct_ellipsoid`` (float64; ``ValueError`` if degenerate)."""
+    boxes = np.stack([f.box for f in frames])
+    P = np.stack([np.asarray(projection_matrix(f.K, f.R, f.t)) for f in frames])
+    q, _ = reconstruct_ellipsoid(ellipse_from_box(boxes), P)
+    return Ellipsoid(*(np.asarray(x) for x in (q.center, q.axes, q.rotation)))
+
+
+def project_labels(
+    ellipsoid: Ellipsoid, frames: Sequence[ObjectFrame]
+) -> tuple[Ellipse, np.ndarray]:
+    """The training labels: the ellipsoid projected into every frame, and validity."""
+    P = np.stack([np.asarray(projection_matrix(f.K, f.R, f.t)) for f in frames])
+    n = len(frames)
+    qb = Ellipsoid(
+        *(
+            np.broadcast_to(x, (n,) + x.shape)
+            for x in (ellipsoid.center, ellipsoid.axes, ellipsoid.rotation)
+        )
+    )
+    e, ok = project_ellipsoid(qb, P)
+    return Ellipse(*(np.asarray(x) for x in (e.center, e.axes, e.angle))), np.asarray(ok)
+
+
+def ellipse_data(frames: Sequence[ObjectFrame], labels: Ellipse, masks: bool = True):
+    """``jaxell.nn.EllipseData`` of these frames (images and masks read from disk)."""
+    from jaxell.nn.augment import EllipseData
+
+    images = [read_image(f.image_path) for f in frames]
+    images = [np.repeat(im[..., None], 3, -1) if im.ndim == 2 else im[..., :3] for im in images]
+    mk = None
+    if masks and all(f.mask_path is not None for f in frames):
+        mk = [read_image(f.mask_path) > 0 for f in frames]
+    boxes = np.stack([f.box for f in frames])
+    return EllipseData(images, boxes, labels, mk)
+
+
+def euler_noise(rng: np.random.Generator, n: int, deg: float) -> np.ndarray:
+    """``n`` rotations ``R_z(γ) R_y(β) R_x(α)`` with α, β, γ ~ U(−deg, deg) independently."""
+    a, b, c = np.radians(rng.uniform(-deg, deg, (3, n)))
+    ca, sa, cb, sb, cc, sc = np.cos(a), np.sin(a), np.cos(b), np.sin(b), np.cos(c), np.sin(c)
+    z, o = np.zeros(n), np.ones(n)
+    Rx = np.stack(
+        [np.stack([o, z, z], -1), np.stack([z, ca, -sa], -1), np.stack([z, sa, ca], -1)], -2
+    )
+    Ry = np.stack(
+        [np.stack([cb, z, sb], -1), np.stack([z, o, z], -1), np.stack([-sb, z, cb], -1)], -2
+    )
+    Rz = np.stack(
+        [np.stack([cc, -sc, z], -1), np.stack([sc, cc, z], -1), np.stack([z, z, o], -1)], -2
+    )
+    return Rz @ Ry @ Rx
+
+
+#: The metrics of the paper's position tables, in ``summarise_positions``' output.
+POSITION_METRICS = (
+    "proj_5", "proj_10", "proj_15", "proj_20", "add_10", "add_15", "add_25",
+    "median_position_error_m", "mean_iou",
+)  # fmt: skip
+
+
+@dataclasses.dataclass
+class PositionResult:
+    """Per test frame: position error (m), 2D projection error (px), ADD (m), IoU of the
+    ellipse used with the projected ellipsoid, and whether P1E returned a position."""
+
+    position_error: np.ndarray
+    proj_2d: np.ndarray
+    add: np.ndarray
+    iou: np.ndarray
+    valid: np.ndarray
+
+
+def evaluate_positions(
+    ellipses: Ellipse,
+    ellipsoid: Ellipsoid,
+    frames: Sequence[ObjectFrame],
+    R_noisy: np.ndarray,
+    model_points: np.ndarray,
+    labels: Ellipse,
+) -> PositionResult:
+    """Camera positions by P1E from ``ellipses (N,)`` with the orientations ``R_noisy (N, 3, 3)``,
+    scored against the true poses of ``frames``. An invalid P1E counts as an infinite error."""
+    n = len(frames)
+    K = np.stack([f.K for f in frames])
+    R = np.stack([f.R for f in frames])
+    t = np.stack([f.t for f in frames])
+    qb = Ellipsoid(
+        *(
+            np.broadcast_to(x, (n,) + x.shape)
+            for x in (ellipsoid.center, ellipsoid.axes, ellipsoid.rotation)
+        )
+    )
+    C, ok = position_from_ellipse(ellipses, qb, K, R_noisy)
+    C, ok = np.asarray(C), np.asarray(ok)
+    t_est = -np.einsum("nij,nj->ni", R_noisy, C)
+    pts = jnp.asarray(np.broadcast_to(model_points, (n,) + model_points.shape))
+    pe = np.array(position_error(R_noisy, t_est, R, t))
+    p2 = np.array(proj_2d(R_noisy, t_est, R, t, K, pts))
+    ad = np.array(add(R_noisy, t_est, R, t, pts))
+    iou = np.array(ellipse_iou(ellipses, labels))
+    bad = ~ok
+    pe[bad], p2[bad], ad[bad] = np.inf, np.inf, np.inf
+    return PositionResult(pe, p2, ad, iou, ok)
+
+
+def summarise_positions(r: PositionResult, diameter: float) -> dict[str, float]:
+    """The paper's table entries (fractions in [0, 1]) from per-frame results."""
+    out = {f"proj_{k}": float(np.mean(r.proj_2d < k)) for k in (5, 10, 15, 20)}
+    out.update({f"add_{k}": float(np.mean(r.add < k / 100 * diameter)) for k in (10, 15, 25)})
+    out["median_position_error_m"] = float(np.median(r.position_error))
+    out["mean_iou"] = float(np.mean(r.iou))
+    return out
