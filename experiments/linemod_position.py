@@ -189,6 +189,10 @@ def run_object(root: Path, split: str, obj_id: int, name: str, args, out: Path) 
     return entry
 
 
+def _errors(per_obj: dict, method: str) -> list:
+    return [v for e in per_obj.values() for v in e["position_errors_m"][method]]
+
+
 def _table(rows: dict, method: str) -> str:
     from jaxell.workflow import POSITION_METRICS
 
@@ -235,10 +239,7 @@ def main(argv=None) -> dict:
         for m in ("predicted", "inscribed")
     }
     curves = {
-        m: np.array(
-            [np.inf if v is None else v for e in per_obj.values() for v in e["position_errors_m"][m]]
-        )
-        * 100
+        m: 100 * np.array([np.inf if v is None else v for v in _errors(per_obj, m)])
         for m in ("predicted", "inscribed")
     }
     finite = np.concatenate(list(curves.values()))
