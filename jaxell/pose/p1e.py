@@ -14,8 +14,9 @@ Equating the two up to a scale σ, ``σ A⁻¹ M = d (A d)ᵀ − μ I`` with ``
 matrix ``A⁻¹ M`` (a generalised eigenproblem ``M u = λ A u``) has a double eigenvalue ``λ_d``
 and a simple one ``λ_s``, ``d`` is the eigenvector of ``λ_s``, and taking traces gives
 ``σ = 1 / λ_s`` and ``dᵀ A d = 1 − λ_d / λ_s``, which fixes ``|d|``; its sign puts the
-ellipsoid in front of the camera. With noise the two "double" eigenvalues differ: the simple
-one is the eigenvalue farthest from the other two, and ``λ_d`` their mean.
+ellipsoid in front of the camera. With noise the two "double" eigenvalues differ and ``λ_d``
+is their mean; the simple one is told apart by its sign (opposite to the other two, by
+Sylvester's law of inertia), which keeps P1E defined for any ellipse.
 
 The eigenproblem is symmetrised with ``A^{-1/2} = R_e diag(axes) R_eᵀ`` and solved with
 ``jnp.linalg.eigh`` (a 3×3 per correspondence; P1E is not an inner loop).
@@ -56,10 +57,11 @@ def p1e_direction(ellipse: Ellipse, ellipsoid: Ellipsoid, K, R):
     S = Ah @ M @ Ah
     S = 0.5 * (S + jnp.swapaxes(S, -1, -2))
     w, V = jnp.linalg.eigh(S)  # ascending
-    # The simple eigenvalue is the one farthest from the other two: an end of the spectrum.
-    gap_low = w[..., 1] - w[..., 0]
-    gap_high = w[..., 2] - w[..., 1]
-    low = gap_low > gap_high
+    # S is congruent to the cone E, so (Sylvester) it has one eigenvalue of one sign and two of
+    # the other; the simple eigenvalue is the lone sign: (−, +, +) → w₀, (−, −, +) → w₂. This
+    # holds for any real ellipse, noisy or not, so r2 = 1 + |λ_d / λ_s| > 1 below. (Choosing
+    # "the eigenvalue farthest from the others" instead fails on noisy ellipses.)
+    low = w[..., 1] > 0
     lam_s = jnp.where(low, w[..., 0], w[..., 2])
     lam_d = jnp.where(low, 0.5 * (w[..., 1] + w[..., 2]), 0.5 * (w[..., 0] + w[..., 1]))
     wvec = jnp.where(low[..., None], V[..., :, 0], V[..., :, 2])

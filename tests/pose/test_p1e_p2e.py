@@ -9,6 +9,8 @@ from jaxell.geometry import (
     Ellipse,
     Ellipsoid,
     camera_center,
+    ellipse_bbox,
+    ellipse_from_box,
     project_ellipsoid,
     projection_matrix,
 )
@@ -76,6 +78,26 @@ def test_p1e_error_with_orientation_and_ellipse_noise(rng):
     )
     assert np.mean(np.asarray(valid)) > 0.99
     assert np.median(rel) < 0.05 and np.percentile(rel, 90) < 0.12
+
+
+def test_p1e_defined_for_inconsistent_ellipses(rng):
+    # The inscribed ellipse of the projection's box is the paper's baseline: far from the
+    # projected ellipse for rotated ellipses. By Sylvester's law P1E still has a solution, with
+    # the camera outside the ellipsoid and the ellipsoid in front of it.
+    n = 400
+    e, q, R, t = p1e_frames(rng, n)
+    ins = ellipse_from_box(ellipse_bbox(e))
+    Rn = euler_noise(rng, n, 2.0) @ R
+    C, valid = position_from_ellipse(ins, q, np.broadcast_to(K, (n, 3, 3)), Rn)
+    C = np.asarray(C)
+    assert np.all(np.asarray(valid))
+    A = np.einsum("nij,nj,nkj->nik", q.rotation, 1 / np.asarray(q.axes) ** 2, q.rotation)
+    d = C - np.asarray(q.center)
+    assert np.all(np.einsum("ni,nij,nj->n", d, A, d) > 1.0)
+    depth = np.einsum("ni,ni->n", Rn[:, 2], np.asarray(q.center) - C)
+    assert np.all(depth > 0)
+    err = np.linalg.norm(C - np.asarray(camera_center(R, t)), axis=-1)
+    assert np.median(err / np.linalg.norm(np.asarray(t), axis=-1)) < 0.5
 
 
 def test_p1e_jit_vmap_float32_and_validation(rng):
