@@ -27,11 +27,22 @@ import numpy as np
 
 from jaxell.io import write_json_atomic, write_text_atomic
 
-#: Objects of the default run: chosen by measurement to finish in ≤ 15 min on a 2-core CPU,
-#: and to span elongated with a handle (driller), compact (cat) and small (duck).
-DEFAULT_OBJECTS = ("driller", "cat", "duck")
+#: Objects of the default run: chosen by measurement to finish in ≤ 15 min on a 2-core CPU
+#: (3 objects took 5.1 min), spanning small (ape, duck), compact (cat), elongated with a handle
+#: (driller, iron).
+DEFAULT_OBJECTS = ("ape", "cat", "driller", "duck", "iron")
 DEFAULT_DATA = Path("data/synth_linemod")
 DEFAULT_IMAGES = 160
+#: Ellipses compared: the regressor's, the box's inscribed one (the baseline), and the
+#: projected ellipsoid (an oracle: what is left is the orientation noise's effect).
+METHODS = ("predicted", "inscribed", "projected")
+_LABELS = {
+    "predicted": "predicted ellipse",
+    "inscribed": "inscribed ellipse (baseline)",
+    "projected": "projected ellipsoid (oracle)",
+}
+#: Bumped when the cached per-object entries change meaning.
+CACHE_VERSION = 2
 
 
 def _parser():
@@ -40,6 +51,12 @@ def _parser():
     )
     p.add_argument(
         "--data", type=Path, help="BOP LINEMOD root (default: generate the synthetic one)"
+    )
+    p.add_argument(
+        "--synthetic-root",
+        type=Path,
+        default=DEFAULT_DATA,
+        help=f"where the synthetic dataset is generated and cached (default {DEFAULT_DATA})",
     )
     p.add_argument("--split", default="test", help="BOP split holding the object scenes")
     p.add_argument(
@@ -50,6 +67,7 @@ def _parser():
     p.add_argument("--images", type=int, default=DEFAULT_IMAGES, help="synthetic images per object")
     p.add_argument("--preset", choices=["cpu", "paper"], default="cpu")
     p.add_argument("--epochs", type=int, help="override the preset's epochs")
+    p.add_argument("--batch-size", type=int, help="override the preset's batch size")
     p.add_argument("--out", type=Path, default=Path("results/linemod_position"))
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--noise-deg", type=float, default=2.0, help="orientation noise per Euler angle")
@@ -111,7 +129,9 @@ def run_object(root: Path, split: str, obj_id: int, name: str, args, out: Path) 
 
     cache = out / "objects" / f"{name}.json"
     if cache.is_file():
-        return json.loads(cache.read_text())
+        entry = json.loads(cache.read_text())
+        if entry.get("version") == CACHE_VERSION:
+            return entry
     t0 = time.perf_counter()
     ds = (
         BopDataset(root, split, scenes=[obj_id])
@@ -140,6 +160,8 @@ def run_object(root: Path, split: str, obj_id: int, name: str, args, out: Path) 
     cfg = dataclasses.replace(TRAIN_PRESETS[args.preset], seed=args.seed)
     if args.epochs:
         cfg = dataclasses.replace(cfg, epochs=args.epochs)
+    if args.batch_size:
+        cfg = dataclasses.replace(cfg, batch_size=args.batch_size)
     result = train(data.subset(fit_idx), data.subset(val_idx), cfg, out / "runs" / name)
     net = load_network(out / "runs" / name / "best")
 
@@ -166,7 +188,9 @@ def run_object(root: Path, split: str, obj_id: int, name: str, args, out: Path) 
     diameter = models_info(root)[obj_id].diameter
     res = {}
     per_frame = {}
-    for method, ell in (("predicted", pred), ("inscribed", inscribed)):
+    # "projected": the projected ellipsoid itself (the training label), the floor that the
+    # orientation noise alone leaves.
+    for method, ell in (("predicted", pred), ("inscribed", inscribed), ("projected", labels_te)):
         r = evaluate_positions(ell, ellipsoid, test_f, R_noisy, pts, labels_te)
         res[method] = summarise_positions(r, diameter)
         # Strict JSON: a frame where P1E found no position is null (an infinite error).
@@ -174,6 +198,7 @@ def run_object(root: Path, split: str, obj_id: int, name: str, args, out: Path) 
     grid = crop_grid(images[:24], boxes[:24], [(labels_te[:24], RED), (pred[:24], GREEN)])
     save_png(out / f"crops_{name}.png", grid)
     entry = {
+        "version": CACHE_VERSION,
         "obj_id": obj_id,
         "name": name,
         "train_images": len(train_f),
@@ -211,7 +236,9 @@ def main(argv=None) -> dict:
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
     synthetic = args.data is None
-    root = DEFAULT_DATA if synthetic else args.data
+    root = args.synthetic_root if synthetic else args.data
+    if not synthetic and not (root / "models" / "models_info.json").is_file():
+        raise SystemExit(f"--data {root}: no models/models_info.json, not a BOP dataset root")
     objects_req = args.objects
     if synthetic:
         from jaxell.data.synth import generate
@@ -236,15 +263,15 @@ def main(argv=None) -> dict:
     metrics = {n: e["metrics"] for n, e in per_obj.items()}
     mean = {
         m: {k: float(np.mean([metrics[n][m][k] for n in metrics])) for k in POSITION_METRICS}
-        for m in ("predicted", "inscribed")
+        for m in METHODS
     }
     curves = {
         m: 100 * np.array([np.inf if v is None else v for v in _errors(per_obj, m)])
-        for m in ("predicted", "inscribed")
+        for m in METHODS
     }
     finite = np.concatenate(list(curves.values()))
     cumulative_plot(
-        {f"{m} ellipse": c for m, c in curves.items()},
+        {_LABELS[m]: c for m, c in curves.items()},
         out / "position_error.png",
         "camera position error (cm)",
         xmax=float(np.percentile(finite[np.isfinite(finite)], 95)),
@@ -277,6 +304,10 @@ def main(argv=None) -> dict:
         "## Inscribed ellipses (baseline)",
         "",
         _table(metrics, "inscribed"),
+        "",
+        "## Projected ellipsoid (the label itself: the floor left by the orientation noise)",
+        "",
+        _table(metrics, "projected"),
         "",
         "## Mean over objects",
         "",
