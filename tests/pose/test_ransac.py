@@ -5,8 +5,6 @@ import subprocess
 import sys
 import textwrap
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -154,35 +152,18 @@ def test_degenerate_frames_report_reasons(world):
         localize(f["detections"], scene, np.eye(2), config=CFG)
 
 
-def test_batch_equals_frame_by_frame_and_jit_equals_eager(world):
+def test_batch_equals_frame_by_frame(world):
     scene, frames = world
     dets = [f["detections"] for f in frames]
-    # Exhaustive (the budget holds every minimal set), so that both see the same hypotheses.
-    cfg = LocalizeConfig(dtype="float64", budget=4096)
+    # Exhaustive (the budget holds every minimal set: at most 800 here), so that both see the
+    # same hypotheses. (jit against eager is checked function by function in the solvers' and
+    # the geometry's tests; running this whole kernel op by op took a minute.)
+    cfg = LocalizeConfig(dtype="float64", budget=1024)
     one = [localize(d, scene, K, config=cfg) for d in dets]
     batch = localize_batch(dets, scene, K, config=cfg)
     for a, b in zip(one, batch, strict=True):
         np.testing.assert_allclose(a.R, b.R, atol=1e-9)
         np.testing.assert_array_equal(a.inliers, b.inliers)
-    # The same kernel run op by op (no jit) gives the same answer.
-    from jaxell.pose import ransac
-
-    det = dets[0]
-    E, det_ok, cand, cand_ok = ransac.prepare_frame(det, scene, np.float64, 4)
-    args = (
-        jax.tree.map(jnp.asarray, E),
-        jnp.asarray(det_ok),
-        jnp.asarray(cand),
-        jnp.asarray(cand_ok),
-        ransac._scene_arrays(scene, np.float64),
-        jnp.asarray(K),
-        jax.random.key(0),
-    )
-    with jax.disable_jit():
-        eager = ransac._kernel_p3p(*args, budget=16, top_k=4, prescore=True)
-    jitted = jax.jit(lambda *a: ransac._kernel_p3p(*a, budget=16, top_k=4, prescore=True))(*args)
-    for x, y in zip(eager, jitted, strict=True):
-        np.testing.assert_allclose(np.asarray(x, float), np.asarray(y, float), atol=1e-8)
 
 
 def test_sharded_over_two_cpu_devices(tmp_path):
