@@ -152,6 +152,9 @@ class TrainResult:
     best_iou: float
     out_dir: Path | None
     trainer: Trainer
+    #: Per-step diagnostics of the steps this call ran, aligned with ``losses``:
+    #: ``grad_norm`` and ``out_grad_norm`` (see ``Trainer.step``).
+    diagnostics: dict[str, list[float]] = dataclasses.field(default_factory=dict)
 
 
 def _masked_mean(values, valid):
@@ -191,18 +194,31 @@ def _compiled(cfg: TrainConfig, steps_per_epoch: int, devices: tuple):
 
         def loss_fn(params, stats):
             model = nnx.merge(graph_train, params, stats, copy=True)
-            loss = _masked_mean(_loss_values(model(x), labels, cfg), valid)
-            return loss, nnx.split(model, nnx.Param, ...)[2]
+            out = model(x)
+            loss = _masked_mean(_loss_values(out, labels, cfg), valid)
+            return loss, (nnx.split(model, nnx.Param, ...)[2], out)
 
-        (loss, stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+        (loss, (stats, out)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
             state["params"], state["stats"]
         )
+        # Diagnostics (they do not change the step): the global gradient norm over the
+        # parameters, and the mean norm of each sample's loss gradient with respect to its
+        # own network outputs (the ellipse parameters), the paper's training-stability plot.
+        # The loss is per sample, so one gradient of the masked sum gives every row at once.
+        out = jax.lax.stop_gradient(out)
+        g_out = jax.grad(lambda o: jnp.sum(_loss_values(o, labels, cfg) * valid.astype(o.dtype)))(
+            out
+        )
+        diag = {
+            "grad_norm": optax.tree.norm(grads),
+            "out_grad_norm": _masked_mean(jnp.sqrt(jnp.sum(g_out * g_out, axis=-1)), valid),
+        }
         # optax mixes Python floats with int32 counts, which strict promotion (jaxell's test
         # setting) rejects; jaxell's own arithmetic stays strict.
         with jax.numpy_dtype_promotion("standard"):
             updates, opt = tx.update(grads, state["opt"], state["params"])
             params = optax.apply_updates(state["params"], updates)
-        return {"params": params, "stats": stats, "opt": opt}, loss
+        return {"params": params, "stats": stats, "opt": opt}, loss, diag
 
     def predict(state, images):
         model = nnx.merge(graph_eval, state["params"], state["stats"], copy=True)
@@ -265,10 +281,17 @@ class Trainer:
     # -- host-side wrappers ----------------------------------------------------------------
 
     def step(self, images, labels: Ellipse, valid):
-        """One optimisation step on a host batch; returns the loss (a device scalar)."""
+        """One optimisation step on a host batch; returns the loss (a device scalar).
+
+        The step's diagnostics (device scalars ``grad_norm``: global norm of the parameter
+        gradient; ``out_grad_norm``: mean norm of each sample's loss gradient with respect to
+        its network outputs) are left in ``self.last_diagnostics``.
+        """
         put = lambda a: jax.device_put(a, self.sharded)
         labels = jax.tree.map(lambda a: put(np.asarray(a, np.float32)), labels)
-        self.state, loss = self._step(self.state, put(images), labels, put(valid))
+        self.state, loss, self.last_diagnostics = self._step(
+            self.state, put(images), labels, put(valid)
+        )
         return loss
 
     def predict(self, images: np.ndarray, chunk: int | None = None) -> np.ndarray:
@@ -373,6 +396,18 @@ class _Prefetch:
         self.thread.join()
 
 
+#: Per-step diagnostics of ``Trainer.step``; each epoch's metrics hold their mean and ``_max``.
+DIAGNOSTICS = ("grad_norm", "out_grad_norm")
+
+
+def _read(pending, into: dict) -> float:
+    """A step's loss as a float; its diagnostics appended to ``into``."""
+    loss, diag = pending
+    for k in DIAGNOSTICS:
+        into[k].append(float(diag[k]))
+    return float(loss)
+
+
 def _lr(schedule, step: int) -> float:
     with jax.numpy_dtype_promotion("standard"):
         return float(schedule(step))
@@ -454,6 +489,7 @@ def train(
         return f
 
     losses: list[float] = []
+    diagnostics: dict[str, list[float]] = {k: [] for k in DIAGNOSTICS}
     bar = tqdm(
         total=cfg.epochs * steps,
         initial=start * steps,
@@ -469,13 +505,14 @@ def train(
             t0 = time.perf_counter()
             pre = _Prefetch(make(epoch), steps)
             epoch_losses = []
+            epoch_diag = {k: [] for k in DIAGNOSTICS}
             try:
                 pending = None
                 for _ in range(steps):
                     imgs, lab, valid = pre.get()
-                    loss = trainer.step(imgs, lab, valid)
+                    loss = trainer.step(imgs, lab, valid), trainer.last_diagnostics
                     if pending is not None:  # read the previous loss: the device stays busy
-                        epoch_losses.append(float(pending))
+                        epoch_losses.append(_read(pending, epoch_diag))
                         bar.update(1)
                         dt = time.perf_counter() - t0
                         bar.set_postfix(
@@ -484,12 +521,14 @@ def train(
                             img_s=f"{len(epoch_losses) * cfg.batch_size / dt:.1f}",
                         )
                     pending = loss
-                epoch_losses.append(float(pending))
+                epoch_losses.append(_read(pending, epoch_diag))
                 bar.update(1)
             finally:
                 pre.close()
             dt = time.perf_counter() - t0
             losses.extend(epoch_losses)
+            for k, v in epoch_diag.items():
+                diagnostics[k].extend(v)
             m = {
                 "epoch": epoch,
                 "step": (epoch + 1) * steps,
@@ -498,6 +537,9 @@ def train(
                 "images_per_s": steps * cfg.batch_size / dt,
                 "epoch_s": dt,
             }
+            for k, v in epoch_diag.items():
+                m[k] = float(np.mean(v))
+                m[f"{k}_max"] = float(np.max(v))
             if val is not None and ((epoch + 1) % cfg.eval_every == 0 or epoch + 1 == cfg.epochs):
                 m.update(evaluate(trainer, *val))
                 last_iou = m["val_mean_iou"]
@@ -520,7 +562,7 @@ def train(
                 on_epoch_end(epoch, m)
     finally:
         bar.close()
-    return TrainResult(losses, metrics, best, out, trainer)
+    return TrainResult(losses, metrics, best, out, trainer, diagnostics)
 
 
 # ----------------------------------------------------------------------------- CLI

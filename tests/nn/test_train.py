@@ -35,6 +35,13 @@ def test_tiny_network_overfits_a_small_synthetic_set_then_predicts(tmp_path):
     assert [m["epoch"] for m in lines] == list(range(OVERFIT.epochs))
     assert lines[-1]["val_mean_iou"] == pytest.approx(res.best_iou)
     assert {"loss", "images_per_s", "val_frac_iou_gt_0.8", "elapsed_s"} <= set(lines[-1])
+    # Per-step diagnostics, aligned with the losses; each epoch's line holds their mean and max.
+    steps = len(res.losses) // OVERFIT.epochs
+    for k in ("grad_norm", "out_grad_norm"):
+        v = np.asarray(res.diagnostics[k])
+        assert v.shape == (len(res.losses),) and np.all(np.isfinite(v)) and np.all(v > 0)
+        assert lines[-1][k] == pytest.approx(v[-steps:].mean())
+        assert lines[-1][f"{k}_max"] == pytest.approx(v[-steps:].max())
     assert (out / "best" / "train.json").is_file() and (out / "last" / "train.json").is_file()
 
     # Prediction in image pixels, from the checkpoint and from the trainer's own state.
