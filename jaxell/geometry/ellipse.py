@@ -36,6 +36,7 @@ __all__ = [
     "ellipse_area",
     "embedding",
     "EMBEDDING_FORMS",
+    "radial_distance",
     "sampling_grid",
 ]
 
@@ -401,6 +402,30 @@ def embedding(
     u = d[..., 0] * c + d[..., 1] * s  # along axes[0]
     v = -d[..., 0] * s + d[..., 1] * c
     return m[..., 0:1] * u * u + m[..., 1:2] * v * v
+
+
+def radial_distance(
+    ellipse: Ellipse, points: Float[Array, "*batch n 2"]
+) -> Float[Array, "*batch n"]:
+    """A cheap signed-distance approximation: (√q − 1) · min(α, β), q the quadratic form.
+
+    q(x) = (x−c)ᵀ R diag(1/α², 1/β²) Rᵀ (x−c) is 1 on the boundary, so the value is 0 on the
+    boundary, negative inside, positive outside. It is the exact signed distance for a circle,
+    at the centre and along the minor axis, and 1-Lipschitz in ``x``; along the major axis it
+    underestimates the distance by the factor β/α. Unlike the quadratic forms of ``embedding``
+    it grows linearly, not quadratically, away from the ellipse. Same shapes as ``embedding``.
+    """
+    d = points - ellipse.center[..., None, :]
+    c = jnp.cos(ellipse.angle)[..., None]
+    s = jnp.sin(ellipse.angle)[..., None]
+    u = d[..., 0] * c + d[..., 1] * s
+    v = -d[..., 0] * s + d[..., 1] * c
+    safe = jnp.maximum(ellipse.axes, jnp.finfo(ellipse.axes.dtype).tiny ** 0.25)
+    q = (u / safe[..., 0:1]) ** 2 + (v / safe[..., 1:2]) ** 2
+    # √q has an infinite slope at the centre: a safe substitute keeps the gradient finite.
+    pos = q > 0
+    r = jnp.where(pos, jnp.sqrt(jnp.where(pos, q, 1.0)), 0.0)
+    return (r - 1.0) * jnp.min(safe, axis=-1, keepdims=True)
 
 
 def sampling_grid(n: int = 25, margin: float = 0.2, dtype=None) -> Float[Array, "n*n 2"]:

@@ -4,7 +4,9 @@
   function Φ(x) = (x−c)ᵀ R(θ) M R(θ)ᵀ (x−c) (``jaxell.geometry.embedding``) and two ellipses
   are compared by Σᵢ (Φ_pred(xᵢ) − Φ_gt(xᵢ))² over a 25×25 grid covering the crop with a 20 %
   margin. Φ depends on θ only through R(θ) M R(θ)ᵀ, so the loss has no angular discontinuity
-  and is indifferent to the angle of a circle.
+  and is indifferent to the angle of a circle. Besides the four quadratic forms of the paper
+  (``EMBEDDING_FORMS``), ``form="distance"`` samples ``radial_distance``, a signed-distance
+  approximation (the classical level-set embedding the paper mentions but did not train).
 - ``multibin_loss``: the conference version's loss, kept as a baseline. The orientation is
   classified into bins over [−π/2, π/2) (cross-entropy) and a residual inside the true bin is
   regressed; centre and semi-axes are regressed with an L1 loss.
@@ -14,13 +16,32 @@ Both return one value per pair and are pure, jit-able, loop-free JAX.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from jaxell.geometry import EMBEDDING_FORMS, Ellipse, canonical, embedding, sampling_grid
+from jaxell.geometry import (
+    EMBEDDING_FORMS,
+    Ellipse,
+    canonical,
+    embedding,
+    radial_distance,
+    sampling_grid,
+)
 
-__all__ = ["sampling_loss", "multibin_loss", "multibin_targets", "GRID_N", "GRID_MARGIN"]
+__all__ = [
+    "sampling_loss",
+    "multibin_loss",
+    "multibin_targets",
+    "GRID_N",
+    "GRID_MARGIN",
+    "SAMPLING_FORMS",
+]
+
+#: The ``form`` values of ``sampling_loss``: the quadratic embeddings, then the distance one.
+SAMPLING_FORMS = EMBEDDING_FORMS + ("distance",)
 
 #: The reference's grid: linspace(-2, 12, 25) on a crop scaled to 10, i.e. 25 points over
 #: [-0.2, 1.2] in crop-normalised coordinates.
@@ -35,22 +56,22 @@ def sampling_loss(
 
     **Arguments:**
     - `pred`, `gt`: ellipses of the same batch shape, crop-normalised (the crop is [0, 1]²).
-    - `form`: the central matrix of Φ, one of ``EMBEDDING_FORMS`` (``"ab"`` is the paper's).
+    - `form`: the central matrix of Φ, one of ``EMBEDDING_FORMS`` (``"ab"`` is the paper's),
+      or ``"distance"`` (Φ = ``radial_distance``).
     - `n`, `margin`: the grid, ``linspace(-margin, 1 + margin, n)`` on both axes.
 
     **Returns:** `d² (*batch)` in the dtype of `pred`.
     """
-    if form not in EMBEDDING_FORMS:
-        raise ValueError(f"form must be one of {EMBEDDING_FORMS}, got {form!r}")
+    if form not in SAMPLING_FORMS:
+        raise ValueError(f"form must be one of {SAMPLING_FORMS}, got {form!r}")
     if pred.shape != gt.shape:
         raise ValueError(
             f"pred and gt must have the same batch shape, got {pred.shape} and {gt.shape}"
         )
     grid = sampling_grid(n, margin, dtype=pred.dtype)
     points = jnp.broadcast_to(grid, pred.shape + grid.shape)
-    diff = embedding(pred, points, form) - embedding(gt, points.astype(gt.dtype), form).astype(
-        pred.dtype
-    )
+    phi = radial_distance if form == "distance" else functools.partial(embedding, form=form)
+    diff = phi(pred, points) - phi(gt, points.astype(gt.dtype)).astype(pred.dtype)
     return jnp.sum(diff * diff, axis=-1)
 
 

@@ -46,7 +46,7 @@ from jaxell.nn.augment import (
     EllipseData,
     make_batch,
 )
-from jaxell.nn.losses import multibin_loss, sampling_loss
+from jaxell.nn.losses import SAMPLING_FORMS, multibin_loss, sampling_loss
 from jaxell.nn.model import PRESETS, EllipseRegressor, ModelConfig, decode, load_torchvision_vgg
 
 __all__ = [
@@ -70,7 +70,7 @@ class TrainConfig:
       reference's ``drop_last``), `lr` (Adam), `lr_halve_at` (epoch, or epochs, after which
       the rate is halved; None for a constant rate).
     - `eval_every`: validation period in epochs (the last epoch is always evaluated).
-    - `form`: embedding of the sampling loss (``jaxell.geometry.EMBEDDING_FORMS``); the
+    - `form`: embedding of the sampling loss (``jaxell.nn.losses.SAMPLING_FORMS``); the
       multibin head uses ``multibin_loss`` instead.
     - `augment`, `masking` (``"none"``, ``"ellipse"``, ``"mask"``): see ``jaxell.nn.augment``.
     - `checkpoint_every`: period of the ``last`` checkpoint in epochs (the last epoch is
@@ -589,7 +589,7 @@ def _parser():
     p.add_argument("--input-size", type=int)
     p.add_argument("--dtype", choices=("float32", "bfloat16"), help="convolution precision")
     p.add_argument("--eval-every", type=int)
-    p.add_argument("--form", choices=("ab", "ab2", "inv_ab", "inv_ab2"))
+    p.add_argument("--form", choices=SAMPLING_FORMS)
     p.add_argument("--head", choices=("sampling", "multibin"))
     p.add_argument("--masking", choices=MASKINGS)
     p.add_argument("--backgrounds", help="folder of background images (default: procedural)")

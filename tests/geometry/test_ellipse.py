@@ -18,6 +18,7 @@ from jaxell.geometry import (
     ellipse_to_conic,
     ellipse_to_dual,
     embedding,
+    radial_distance,
     sampling_grid,
     transform_ellipse,
 )
@@ -234,6 +235,41 @@ def test_embedding_gradients_finite_and_match_differences(form):
         eps = 1e-6
         fd = [(loss(p.at[i].add(eps)) - loss(p.at[i].add(-eps))) / (2 * eps) for i in range(5)]
         np.testing.assert_allclose(g, np.asarray(fd), rtol=1e-5, atol=1e-6 * np.abs(g).max())
+
+
+def test_radial_distance_is_a_lower_bound_of_the_distance_exact_on_circles(rng, dtype, tol):
+    e = random_ellipse(rng, (4,), dtype, lo=5.0, hi=100.0)
+    x = rng.uniform(0, 640, (4, 50, 2)).astype(dtype)
+    got = np.asarray(radial_distance(e, x), np.float64)
+    assert got.shape == (4, 50) and radial_distance(e, x).dtype == dtype
+    # Zero on the boundary, the sign of the quadratic form minus one elsewhere.
+    scale = float(np.asarray(e.axes).max())
+    on = np.asarray(radial_distance(e, ellipse_points(e, 16)), np.float64)
+    np.testing.assert_allclose(on, 0.0, atol=tol * 10 * scale)
+    q = np.asarray(embedding(e, x, "inv_ab2"), np.float64)
+    assert np.all(np.sign(got) == np.sign(q - 1.0))
+    # 1-Lipschitz and zero on the boundary: never more than the true (polygon) distance.
+    ring = np.asarray(ellipse_points(Ellipse.create(e.center, e.axes, e.angle), 4000), np.float64)
+    true = np.linalg.norm(x[:, :, None].astype(np.float64) - ring[:, None], axis=-1).min(-1)
+    assert np.all(np.abs(got) <= true * (1 + tol * 100) + 1e-3 * scale)
+    # Exact for circles, at the centre and along the minor axis.
+    r = np.asarray(e.axes, np.float64)[:, :1]
+    circ = Ellipse.create(e.center, np.repeat(r, 2, 1), e.angle, dtype=dtype)
+    c = np.asarray(e.center, np.float64)[:, None]
+    want = np.linalg.norm(x.astype(np.float64) - c, axis=-1) - r
+    np.testing.assert_allclose(radial_distance(circ, x), want, rtol=tol * 10, atol=tol * 10 * scale)
+    b = np.asarray(e.axes, np.float64).min(1)
+    np.testing.assert_allclose(radial_distance(e, e.center[:, None]), -b[:, None], rtol=tol * 10)
+
+
+def test_radial_distance_gradients_finite_at_the_centre_and_for_tiny_ellipses():
+    def loss(p, x):
+        return jnp.sum(radial_distance(Ellipse(p[:2], p[2:4], p[4]), x) ** 2)
+
+    x = jnp.array([[0.5, 0.5], [0.1, 0.9]])  # the first point is the first ellipse's centre
+    for p in (jnp.array([0.5, 0.5, 0.3, 0.1, 0.3]), jnp.array([0.4, 0.6, 1e-30, 1e-30, 0.0])):
+        g = np.asarray(jax.grad(loss)(p, x))
+        assert np.all(np.isfinite(g)), g
 
 
 # ----------------------------------------------------------------------------- jit / vmap

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from jaxell.geometry import EMBEDDING_FORMS, Ellipse, canonical
-from jaxell.nn.losses import multibin_loss, multibin_targets, sampling_loss
+from jaxell.nn.losses import SAMPLING_FORMS, multibin_loss, multibin_targets, sampling_loss
 from jaxell.nn.model import ModelConfig, decode
 
 #: One compiled loss per (form, shapes): eager op-by-op dispatch is slow on this CPU.
@@ -170,3 +170,26 @@ def test_multibin_targets_decode_back_and_loss_is_minimal_there(rng):
         assert worse[0] > best[0] + 1e-3
     with pytest.raises(ValueError, match="bins"):
         multibin_loss(out, gt, bins + 1)
+
+
+def test_distance_form_samples_the_radial_distance(rng):
+    from jaxell.geometry import radial_distance, sampling_grid
+
+    assert SAMPLING_FORMS[-1] == "distance"
+    pred = random_crop_ellipses(rng, 8, jnp.float64)
+    gt = random_crop_ellipses(rng, 8, jnp.float64)
+    g = jnp.broadcast_to(sampling_grid(25, 0.2, dtype=jnp.float64), (8, 625, 2))
+    want = np.sum(
+        (np.asarray(radial_distance(pred, g)) - np.asarray(radial_distance(gt, g))) ** 2, -1
+    )
+    np.testing.assert_allclose(loss(pred, gt, form="distance"), want, rtol=1e-12)
+    assert np.all(np.asarray(loss(gt, gt, form="distance")) == 0)
+    # Indifferent to the parametrisation: θ + π, and swapped axes with θ + π/2.
+    a, b = gt.axes[:, 0], gt.axes[:, 1]
+    for v in (
+        Ellipse(gt.center, gt.axes, gt.angle + jnp.pi),
+        Ellipse(gt.center, jnp.stack([b, a], -1), gt.angle + jnp.pi / 2),
+    ):
+        np.testing.assert_allclose(loss(pred, v, form="distance"), want, rtol=1e-9)
+    with pytest.raises(ValueError, match="form must be one of"):
+        sampling_loss(pred, gt, "sdf")
