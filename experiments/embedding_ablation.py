@@ -1,0 +1,439 @@
+"""Embedding functions of the sampling loss (the paper's Sec. "Comparison of different embedding
+functions", its Table and gradient figure), on the synthetic LINEMOD-like data.
+
+    python -m experiments.embedding_ablation                      # default: 2 objects, 5 forms
+    python -m experiments.embedding_ablation --forms ab inv_ab2 --epochs 150
+    python -m experiments.embedding_ablation --data PATH/lm --objects 15 --preset paper
+
+(a) Per object and form, a regressor is trained with the sampling loss whose embedding is
+Φ(x) = (x−c)ᵀ R M Rᵀ (x−c) with M = diag(1/α², 1/β²) (``inv_ab2``, the ellipse's own
+quadratic form), diag(1/α, 1/β), diag(α², β²), diag(α, β) (``ab``, the paper's), or the
+signed-distance approximation ``jaxell.geometry.radial_distance`` (``distance``); the best
+checkpoint (validation mean IoU) is scored on the test crops: mean IoU and fraction of IoU > 0.8.
+(b) Every run records per-step losses and gradient norms (``jaxell.nn.train`` diagnostics):
+``gradients.png`` plots them for the first object (the paper's figure, inv_ab2 vs ab).
+(c) Over random pairs of crop ellipses (``--pairs``: half small perturbations of one ellipse,
+the regime of a trained network, half independent pairs), the Spearman rank correlation
+between each form's loss and the IoU: how faithfully a form ranks predictions by what the
+task scores. (d) The report says whether the paper's ordering of the four forms holds.
+
+Default (by measurement, see ``docs/results/embedding_ablation.md``): driller and cat, 160
+synthetic images each (80 train of which 13 validate, 80 test), the ``cpu`` preset's network at
+60 epochs (``experiments._regressor.DEFAULT_CPU_EPOCHS``), 4000 pairs: ≤ 10 min on the 2-core
+CPU. Resumable: finished runs (``runs/``), units (``units/``) and the pair study are reused.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+from experiments import _regressor as reg
+from jaxell.io import write_json_atomic, write_text_atomic
+
+#: Paper order, from the form it found worst to the one it found best (its Table).
+PAPER_ORDER = ("inv_ab2", "inv_ab", "ab2", "ab")
+#: The paper's Table (mean IoU, fraction of IoU > 0.8): synthetic driller, LINEMOD driller.
+PAPER_TABLE = {
+    "inv_ab2": (0.873, 0.86, 0.866, 0.90),
+    "inv_ab": (0.910, 0.97, 0.903, 0.98),
+    "ab2": (0.919, 0.98, 0.903, 0.97),
+    "ab": (0.921, 0.98, 0.930, 0.99),
+}
+LABELS = {
+    "inv_ab2": "diag(1/α², 1/β²)",
+    "inv_ab": "diag(1/α, 1/β)",
+    "ab2": "diag(α², β²)",
+    "ab": "diag(α, β)",
+    "distance": "radial distance",
+}
+DEFAULT_PAIRS = 4000
+
+
+def _parser():
+    from jaxell.nn.losses import SAMPLING_FORMS
+
+    p = argparse.ArgumentParser(
+        prog="python -m experiments.embedding_ablation", description=__doc__.split("\n\n")[0]
+    )
+    reg.add_arguments(p, "results/embedding_ablation")
+    p.add_argument(
+        "--forms",
+        nargs="+",
+        default=list(PAPER_ORDER) + ["distance"],
+        help=f"sampling-loss forms, among {' '.join(SAMPLING_FORMS)} (default: all)",
+    )
+    p.add_argument(
+        "--pairs", type=int, default=DEFAULT_PAIRS, help="random ellipse pairs of study (c)"
+    )
+    return p
+
+
+# ----------------------------------------------------------------------------- (c) pairs
+
+
+def crop_ellipse_pairs(rng: np.random.Generator, n: int):
+    """``n`` pairs (gt, other) of crop-normalised ellipses, as float64 arrays.
+
+    The gt looks like a label (centre near the crop's, major semi-axis 15–50 % of the crop,
+    aspect 0.2–1). The first half of the others perturb it (centre by N(0, σα), axes by
+    exp N(0, σ), angle by N(0, σ) rad, σ ~ U(0, 0.4) per pair): a trained network's errors.
+    The second half are independent ellipses of the same distribution.
+    """
+
+    def draw(k):
+        a = rng.uniform(0.15, 0.5, k)
+        axes = np.stack([a, a * rng.uniform(0.2, 1.0, k)], -1)
+        return rng.uniform(0.35, 0.65, (k, 2)), axes, rng.uniform(-np.pi / 2, np.pi / 2, k)
+
+    c, ax, th = draw(n)
+    near = n // 2
+    s = rng.uniform(0.0, 0.4, near)
+    c2, ax2, th2 = draw(n)
+    c2[:near] = c[:near] + rng.normal(size=(near, 2)) * (s * ax[:near, 0])[:, None]
+    ax2[:near] = ax[:near] * np.exp(rng.normal(size=(near, 2)) * s[:, None])
+    th2[:near] = th[:near] + rng.normal(size=near) * s
+    kind = np.array(["near"] * near + ["independent"] * (n - near))
+    return (c, ax, th), (c2, ax2, th2), kind
+
+
+def pair_study(forms, n: int, seed: int) -> dict:
+    """Per form: Spearman ρ between the loss and the IoU (all pairs, near, independent)."""
+    import jax
+    from scipy.stats import spearmanr
+
+    from jaxell.geometry import Ellipse, ellipse_iou
+    from jaxell.nn.losses import sampling_loss
+
+    gt, other, kind = crop_ellipse_pairs(np.random.default_rng([seed, 7]), n)
+    g = Ellipse.create(*gt, dtype=np.float32)
+    o = Ellipse.create(*other, dtype=np.float32)
+    iou = np.asarray(ellipse_iou(o, g), np.float64)
+    out = {"n": n, "iou_mean": {}, "spearman": {}}
+    for k in ("near", "independent"):
+        out["iou_mean"][k] = float(iou[kind == k].mean())
+    loss_fn = jax.jit(sampling_loss, static_argnames="form")
+    for form in forms:
+        loss = np.asarray(loss_fn(o, g, form=form), np.float64)
+        rho = {}
+        for name, sel in (("all", slice(None)), ("near", kind == "near")):
+            rho[name] = float(spearmanr(loss[sel], iou[sel]).statistic)
+        sel = kind == "near"
+        hi = iou[sel] > 0.5  # the regime that decides IoU > 0.8
+        rho["near_iou_gt_0.5"] = float(spearmanr(loss[sel][hi], iou[sel][hi]).statistic)
+        rho["independent"] = float(
+            spearmanr(loss[kind == "independent"], iou[kind == "independent"]).statistic
+        )
+        out["spearman"][form] = rho
+    return out
+
+
+# ----------------------------------------------------------------------------- figures
+
+
+def gradient_figure(units: dict, forms, name: str, path: Path) -> None:
+    """Per-step ‖∂ℓ/∂outputs‖, ‖∂L/∂weights‖ and loss of inv_ab2 and ab (the paper's figure)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from jaxell.io import write_bytes_atomic
+
+    # The paper's figure compares the ellipse's own quadratic form with its choice.
+    rows = [f for f in ("inv_ab2", "ab") if f in forms and f in units]
+    rows = rows if len(rows) == 2 else [f for f in forms if f in units][:2]
+    cols = (
+        ("step_out_grad_norm", "‖∂ℓ/∂ellipse outputs‖ (mean over batch)"),
+        ("step_grad_norm", "‖∂L/∂weights‖"),
+        ("step_loss", "loss"),
+    )
+    fig, axs = plt.subplots(
+        len(rows), 3, figsize=(11, 2.2 * len(rows) + 0.4), dpi=80, squeeze=False
+    )
+    for i, form in enumerate(rows):
+        u = units[form]
+        for j, (key, title) in enumerate(cols):
+            y = np.asarray(u.get(key, []), np.float64)
+            x = u["first_step"] + np.arange(len(y))
+            ax = axs[i, j]
+            ax.plot(x, y, lw=0.8)
+            ax.set_yscale("log")
+            ax.grid(alpha=0.3)
+            if i == 0:
+                ax.set_title(title, fontsize=9)
+            if j == 0:
+                ax.set_ylabel(LABELS.get(form, form), fontsize=9)
+            if i == len(rows) - 1:
+                ax.set_xlabel("step")
+    fig.suptitle(f"training of {name}: gradient norms and loss per step (log scale)", fontsize=10)
+    fig.tight_layout()
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    write_bytes_atomic(path, buf.getvalue())
+
+
+def pair_figure(forms, n: int, seed: int, path: Path) -> None:
+    """Loss against IoU over the pairs of study (c), one panel per form."""
+    import io
+
+    import jax
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from jaxell.geometry import Ellipse, ellipse_iou
+    from jaxell.io import write_bytes_atomic
+    from jaxell.nn.losses import sampling_loss
+
+    gt, other, kind = crop_ellipse_pairs(np.random.default_rng([seed, 7]), n)
+    g = Ellipse.create(*gt, dtype=np.float32)
+    o = Ellipse.create(*other, dtype=np.float32)
+    iou = np.asarray(ellipse_iou(o, g))
+    loss_fn = jax.jit(sampling_loss, static_argnames="form")
+    fig, axs = plt.subplots(1, len(forms), figsize=(2.6 * len(forms), 2.6), dpi=80, squeeze=False)
+    for ax, form in zip(axs[0], forms, strict=True):
+        loss = np.asarray(loss_fn(o, g, form=form))
+        for k, col in (("independent", "tab:orange"), ("near", "tab:blue")):
+            sel = kind == k
+            ax.scatter(iou[sel], loss[sel], s=2, alpha=0.4, c=col, label=k, rasterized=True)
+        ax.set_yscale("log")
+        ax.set_xlabel("IoU")
+        ax.set_title(LABELS.get(form, form), fontsize=9)
+        ax.grid(alpha=0.3)
+    axs[0, 0].set_ylabel("loss")
+    axs[0, 0].legend(fontsize=7, markerscale=4)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    write_bytes_atomic(path, buf.getvalue())
+
+
+# ----------------------------------------------------------------------------- main
+
+
+def _gradient_stats(u: dict) -> dict:
+    g = np.asarray(u.get("step_out_grad_norm", []), np.float64)
+    w = np.asarray(u.get("step_grad_norm", []), np.float64)
+    if not len(g):
+        return {}
+    return {
+        "out_grad_median": float(np.median(g)),
+        "out_grad_max": float(g.max()),
+        "weight_grad_median": float(np.median(w)),
+        "weight_grad_max_over_median": float(w.max() / np.median(w)),
+    }
+
+
+def _ranking(mean: dict, forms) -> list[str]:
+    return sorted(forms, key=lambda f: mean[f])
+
+
+def main(argv=None) -> dict:
+    from jaxell.nn.losses import SAMPLING_FORMS
+
+    p = _parser()
+    args = p.parse_args(argv)
+    reg.check_arguments(p, args)
+    bad = [f for f in args.forms if f not in SAMPLING_FORMS]
+    if bad or len(set(args.forms)) != len(args.forms):
+        p.error(f"--forms must be distinct, among {' '.join(SAMPLING_FORMS)}; got {args.forms}")
+    if args.pairs < 20:
+        p.error(f"--pairs must be >= 20, got {args.pairs}")
+    t0 = time.perf_counter()
+    out = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    root, objects = reg.dataset_root(args)
+    from tqdm import tqdm
+
+    units: dict[str, dict[str, dict]] = {}
+    todo = [(o, f) for o in objects for f in args.forms]
+    data = {}
+    for (obj_id, name), form in tqdm(todo, desc="runs", unit="run", disable=args.no_progress):
+        cache = out / "units" / f"{name}_{form}.json"
+        if not cache.is_file() and name not in data:
+            data[name] = reg.object_data(root, args.split, obj_id, name, args.seed)
+        cfg = reg.train_config(args, form=form)
+        units.setdefault(name, {})[form] = reg.run_unit(
+            data.get(name), cfg, out / "runs" / f"{name}_{form}", cache, not args.no_progress
+        )
+    pairs_path = out / "pairs.json"
+    pairs = None
+    if pairs_path.is_file():
+        pairs = __import__("json").loads(pairs_path.read_text())
+        if pairs["n"] != args.pairs or set(pairs["spearman"]) != set(args.forms):
+            pairs = None
+    if pairs is None:
+        pairs = pair_study(args.forms, args.pairs, args.seed)
+        write_json_atomic(pairs_path, pairs)
+    first = objects[0][1]
+    gradient_figure(units[first], args.forms, first, out / "gradients.png")
+    pair_figure(args.forms, args.pairs, args.seed, out / "pairs.png")
+
+    names = [n for _, n in objects]
+    mean = {
+        f: {
+            k: float(np.mean([units[n][f][k] for n in names]))
+            for k in ("mean_iou", "frac_iou_gt_0.8")
+        }
+        for f in args.forms
+    }
+    grads = {f: _gradient_stats(units[first][f]) for f in args.forms}
+    paper_forms = [f for f in PAPER_ORDER if f in args.forms]
+    ours = _ranking({f: mean[f]["mean_iou"] for f in paper_forms}, paper_forms)
+    per_object_order = {
+        n: _ranking({f: units[n][f]["mean_iou"] for f in paper_forms}, paper_forms) for n in names
+    }
+    holds = ours == list(paper_forms)
+    seconds = time.perf_counter() - t0
+    results = {
+        "objects": {
+            n: {
+                f: {
+                    k: units[n][f][k]
+                    for k in (
+                        "mean_iou",
+                        "frac_iou_gt_0.8",
+                        "test_n",
+                        "best_epoch",
+                        "best_val_iou",
+                        "train_s",
+                    )
+                }
+                for f in args.forms
+            }
+            for n in names
+        },
+        "mean": mean,
+        "gradients": {"object": first, **grads},
+        "pairs": pairs,
+        "order_worst_to_best": ours,
+        "order_per_object": per_object_order,
+        "paper_order_worst_to_best": list(paper_forms),
+        "paper_order_holds": holds,
+        "epochs": units[first][args.forms[0]]["epochs"],
+        "preset": args.preset,
+        "synthetic": args.data is None,
+        "seconds": seconds,
+    }
+    write_json_atomic(out / "results.json", results)
+
+    head = ["form"] + [f"{n} {k}" for n in names for k in ("mean IoU", "IoU>0.8")]
+    head += ["mean IoU", "IoU>0.8"]
+    rows = [
+        [LABELS.get(f, f)]
+        + [units[n][f][k] for n in names for k in ("mean_iou", "frac_iou_gt_0.8")]
+        + [mean[f]["mean_iou"], mean[f]["frac_iou_gt_0.8"]]
+        for f in args.forms
+    ]
+    grad_rows = [
+        [
+            LABELS.get(f, f),
+            *(
+                grads[f].get(k, "–")
+                for k in (
+                    "out_grad_median",
+                    "out_grad_max",
+                    "weight_grad_median",
+                    "weight_grad_max_over_median",
+                )
+            ),
+        ]
+        for f in args.forms
+    ]
+    rho = pairs["spearman"]
+    pair_rows = [
+        [
+            LABELS.get(f, f),
+            -rho[f]["all"],
+            -rho[f]["near"],
+            -rho[f]["near_iou_gt_0.5"],
+            -rho[f]["independent"],
+        ]
+        for f in args.forms
+    ]
+    by_rho = sorted(args.forms, key=lambda f: -rho[f]["near_iou_gt_0.5"], reverse=True)
+    u0 = units[first][args.forms[0]]
+    report = [
+        "# Embedding functions of the sampling loss (the paper's embedding ablation)",
+        "",
+        f"Data: {'synthetic LINEMOD-like (jaxell.data.synth)' if args.data is None else root}, "
+        f"objects {', '.join(names)}; per object {u0['fit_n']} training crops "
+        f"(+ {u0['val_n']} validation), {u0['test_n']} test crops; preset `{args.preset}`, "
+        f"{u0['epochs']} epochs; {seconds / 60:.1f} min.",
+        "",
+        "## (a) Test IoU of the best checkpoint per form",
+        "",
+        reg.markdown_table(head, rows),
+        "",
+        "The paper's Table, for reference (synthetic driller, LINEMOD driller; VGG-19 at 256 px,"
+        " 100 epochs):",
+        "",
+        reg.markdown_table(
+            ["form", "synth. mean IoU", "synth. IoU>0.8", "LINEMOD mean IoU", "LINEMOD IoU>0.8"],
+            [[LABELS[f], *PAPER_TABLE[f]] for f in PAPER_ORDER],
+        ),
+        "",
+        f"## (b) Gradients during training ({first})",
+        "",
+        "Per step: ‖∂ℓ/∂outputs‖ is the mean over the batch of the norm of each sample's loss "
+        "gradient with respect to its 5 network outputs (the ellipse parameters); ‖∂L/∂weights‖"
+        " the global norm of the batch loss's gradient over the weights.",
+        "",
+        reg.markdown_table(
+            [
+                "form",
+                "median ‖∂ℓ/∂out‖",
+                "max ‖∂ℓ/∂out‖",
+                "median ‖∂L/∂w‖",
+                "max/median ‖∂L/∂w‖",
+            ],
+            grad_rows,
+        ),
+        "",
+        "![gradient norms and loss per step](gradients.png)",
+        "",
+        "## (c) Does the loss rank predictions as the IoU does?",
+        "",
+        f"{pairs['n']} pairs of crop ellipses: half perturbations of a label (mean IoU "
+        f"{pairs['iou_mean']['near']:.3f}), half independent (mean IoU "
+        f"{pairs['iou_mean']['independent']:.3f}). −Spearman ρ(loss, IoU): 1 means the loss "
+        "orders the pairs exactly as the IoU does (in reverse).",
+        "",
+        reg.markdown_table(
+            ["form", "all pairs", "perturbed", "perturbed, IoU > 0.5", "independent"], pair_rows
+        ),
+        "",
+        "Best agreement with the IoU where it matters (perturbed, IoU > 0.5), best first: "
+        + ", ".join(f"{LABELS.get(f, f)} ({-rho[f]['near_iou_gt_0.5']:.3f})" for f in by_rho)
+        + ".",
+        "",
+        "![loss against IoU](pairs.png)",
+        "",
+        "## (d) The paper's ordering",
+        "",
+        "Paper, worst to best by mean IoU: "
+        + " < ".join(LABELS[f] for f in paper_forms)
+        + ". Here (mean over objects): "
+        + " < ".join(LABELS[f] for f in ours)
+        + f". The paper's ordering {'holds' if holds else 'does not hold'} here.",
+        "",
+        *(f"- {n}: " + " < ".join(LABELS[f] for f in per_object_order[n]) for n in names),
+        "",
+    ]
+    write_text_atomic(out / "report.md", "\n".join(report))
+    print("\n".join(report[2:]))
+    print(f"wrote {out}/results.json, report.md and figures in {seconds / 60:.1f} min")
+    return results
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,165 @@
+"""Multi-bin loss vs sampling loss (the paper's Sec. "Comparison with the previous multi-bin
+loss" and its Table), on the synthetic LINEMOD-like data.
+
+    python -m experiments.loss_comparison                          # default: driller and cat
+    python -m experiments.loss_comparison --objects driller duck ape --epochs 150
+    python -m experiments.loss_comparison --data PATH/lm --objects 15 --preset paper
+
+Per object, two regressors with the same network, data, augmentation, schedule and seed: one
+with the multi-bin head and loss of the conference version (``jaxell.nn.losses.multibin_loss``:
+8 orientation bins, cross-entropy + residual, L1 on centre and axes), one with the sampling
+loss (``sampling_loss``, the paper's diag(α, β) embedding). The best checkpoint of each
+(validation mean IoU) is scored on the test crops: mean IoU and fraction of IoU > 0.8.
+The training and evaluation code is ``experiments._regressor``, shared with
+``experiments.embedding_ablation``.
+
+Default (by measurement, see ``docs/results/loss_comparison.md``): driller and cat, 160 synthetic
+images each (80 train of which 13 validate, 80 test), the ``cpu`` preset's network at 60 epochs:
+≤ 10 min on the 2-core CPU. Writes ``results.json``, ``report.md`` and ``iou.png`` (cumulative
+1 − IoU per object and loss). Resumable: finished runs and units are reused.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from experiments import _regressor as reg
+from jaxell.io import write_json_atomic, write_text_atomic
+
+LOSSES = ("multibin", "sampling")
+#: The paper's Table (7-Scenes objects, sequence 2): mean IoU with the multi-bin and with the
+#: sampling loss, per object.
+PAPER_TABLE = {
+    "Tv (left)": (0.912, 0.96),
+    "Tv (right)": (0.897, 0.936),
+    "Xbox (left)": (0.869, 0.943),
+    "Xbox (right)": (0.854, 0.952),
+    "Chair (middle)": (0.906, 0.95),
+    "Chair (left)": (0.888, 0.902),
+    "Chair (right)": (0.847, 0.873),
+    "Chess clock": (0.908, 0.936),
+    "Video Games": (0.946, 0.945),
+    "Interrupter": (0.918, 0.935),
+    "Gamepad": (0.93, 0.941),
+}
+
+
+def _parser():
+    p = argparse.ArgumentParser(
+        prog="python -m experiments.loss_comparison", description=__doc__.split("\n\n")[0]
+    )
+    reg.add_arguments(p, "results/loss_comparison")
+    p.add_argument("--bins", type=int, default=8, help="orientation bins of the multi-bin head")
+    return p
+
+
+def main(argv=None) -> dict:
+    p = _parser()
+    args = p.parse_args(argv)
+    reg.check_arguments(p, args)
+    if args.bins < 2:
+        p.error(f"--bins must be >= 2, got {args.bins}")
+    t0 = time.perf_counter()
+    out = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    root, objects = reg.dataset_root(args)
+    from tqdm import tqdm
+
+    configs = {
+        "multibin": reg.train_config(args, model={"head": "multibin", "bins": args.bins}),
+        "sampling": reg.train_config(args, form="ab"),
+    }
+    units: dict[str, dict[str, dict]] = {}
+    data = {}
+    todo = [(o, loss) for o in objects for loss in LOSSES]
+    for (obj_id, name), loss in tqdm(todo, desc="runs", unit="run", disable=args.no_progress):
+        tag = f"{name}_{loss}" + (f"{args.bins}" if loss == "multibin" else "")
+        cache = out / "units" / f"{tag}.json"
+        if not cache.is_file() and name not in data:
+            data[name] = reg.object_data(root, args.split, obj_id, name, args.seed)
+        units.setdefault(name, {})[loss] = reg.run_unit(
+            data.get(name), configs[loss], out / "runs" / tag, cache, not args.no_progress
+        )
+    from jaxell.viz import cumulative_plot
+
+    names = [n for _, n in objects]
+    cumulative_plot(
+        {
+            f"{n} {loss}": 1.0 - np.asarray(units[n][loss]["test_iou"])
+            for n in names
+            for loss in LOSSES
+        },
+        out / "iou.png",
+        "1 − IoU with the projected ellipsoid",
+        xmax=0.5,
+        title="test crops: fraction with 1 − IoU below x",
+    )
+    mean = {
+        loss: {
+            k: float(np.mean([units[n][loss][k] for n in names]))
+            for k in ("mean_iou", "frac_iou_gt_0.8")
+        }
+        for loss in LOSSES
+    }
+    beats = all(units[n]["sampling"]["mean_iou"] > units[n]["multibin"]["mean_iou"] for n in names)
+    seconds = time.perf_counter() - t0
+    keys = ("mean_iou", "frac_iou_gt_0.8", "test_n", "best_epoch", "best_val_iou", "train_s")
+    results = {
+        "objects": {
+            n: {loss: {k: units[n][loss][k] for k in keys} for loss in LOSSES} for n in names
+        },
+        "mean": mean,
+        "sampling_beats_multibin_on_every_object": beats,
+        "bins": args.bins,
+        "epochs": configs["sampling"].epochs,
+        "preset": args.preset,
+        "synthetic": args.data is None,
+        "seconds": seconds,
+    }
+    write_json_atomic(out / "results.json", results)
+    head = [
+        "object",
+        "multi-bin mean IoU",
+        "multi-bin IoU>0.8",
+        "sampling mean IoU",
+        "sampling IoU>0.8",
+    ]
+    rows = [
+        [n] + [units[n][loss][k] for loss in LOSSES for k in ("mean_iou", "frac_iou_gt_0.8")]
+        for n in names
+    ]
+    stats = ("mean_iou", "frac_iou_gt_0.8")
+    rows.append(["mean"] + [mean[loss][k] for loss in LOSSES for k in stats])
+    paper = np.array(list(PAPER_TABLE.values()))
+    u0 = units[names[0]]["sampling"]
+    report = [
+        "# Multi-bin loss vs sampling loss (the paper's loss comparison)",
+        "",
+        f"Data: {'synthetic LINEMOD-like (jaxell.data.synth)' if args.data is None else root}; "
+        f"per object {u0['fit_n']} training crops (+ {u0['val_n']} validation), "
+        f"{u0['test_n']} test crops; preset `{args.preset}`, {u0['epochs']} epochs for both "
+        f"losses; multi-bin with {args.bins} bins; {seconds / 60:.1f} min.",
+        "",
+        reg.markdown_table(head, rows),
+        "",
+        f"Sampling loss beats multi-bin in mean IoU on every object: {'yes' if beats else 'no'}.",
+        "",
+        f"The paper's Table (7-Scenes, {len(paper)} objects, VGG-19 at 256 px): mean IoU over "
+        f"its objects {paper[:, 0].mean():.3f} (multi-bin) vs {paper[:, 1].mean():.3f} "
+        f"(sampling); sampling better on {int((paper[:, 1] > paper[:, 0]).sum())} of "
+        f"{len(paper)} objects.",
+        "",
+        "![cumulative 1 − IoU](iou.png)",
+        "",
+    ]
+    write_text_atomic(out / "report.md", "\n".join(report))
+    print("\n".join(report[2:-3]))
+    print(f"wrote {out}/results.json, report.md and iou.png in {seconds / 60:.1f} min")
+    return results
+
+
+if __name__ == "__main__":
+    main()
