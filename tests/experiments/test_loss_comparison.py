@@ -1,0 +1,68 @@
+"""Smoke test of ``python -m experiments.loss_comparison`` on a tiny synthetic dataset."""
+
+import json
+
+import numpy as np
+import pytest
+
+from experiments import _regressor as reg
+from experiments.loss_comparison import main
+from tests.experiments._tiny import DRILLER, tiny_linemod
+
+KEYS = ("center", "axes", "angle")
+
+
+@pytest.fixture
+def tiny_root():
+    return tiny_linemod()
+
+
+def test_runs_writes_its_files_and_scores_as_the_image_pipeline(tiny_root, tmp_path):
+    from jaxell.geometry import Ellipse, ellipse_iou
+    from jaxell.nn.predict import load_network, predict_ellipses
+
+    out = tmp_path / "lc"
+    argv = ["--data", str(tiny_root), "--objects", str(DRILLER), "--epochs", "1", "--out", str(out)]
+    res = main(argv + ["--no-progress"])
+    for f in ("results.json", "report.md", "iou.png"):
+        assert (out / f).is_file(), f
+    saved = json.loads((out / "results.json").read_text())
+    assert saved["mean"] == res["mean"] and saved["epochs"] == 1
+    assert set(saved["objects"]) == {"obj_08"}
+    for loss in ("multibin", "sampling"):
+        m = saved["objects"]["obj_08"][loss]
+        assert 0 <= m["frac_iou_gt_0.8"] <= 1 and 0 <= m["mean_iou"] <= 1
+        assert m["test_n"] == 20
+    assert "| obj_08 |" in (out / "report.md").read_text()
+
+    # Independent truth: the best multi-bin checkpoint's ellipses predicted from the whole test
+    # images (jaxell.nn.predict, image pixels) have the IoUs the experiment scored on crops.
+    obj = reg.object_data(tiny_root, "test", DRILLER, "obj_08", 0)
+    unit = json.loads((out / "units" / "obj_08_multibin8.json").read_text())
+    net = load_network(out / "runs" / "obj_08_multibin8" / "best")
+    pred = [
+        predict_ellipses(im, box[None], net)
+        for im, box in zip(obj.test.images, obj.test.boxes, strict=True)
+    ]
+    lab = obj.test.ellipses
+    ious = ellipse_iou(
+        Ellipse.create(*(np.stack([getattr(p, k)[0, 0] for p in pred]) for k in KEYS)),
+        Ellipse.create(lab.center, lab.axes, lab.angle),
+    )
+    np.testing.assert_allclose(unit["test_iou"], np.asarray(ious), atol=2e-3)
+
+    # Resumable: a second call reuses every unit (nothing retrains) and gives the same table.
+    again = main(argv + ["--no-progress"])
+    assert again["objects"] == res["objects"]
+
+
+def test_bad_arguments_name_the_argument(tmp_path, capsys):
+    for argv, name in (
+        (["--epochs", "0"], "--epochs"),
+        (["--data", str(tmp_path)], "--data"),
+        (["--bins", "1"], "--bins"),
+        (["--images", "5"], "--images"),
+    ):
+        with pytest.raises(SystemExit):
+            main(argv + ["--out", str(tmp_path / "o")])
+        assert name in capsys.readouterr().err, argv
