@@ -217,9 +217,35 @@ def run_unit(obj: ObjectData, cfg, run_dir: Path, cache: Path, progress: bool = 
     return entry
 
 
+def describe(cfg) -> str:
+    """The training run's network and schedule, for a report."""
+    m = cfg.model
+    halve = cfg.lr_halve_at
+    halve = (
+        "never"
+        if halve is None
+        else "after epochs "
+        + ", ".join(str(h) for h in ((halve,) if isinstance(halve, int) else halve))
+    )
+    return (
+        f"VGG-{m.depth} ×{m.width:g} on {m.input_size}-pixel crops, {cfg.epochs} epochs of "
+        f"batches of {cfg.batch_size}, Adam {cfg.lr:g} halved {halve}, seed {cfg.seed}"
+    )
+
+
+def iou_cell(unit: dict) -> str:
+    """ "mean ± standard error over the test crops" of a unit's IoU (crop sampling only: the
+    run-to-run spread of training is not in it)."""
+    iou = np.asarray(unit["test_iou"], np.float64)
+    se = iou.std(ddof=1) / np.sqrt(len(iou)) if len(iou) > 1 else float("nan")
+    return f"{iou.mean():.3f} ± {se:.3f}"
+
+
 def markdown_table(head: list[str], rows: list[list]) -> str:
     def fmt(v):
-        return f"{v:.3f}" if isinstance(v, float) else str(v)
+        if isinstance(v, float):
+            return f"{v:.3f}" if abs(v) < 1000 else f"{v:.3g}"
+        return str(v)
 
     lines = ["| " + " | ".join(head) + " |", "|---" * len(head) + "|"]
     lines += ["| " + " | ".join(fmt(v) for v in r) + " |" for r in rows]

@@ -26,6 +26,7 @@ CPU. Resumable: finished runs (``runs/``), units (``units/``) and the pair study
 from __future__ import annotations
 
 import argparse
+import json
 import time
 from pathlib import Path
 
@@ -268,7 +269,7 @@ def main(argv=None) -> dict:
     pairs_path = out / "pairs.json"
     pairs = None
     if pairs_path.is_file():
-        pairs = __import__("json").loads(pairs_path.read_text())
+        pairs = json.loads(pairs_path.read_text())
         if pairs["n"] != args.pairs or set(pairs["spearman"]) != set(args.forms):
             pairs = None
     if pairs is None:
@@ -294,6 +295,7 @@ def main(argv=None) -> dict:
     }
     holds = ours == list(paper_forms)
     seconds = time.perf_counter() - t0
+    unit_s = sum(units[n][f]["seconds"] for n in names for f in args.forms)
     results = {
         "objects": {
             n: {
@@ -323,6 +325,7 @@ def main(argv=None) -> dict:
         "preset": args.preset,
         "synthetic": args.data is None,
         "seconds": seconds,
+        "unit_seconds": unit_s,
     }
     write_json_atomic(out / "results.json", results)
 
@@ -330,7 +333,7 @@ def main(argv=None) -> dict:
     head += ["mean IoU", "IoU>0.8"]
     rows = [
         [LABELS.get(f, f)]
-        + [units[n][f][k] for n in names for k in ("mean_iou", "frac_iou_gt_0.8")]
+        + [v for n in names for v in (reg.iou_cell(units[n][f]), units[n][f]["frac_iou_gt_0.8"])]
         + [mean[f]["mean_iou"], mean[f]["frac_iou_gt_0.8"]]
         for f in args.forms
     ]
@@ -367,12 +370,16 @@ def main(argv=None) -> dict:
         "",
         f"Data: {'synthetic LINEMOD-like (jaxell.data.synth)' if args.data is None else root}, "
         f"objects {', '.join(names)}; per object {u0['fit_n']} training crops "
-        f"(+ {u0['val_n']} validation), {u0['test_n']} test crops; preset `{args.preset}`, "
-        f"{u0['epochs']} epochs; {seconds / 60:.1f} min.",
+        f"(+ {u0['val_n']} validation), {u0['test_n']} test crops; preset `{args.preset}`: "
+        f"{reg.describe(reg.train_config(args))}; this invocation {seconds / 60:.1f} min, "
+        f"the training runs and their evaluation {unit_s / 60:.1f} min (sum of the cached units).",
         "",
         "## (a) Test IoU of the best checkpoint per form",
         "",
         reg.markdown_table(head, rows),
+        "",
+        "Per object: mean IoU ± its standard error over the test crops (one training run per "
+        "cell, so the run-to-run spread of training comes on top).",
         "",
         "The paper's Table, for reference (synthetic driller, LINEMOD driller; VGG-19 at 256 px,"
         " 100 epochs):",

@@ -106,6 +106,7 @@ def main(argv=None) -> dict:
     }
     beats = all(units[n]["sampling"]["mean_iou"] > units[n]["multibin"]["mean_iou"] for n in names)
     seconds = time.perf_counter() - t0
+    unit_s = sum(units[n][loss]["seconds"] for n in names for loss in LOSSES)
     keys = ("mean_iou", "frac_iou_gt_0.8", "test_n", "best_epoch", "best_val_iou", "train_s")
     results = {
         "objects": {
@@ -118,6 +119,7 @@ def main(argv=None) -> dict:
         "preset": args.preset,
         "synthetic": args.data is None,
         "seconds": seconds,
+        "unit_seconds": unit_s,
     }
     write_json_atomic(out / "results.json", results)
     head = [
@@ -127,11 +129,12 @@ def main(argv=None) -> dict:
         "sampling mean IoU",
         "sampling IoU>0.8",
     ]
+    stats = ("mean_iou", "frac_iou_gt_0.8")
     rows = [
-        [n] + [units[n][loss][k] for loss in LOSSES for k in ("mean_iou", "frac_iou_gt_0.8")]
+        [n]
+        + [v for loss in LOSSES for v in (reg.iou_cell(units[n][loss]), units[n][loss][stats[1]])]
         for n in names
     ]
-    stats = ("mean_iou", "frac_iou_gt_0.8")
     rows.append(["mean"] + [mean[loss][k] for loss in LOSSES for k in stats])
     paper = np.array(list(PAPER_TABLE.values()))
     u0 = units[names[0]]["sampling"]
@@ -140,10 +143,14 @@ def main(argv=None) -> dict:
         "",
         f"Data: {'synthetic LINEMOD-like (jaxell.data.synth)' if args.data is None else root}; "
         f"per object {u0['fit_n']} training crops (+ {u0['val_n']} validation), "
-        f"{u0['test_n']} test crops; preset `{args.preset}`, {u0['epochs']} epochs for both "
-        f"losses; multi-bin with {args.bins} bins; {seconds / 60:.1f} min.",
+        f"{u0['test_n']} test crops; preset `{args.preset}` for both losses: "
+        f"{reg.describe(configs['sampling'])}; multi-bin with {args.bins} bins; "
+        f"this invocation {seconds / 60:.1f} min, the training runs and their evaluation "
+        f"{unit_s / 60:.1f} min (sum of the cached units).",
         "",
         reg.markdown_table(head, rows),
+        "",
+        "Mean IoU ± its standard error over the test crops (one training run per cell).",
         "",
         f"Sampling loss beats multi-bin in mean IoU on every object: {'yes' if beats else 'no'}.",
         "",
