@@ -98,10 +98,11 @@ def dataset_root(args) -> tuple[Path, list[tuple[int, str]]]:
     requested = args.objects
     if synthetic:
         from jaxell.data.synth import generate
+        from jaxell.data.synth import objects as lib
 
         names = list(DEFAULT_OBJECTS) if requested is None else requested
-        names = [n for n in names if not str(n).isdigit()] or None
         try:
+            names = [lib.by_id(int(n)) if str(n).isdigit() else n for n in names]
             generate(
                 "linemod",
                 root,
