@@ -28,7 +28,9 @@ DEFAULT_OBJECTS = ("driller", "cat")
 #: Synthetic images per object (half train, half test), as ``experiments.linemod_position``.
 DEFAULT_IMAGES = 160
 #: Default epochs of the ``cpu`` preset here (the preset's own is 150, the lr halvings are
-#: scaled with it): chosen so that a default run finishes in ≤ 10 min on the 2-core CPU.
+#: scaled with it): chosen so that a default run finishes in ≤ 10 min on the 2-core CPU
+#: (measured: the 10 runs of ``embedding_ablation`` in 8.6 min on the shared machine; the best
+#: checkpoint is still near the last epoch, so ``--epochs 150`` is better where time allows).
 DEFAULT_CPU_EPOCHS = 60
 
 
