@@ -20,7 +20,8 @@ task scores. (d) The report says whether the paper's ordering of the four forms 
 Default (by measurement, see ``docs/results/embedding_ablation.md``): driller and cat, 160
 synthetic images each (80 train of which 13 validate, 80 test), the ``cpu`` preset's network at
 60 epochs (``experiments._regressor.DEFAULT_CPU_EPOCHS``), 4000 pairs: 8 min 35 s wall on the
-2-core CPU shared with other jobs (load average 7–10), data already generated. Resumable: finished runs (``runs/``), units (``units/``) and the pair study are reused.
+2-core CPU shared with other jobs (load average 7–10), data already generated. Resumable:
+finished runs (``runs/``), units (``units/``) and the pair study are reused.
 """
 
 from __future__ import annotations

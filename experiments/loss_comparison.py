@@ -15,8 +15,9 @@ The training and evaluation code is ``experiments._regressor``, shared with
 
 Default (by measurement, see ``docs/results/loss_comparison.md``): driller and cat, 160 synthetic
 images each (80 train of which 13 validate, 80 test), the ``cpu`` preset's network at 60 epochs:
-4 min 10 s wall on the 2-core CPU shared with other jobs. Writes ``results.json``, ``report.md`` and ``iou.png`` (cumulative
-1 − IoU per object and loss). Resumable: finished runs and units are reused.
+4 min 10 s wall on the 2-core CPU shared with other jobs. Writes ``results.json``,
+``report.md`` and ``iou.png`` (cumulative 1 − IoU per object and loss). Resumable: finished
+runs and units are reused.
 """
 
 from __future__ import annotations
