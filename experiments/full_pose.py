@@ -19,7 +19,8 @@ distance: the paper's test 3 went to 8 m, this one to ~5 m.
 
 **Scene model.** One ellipsoid per object instance, reconstructed (``build_scene_model``) from
 the ellipses inscribed in its visible boxes in ``--recon-views`` = 3 training views (the most
-spread camera centres among views where ≥ 90 % of it is visible).
+spread camera centres among views where ≥ 90 % of it is visible, or among the most visible
+quarter of its views if it is never seen whole).
 
 **Networks.** One regressor per instance (the paper's choice; each of the three chairs has its
 own), trained on its training crops (visible ≥ 50 %) labelled by projecting its ellipsoid,
@@ -206,7 +207,9 @@ def _room_setup(args, out: Path) -> Setup:
             for f, o in hits
         ]  # fmt: skip
         # Reconstruction views: well-spread cameras among those that see ≥ 90 % of the object.
-        full = [(f, o) for f, o in hits if o.visib_fract >= 0.9] or hits
+        full = [(f, o) for f, o in hits if o.visib_fract >= 0.9]
+        if len(full) < 3:  # never seen whole: the most visible quarter of its views
+            full = sorted(hits, key=lambda h: -h[1].visib_fract)[: max(3, len(hits) // 4)]
         if len(full) < 3:
             raise SystemExit(
                 f"object {i} ({by_id(category[i])}): visible in {len(hits)} training views, "

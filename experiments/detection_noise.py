@@ -1,0 +1,344 @@
+"""Robustness to detection noise (the paper's Sec. 5.6 figure): camera position from one object
+with noisy boxes, predicted vs inscribed ellipses.
+
+    python -m experiments.detection_noise                       # synthetic LINEMOD-like default
+    python -m experiments.detection_noise --data /work/main/data/synth_linemod \\
+        --networks /work/main/results/linemod_position/runs     # reuse trained networks
+    python -m experiments.detection_noise --noise 0 5 10 20 --objects driller cat duck
+
+The single-object setting of ``experiments.linemod_position`` (same frames, same 50/50 split,
+same ellipsoid reconstruction from 3 spread training views, same networks): on the test images
+each box corner coordinate is shifted by U(−h, h) px, the half-range ``h`` of the paper's
+figure, for each ``h`` of ``--noise`` (the same unit draws scaled by ``h``, so the levels are
+nested); the ellipse is predicted from the crop of the *perturbed* box, or inscribed in it,
+and the camera position computed by P1E from the true orientation perturbed by U(−2°, 2°) per
+Euler angle (the same rotations at every level). Reported per object and level: median
+position error, ADD-10 %, and the mean IoU of the ellipse with the projected ellipsoid.
+
+Networks: ``--networks DIR`` reuses ``DIR/<object>/best`` where present (e.g. the runs of
+``experiments.linemod_position``; they are only valid with the data they were trained on, so
+pass that data with ``--data``); otherwise each object's network is trained into
+``--out/runs/<object>`` with ``--preset`` (``cpu``: 150 epochs, ~1 min per object here).
+Default: objects driller and cat, 160 synthetic images each (measured: ≤ 10 min on the
+2-core CPU from a fresh clone, rendering and training included). Writes ``results.json``,
+``report.md`` and ``noise.png`` to ``--out``; resumable (finished objects are cached in
+``--out/objects``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from jaxell.io import write_json_atomic, write_text_atomic
+
+DEFAULT_OBJECTS = ("driller", "cat")
+DEFAULT_DATA = Path("data/synth_linemod")
+DEFAULT_IMAGES = 160
+DEFAULT_NOISE = (0.0, 2.0, 4.0, 8.0, 16.0)
+METRICS = ("median_position_error_m", "add_10", "mean_iou")
+METHODS = ("predicted", "inscribed")
+
+
+def _parser():
+    p = argparse.ArgumentParser(
+        prog="python -m experiments.detection_noise", description=__doc__.split("\n\n")[0]
+    )
+    p.add_argument("--data", type=Path, help="BOP LINEMOD(-like) root (default: generate one)")
+    p.add_argument(
+        "--synth", type=Path, default=DEFAULT_DATA, help="where the synthetic dataset is written"
+    )
+    p.add_argument("--split", default="test")
+    p.add_argument("--objects", nargs="+", help=f"names (default {' '.join(DEFAULT_OBJECTS)})")
+    p.add_argument("--images", type=int, default=DEFAULT_IMAGES, help="synthetic images/object")
+    p.add_argument("--scale", type=float, default=1.0, help="synthetic image scale")
+    p.add_argument(
+        "--noise", type=float, nargs="+", default=list(DEFAULT_NOISE), help="half-ranges (px)"
+    )
+    p.add_argument("--networks", type=Path, help="folder of trained runs <object>/best to reuse")
+    p.add_argument("--preset", choices=["cpu", "paper"], default="cpu")
+    p.add_argument("--epochs", type=int, help="override the preset's epochs")
+    p.add_argument("--batch-size", type=int, help="override the preset's batch size")
+    p.add_argument("--noise-deg", type=float, default=2.0, help="orientation noise per Euler angle")
+    p.add_argument("--out", type=Path, default=Path("results/detection_noise"))
+    p.add_argument("--seed", type=int, default=0)
+    return p
+
+
+def _check(args, p):
+    if any(h < 0 or not np.isfinite(h) for h in args.noise):
+        p.error(f"--noise: half-ranges must be finite and >= 0, got {args.noise}")
+    if args.images < 10:
+        p.error(f"--images must be >= 10, got {args.images}")
+    if not 0 < args.scale <= 2:
+        p.error(f"--scale must be in (0, 2], got {args.scale}")
+    if args.epochs is not None and args.epochs < 1:
+        p.error(f"--epochs must be >= 1, got {args.epochs}")
+    if args.batch_size is not None and args.batch_size < 1:
+        p.error(f"--batch-size must be >= 1, got {args.batch_size}")
+    if args.noise_deg < 0:
+        p.error(f"--noise-deg must be >= 0, got {args.noise_deg}")
+    if args.networks is not None and not args.networks.is_dir():
+        p.error(f"--networks: not a folder: {args.networks}")
+    if args.data is not None and not args.data.is_dir():
+        p.error(f"--data: not a folder: {args.data}")
+
+
+def perturb_boxes(boxes: np.ndarray, unit: np.ndarray, h: float, width: int, height: int):
+    """``boxes (N, 4)`` xyxy with every coordinate moved by ``h · unit`` (``unit`` in [−1, 1]),
+    clipped to the image and kept at least 2 px wide and high."""
+    b = boxes + h * unit
+    b[:, [0, 2]] = np.clip(b[:, [0, 2]], -0.5, width - 0.5)
+    b[:, [1, 3]] = np.clip(b[:, [1, 3]], -0.5, height - 0.5)
+    for lo, hi, limit in ((0, 2, width - 0.5), (1, 3, height - 0.5)):
+        small = b[:, hi] - b[:, lo] < 2
+        mid = np.clip(0.5 * (b[small, lo] + b[small, hi]), 0.5, limit - 1.0)
+        b[small, lo], b[small, hi] = mid - 1, mid + 1
+    return b
+
+
+def _predict(net, images, boxes):
+    """Predicted ellipses (N,) in pixels: one crop per (image, box), one network call."""
+    from jaxell.nn.crops import crop_images, from_crop
+
+    e = net(crop_images(images, boxes, net.config.input_size))
+    return from_crop(e, boxes)
+
+
+def _network(root, split, obj_id, name, args, out, train_f, labels_tr):
+    """The object's network: reused from ``--networks`` when there, else trained (cached)."""
+    from jaxell.nn.predict import load_network
+    from jaxell.nn.train import TRAIN_PRESETS, train
+    from jaxell.workflow import ellipse_data
+
+    if args.networks is not None and (args.networks / name / "best" / "train.json").is_file():
+        return load_network(args.networks / name / "best"), str(args.networks / name / "best")
+    run = out / "runs" / name
+    data = ellipse_data(train_f, labels_tr)
+    # A sixth of the training images validates (best checkpoint), as linemod_position does.
+    rng = np.random.default_rng(args.seed)
+    val_idx = np.sort(rng.permutation(len(data))[: max(4, len(data) // 6)])
+    fit_idx = np.setdiff1d(np.arange(len(data)), val_idx)
+    cfg = dataclasses.replace(TRAIN_PRESETS[args.preset], seed=args.seed)
+    if args.epochs:
+        cfg = dataclasses.replace(cfg, epochs=args.epochs)
+    if args.batch_size:
+        cfg = dataclasses.replace(cfg, batch_size=args.batch_size)
+    if len(fit_idx) < cfg.batch_size:
+        raise SystemExit(f"object {name}: {len(fit_idx)} training images < batch size")
+    train(data.subset(fit_idx), data.subset(val_idx), cfg, run, progress=False)
+    return load_network(run / "best"), str(run / "best")
+
+
+def run_object(root: Path, split: str, obj_id: int, name: str, args, out: Path) -> dict:
+    """One object at every noise level; cached in ``out/objects/<name>.json``."""
+    from jaxell.data import BopDataset
+    from jaxell.data._files import read_image
+    from jaxell.data.bop import model_points, models_info
+    from jaxell.geometry import ellipse_from_box
+    from jaxell.workflow import (
+        euler_noise,
+        evaluate_positions,
+        object_frames,
+        project_labels,
+        reconstruct_from_boxes,
+        split_frames,
+        spread_views,
+        summarise_positions,
+    )
+
+    cache = out / "objects" / f"{name}.json"
+    key = {"noise": list(args.noise), "networks": str(args.networks), "seed": args.seed}
+    if cache.is_file():
+        got = json.loads(cache.read_text())
+        if got.get("key") == key:
+            return got
+    t0 = time.perf_counter()
+    # The procedure of experiments.linemod_position, step for step (same split, same
+    # ellipsoid), so that its trained networks apply.
+    ds = (
+        BopDataset(root, split, scenes=[obj_id])
+        if (root / split / f"{obj_id:06d}").is_dir()
+        else BopDataset(root, split)
+    )
+    frames = object_frames(ds, obj_id)
+    if len(frames) < 10:
+        raise SystemExit(f"object {name} ({obj_id}): only {len(frames)} usable frames in {root}")
+    tr, te = split_frames(len(frames), args.seed)
+    train_f = [frames[i] for i in tr]
+    test_f = [frames[i] for i in te]
+    ellipsoid = reconstruct_from_boxes([train_f[i] for i in spread_views(train_f, 3)])
+    labels_tr, ok_tr = project_labels(ellipsoid, train_f)
+    labels_te, ok_te = project_labels(ellipsoid, test_f)
+    train_f = [f for f, k in zip(train_f, ok_tr, strict=True) if k]
+    net, net_path = _network(root, split, obj_id, name, args, out, train_f, labels_tr[ok_tr])
+    t_net = time.perf_counter() - t0
+    keep = np.asarray(ok_te)
+    test_f = [f for f, k in zip(test_f, keep, strict=True) if k]
+    labels_te = labels_te[keep]
+    images = [read_image(f.image_path)[..., :3] for f in test_f]
+    h, w = images[0].shape[:2]
+    boxes = np.stack([f.box for f in test_f])
+    rng = np.random.default_rng([args.seed, obj_id, 7])
+    unit = rng.uniform(-1.0, 1.0, boxes.shape)
+    R_noisy = euler_noise(np.random.default_rng([args.seed, obj_id]), len(test_f), args.noise_deg)
+    R_noisy = R_noisy @ np.stack([f.R for f in test_f])
+    pts = model_points(root, obj_id)
+    if len(pts) > 2000:
+        pts = pts[np.random.default_rng(0).choice(len(pts), 2000, replace=False)]
+    diameter = models_info(root)[obj_id].diameter
+    levels = []
+    for half in args.noise:
+        noisy = perturb_boxes(boxes, unit, half, w, h)
+        ells = {"predicted": _predict(net, images, noisy), "inscribed": ellipse_from_box(noisy)}
+        row = {"half_range_px": half, "mean_box_shift_px": float(np.abs(noisy - boxes).mean())}
+        for method, ell in ells.items():
+            r = evaluate_positions(ell, ellipsoid, test_f, R_noisy, pts, labels_te)
+            s = summarise_positions(r, diameter)
+            row[method] = {k: s[k] for k in METRICS}
+        levels.append(row)
+    entry = {
+        "key": key,
+        "obj_id": obj_id,
+        "name": name,
+        "test_images": len(test_f),
+        "diameter_m": diameter,
+        "test_images_files": [f.image_path.name for f in test_f],
+        "ellipsoid": {
+            "center": np.asarray(ellipsoid.center).tolist(),
+            "axes": np.asarray(ellipsoid.axes).tolist(),
+            "rotation": np.asarray(ellipsoid.rotation).tolist(),
+        },
+        "network": net_path,
+        "network_seconds": t_net,
+        "levels": levels,
+        "seconds": time.perf_counter() - t0,
+    }
+    write_json_atomic(cache, entry)
+    return entry
+
+
+def noise_plot(per_obj: dict, path: Path, title: str) -> None:
+    """Median position error and ADD-10 % against the noise half-range, per object × method."""
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from jaxell.io import write_bytes_atomic
+
+    fig, axs = plt.subplots(1, 2, figsize=(8.0, 3.4), dpi=100)
+    styles = {"predicted": "-", "inscribed": "--"}
+    for k, (name, e) in enumerate(per_obj.items()):
+        x = [lv["half_range_px"] for lv in e["levels"]]
+        for m in METHODS:
+            pe = [100 * lv[m]["median_position_error_m"] for lv in e["levels"]]
+            ad = [100 * lv[m]["add_10"] for lv in e["levels"]]
+            kw = dict(ls=styles[m], marker="o", ms=3, color=f"C{k}", label=f"{name}, {m}")
+            axs[0].plot(x, pe, **kw)
+            axs[1].plot(x, ad, **kw)
+    axs[0].set_ylabel("median position error (cm)")
+    axs[1].set_ylabel("ADD-10 % (% of test images)")
+    for ax in axs:
+        ax.set_xlabel("box corner shift half-range (px)")
+        ax.grid(alpha=0.3)
+    axs[1].set_ylim(0, 100)
+    axs[1].legend(fontsize=7)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    write_bytes_atomic(path, buf.getvalue())
+
+
+def _resolve(root: Path, requested) -> list[tuple[int, str]]:
+    from jaxell.data.bop import models_info
+    from jaxell.data.synth.objects import LINEMOD_NAMES, library
+
+    known = set(models_info(root))
+    out = []
+    for r in requested:
+        if str(r).isdigit():
+            out.append((int(r), f"obj_{int(r):02d}"))
+        elif r in LINEMOD_NAMES:
+            out.append((library([r])[r].obj_id, r))
+        else:
+            raise SystemExit(f"--objects: unknown object {r!r}; known: {list(LINEMOD_NAMES)}")
+        if out[-1][0] not in known:
+            raise SystemExit(f"--objects: object {r!r} is not in {root}/models")
+    return out
+
+
+def main(argv=None) -> dict:
+    p = _parser()
+    args = p.parse_args(argv)
+    _check(args, p)
+    t0 = time.perf_counter()
+    out = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    names = list(args.objects or DEFAULT_OBJECTS)
+    synthetic = args.data is None
+    root = args.synth if synthetic else args.data
+    if synthetic:
+        from jaxell.data.synth import generate
+
+        generate(
+            "linemod", root, objects=names, images=args.images, seed=args.seed,
+            split=args.split, scale=args.scale,
+        )  # fmt: skip
+    from tqdm import tqdm
+
+    per_obj = {}
+    for obj_id, name in tqdm(_resolve(root, names), desc="objects", unit="obj"):
+        per_obj[name] = run_object(root, args.split, obj_id, name, args, out)
+    noise_plot(
+        per_obj,
+        out / "noise.png",
+        f"P1E, ±{args.noise_deg:g}° orientation noise, box corners shifted by U(−h, h)",
+    )
+    seconds = time.perf_counter() - t0
+    results = {
+        "objects": per_obj,
+        "noise_half_ranges_px": list(args.noise),
+        "seconds": seconds,
+        "preset": args.preset,
+        "synthetic": synthetic,
+    }
+    write_json_atomic(out / "results.json", results)
+    lines = [
+        "# Robustness to detection noise (camera position from one object)",
+        "",
+        f"Data: {'synthetic LINEMOD-like (jaxell.data.synth)' if synthetic else root}; "
+        f"box corners shifted by U(−h, h) px; P1E with U(−{args.noise_deg:g}°, "
+        f"{args.noise_deg:g}°) orientation noise; {seconds / 60:.1f} min.",
+        "",
+        "| object | h (px) | pred. median pos. err. (m) | insc. median pos. err. (m) "
+        "| pred. ADD-10 % | insc. ADD-10 % | pred. IoU | insc. IoU |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for name, e in per_obj.items():
+        for lv in e["levels"]:
+            pr, ins = lv["predicted"], lv["inscribed"]
+            lines.append(
+                f"| {name} | {lv['half_range_px']:g} | {pr['median_position_error_m']:.3f} "
+                f"| {ins['median_position_error_m']:.3f} | {pr['add_10']:.3f} "
+                f"| {ins['add_10']:.3f} | {pr['mean_iou']:.3f} | {ins['mean_iou']:.3f} |"
+            )
+    lines += ["", "Networks: " + "; ".join(f"{n}: {e['network']}" for n, e in per_obj.items())]
+    lines += ["", "![error vs noise](noise.png)", ""]
+    write_text_atomic(out / "report.md", "\n".join(lines))
+    print("\n".join(lines[:-3]))
+    print(f"wrote {out}/results.json, report.md and noise.png in {seconds / 60:.1f} min")
+    return results
+
+
+if __name__ == "__main__":
+    main()
