@@ -13,7 +13,8 @@ figure, for each ``h`` of ``--noise`` (the same unit draws scaled by ``h``, so t
 nested); the ellipse is predicted from the crop of the *perturbed* box, or inscribed in it,
 and the camera position computed by P1E from the true orientation perturbed by U(−2°, 2°) per
 Euler angle (the same rotations at every level). Reported per object and level: median
-position error, ADD-10 %, and the mean IoU of the ellipse with the projected ellipsoid.
+position error (a frame where P1E has no solution counts as infinite), ADD-10 %, the mean IoU
+of the ellipse with the projected ellipsoid, and the fraction of frames P1E solved.
 
 Networks: ``--networks DIR`` reuses ``DIR/<object>/best`` where present (e.g. the runs of
 ``experiments.linemod_position``; they are only valid with the data they were trained on, so
@@ -153,7 +154,7 @@ def run_object(root: Path, split: str, obj_id: int, name: str, args, out: Path) 
     )
 
     cache = out / "objects" / f"{name}.json"
-    key = {"noise": list(args.noise), "networks": str(args.networks), "seed": args.seed}
+    key = {"noise": list(args.noise), "networks": str(args.networks), "seed": args.seed, "v": 2}
     if cache.is_file():
         got = json.loads(cache.read_text())
         if got.get("key") == key:
@@ -200,7 +201,9 @@ def run_object(root: Path, split: str, obj_id: int, name: str, args, out: Path) 
         for method, ell in ells.items():
             r = evaluate_positions(ell, ellipsoid, test_f, R_noisy, pts, labels_te)
             s = summarise_positions(r, diameter)
-            row[method] = {k: s[k] for k in METRICS}
+            # Strict JSON: a median that is infinite (P1E failed on over half the frames) is null.
+            row[method] = {k: (s[k] if np.isfinite(s[k]) else None) for k in METRICS}
+            row[method]["p1e_solved"] = float(np.mean(r.valid))
         levels.append(row)
     entry = {
         "key": key,
@@ -234,23 +237,30 @@ def noise_plot(per_obj: dict, path: Path, title: str) -> None:
 
     from jaxell.io import write_bytes_atomic
 
-    fig, axs = plt.subplots(1, 2, figsize=(8.0, 3.4), dpi=100)
+    fig, axs = plt.subplots(1, 3, figsize=(11.0, 3.4), dpi=100)
     styles = {"predicted": "-", "inscribed": "--"}
     for k, (name, e) in enumerate(per_obj.items()):
         x = [lv["half_range_px"] for lv in e["levels"]]
         for m in METHODS:
-            pe = [100 * lv[m]["median_position_error_m"] for lv in e["levels"]]
+            med = [lv[m]["median_position_error_m"] for lv in e["levels"]]
+            # An infinite median (P1E failed on over half the frames) is left out of the curve.
+            pe = [np.nan if v is None else 100 * v for v in med]
             ad = [100 * lv[m]["add_10"] for lv in e["levels"]]
-            kw = dict(ls=styles[m], marker="o", ms=3, color=f"C{k}", label=f"{name}, {m}")
+            ok = [100 * lv[m]["p1e_solved"] for lv in e["levels"]]
+            label = f"{name}, {m}" + (" (median ∞ at some h)" if None in med else "")
+            kw = dict(ls=styles[m], marker="o", ms=3, color=f"C{k}", label=label)
             axs[0].plot(x, pe, **kw)
             axs[1].plot(x, ad, **kw)
+            axs[2].plot(x, ok, **kw)
     axs[0].set_ylabel("median position error (cm)")
     axs[1].set_ylabel("ADD-10 % (% of test images)")
+    axs[2].set_ylabel("P1E solved (% of test images)")
     for ax in axs:
         ax.set_xlabel("box corner shift half-range (px)")
         ax.grid(alpha=0.3)
     axs[1].set_ylim(0, 100)
-    axs[1].legend(fontsize=7)
+    axs[2].set_ylim(0, 105)
+    axs[2].legend(fontsize=7)
     fig.suptitle(title, fontsize=9)
     fig.tight_layout()
     buf = io.BytesIO()
@@ -321,17 +331,25 @@ def main(argv=None) -> dict:
         f"{args.noise_deg:g}°) orientation noise; {seconds / 60:.1f} min.",
         "",
         "| object | h (px) | pred. median pos. err. (m) | insc. median pos. err. (m) "
-        "| pred. ADD-10 % | insc. ADD-10 % | pred. IoU | insc. IoU |",
-        "|---|---|---|---|---|---|---|---|",
+        "| pred. ADD-10 % | insc. ADD-10 % | pred. IoU | insc. IoU | pred. P1E solved "
+        "| insc. P1E solved |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
+    med = lambda v: "∞" if v is None else f"{v:.3f}"
     for name, e in per_obj.items():
         for lv in e["levels"]:
             pr, ins = lv["predicted"], lv["inscribed"]
             lines.append(
-                f"| {name} | {lv['half_range_px']:g} | {pr['median_position_error_m']:.3f} "
-                f"| {ins['median_position_error_m']:.3f} | {pr['add_10']:.3f} "
-                f"| {ins['add_10']:.3f} | {pr['mean_iou']:.3f} | {ins['mean_iou']:.3f} |"
+                f"| {name} | {lv['half_range_px']:g} | {med(pr['median_position_error_m'])} "
+                f"| {med(ins['median_position_error_m'])} | {pr['add_10']:.3f} "
+                f"| {ins['add_10']:.3f} | {pr['mean_iou']:.3f} | {ins['mean_iou']:.3f} "
+                f"| {pr['p1e_solved']:.2f} | {ins['p1e_solved']:.2f} |"
             )
+    lines += [
+        "",
+        "A frame where P1E finds no position counts as an infinite error; ∞: it failed on more "
+        "than half of the test images.",
+    ]
     lines += ["", "Networks: " + "; ".join(f"{n}: {e['network']}" for n, e in per_obj.items())]
     lines += ["", "![error vs noise](noise.png)", ""]
     write_text_atomic(out / "report.md", "\n".join(lines))

@@ -35,11 +35,14 @@ positives per frame are added (uniform centre in the image, side 20–150 px, a 
 of the scene, score 0.5). They are written to ``detections.json`` (the ``load_detections``
 format, xyxy), and ``--detections PATH`` reads such a file instead (``--bbox-format``).
 
-**Localisation.** ``jaxell.pose.ransac.localize`` on each test frame, (a) with the ellipses
-predicted by every candidate instance's network from the detection's crop, (b) with the
-ellipses inscribed in the boxes. Reported: median position / orientation errors, the fraction
-valid (< 20 cm and < 20°; a frame without a pose counts as invalid), per group, ms per frame
-(prediction and localisation separately; medians exclude compilation), training time.
+**Localisation.** ``jaxell.pose.ransac`` (RANSAC over P3P hypotheses, ``--budget`` minimal
+sets; no refinement, as in the paper, unless ``--refine``): frames with ≥ 3 detections in one
+``localize_batch`` call (run twice, the second timed: compilation excluded), the others with
+``localize`` (P2E for two detections). (a) With the ellipses predicted by every candidate
+instance's network from the detection's crop, (b) with the ellipses inscribed in the boxes.
+Reported: median position / orientation errors, the fraction valid (< 20 cm and < 20°; a frame
+without a pose counts as invalid and as an infinite error), per group, ms per frame
+(prediction and localisation separately), training time.
 Writes ``results.json``, ``report.md``, ``frame_errors.png``, ``scene_model.json`` and
 ``detections.json`` to ``--out``; resumable (finished networks and localisations are reused).
 """
@@ -85,6 +88,7 @@ def _parser():
     p.add_argument("--fp", type=float, default=0.3, help="mean false positives per frame")
     p.add_argument("--min-visib", type=float, default=0.3, help="visible fraction detected")
     p.add_argument("--budget", type=int, default=1024, help="RANSAC minimal sets per frame")
+    p.add_argument("--refine", action="store_true", help="refine the best pose (not in paper)")
     p.add_argument("--max-test", type=int, help="use at most this many test frames")
     p.add_argument("--out", type=Path, default=Path("results/full_pose"))
     p.add_argument("--seed", type=int, default=0)
@@ -429,17 +433,22 @@ def predicted_ellipses(image, dets, scene, nets):
 # ----------------------------------------------------------------------------- localisation
 
 
-def localize_frames(setup: Setup, dets, nets, args, method: str) -> list[dict]:
-    """Per test frame: pose errors, validity and timings for one method."""
+def localize_frames(setup: Setup, dets, nets, args, method: str) -> tuple[list[dict], dict]:
+    """Per test frame: pose errors, validity and timings for one method.
+
+    Frames with ≥ 3 usable detections (and the same K) are localised in one ``localize_batch``
+    call, run twice: the first compiles, the second is timed (its time shared by the frames);
+    the others one by one with ``localize``.
+    """
     from tqdm import tqdm
 
     from jaxell.data._files import read_image
     from jaxell.detections import Detections
     from jaxell.metrics import position_error, rotation_error_deg
-    from jaxell.pose.ransac import LocalizeConfig, localize
+    from jaxell.pose.ransac import LocalizeConfig, localize, localize_batch
 
-    config = LocalizeConfig(budget=args.budget, seed=args.seed)
-    rows = []
+    config = LocalizeConfig(budget=args.budget, seed=args.seed, refine=args.refine)
+    inputs, predict_ms = [], []
     for f, d in tqdm(list(zip(setup.test, dets, strict=True)), desc=method, unit="frame"):
         t0 = time.perf_counter()
         if method == "predicted" and len(d):
@@ -448,9 +457,35 @@ def localize_frames(setup: Setup, dets, nets, args, method: str) -> list[dict]:
             d = Detections(
                 d.boxes, d.categories, d.scores, predicted_ellipses(im, d, setup.scene, nets)
             )
+        predict_ms.append(1000 * (time.perf_counter() - t0))
+        inputs.append(d)
+    n = len(inputs)
+    K0 = setup.test[0].K if n else None
+    batched = [
+        i
+        for i, d in enumerate(inputs)
+        if np.isin(d.categories, setup.scene.category_ids).sum() >= 3
+        and np.array_equal(setup.test[i].K, K0)
+    ]
+    locs, loc_ms = [None] * n, [0.0] * n
+    timing = {"batched_frames": len(batched), "batch_first_call_s": 0.0, "batch_call_s": 0.0}
+    if batched:
+        frames = [inputs[i] for i in batched]
+        t0 = time.perf_counter()
+        localize_batch(frames, setup.scene, K0, config=config)
         t1 = time.perf_counter()
-        loc = localize(d, setup.scene, f.K, config=config)
+        out = localize_batch(frames, setup.scene, K0, config=config)
         t2 = time.perf_counter()
+        timing.update(batch_first_call_s=t1 - t0, batch_call_s=t2 - t1)
+        for i, loc in zip(batched, out, strict=True):
+            locs[i], loc_ms[i] = loc, 1000 * (t2 - t1) / len(batched)
+    for i in range(n):
+        if locs[i] is None:
+            t0 = time.perf_counter()
+            locs[i] = localize(inputs[i], setup.scene, setup.test[i].K, config=config)
+            loc_ms[i] = 1000 * (time.perf_counter() - t0)
+    rows = []
+    for f, d, loc, pm, lm in zip(setup.test, inputs, locs, predict_ms, loc_ms, strict=True):
         pe = float(position_error(loc.R, loc.t, f.R, f.t)) if loc.ok else None
         re = float(rotation_error_deg(loc.R, f.R)) if loc.ok else None
         rows.append(
@@ -466,11 +501,11 @@ def localize_frames(setup: Setup, dets, nets, args, method: str) -> list[dict]:
                 "valid": bool(loc.ok and pe < VALID_M and re < VALID_DEG),
                 "R": loc.R.tolist() if loc.ok else None,
                 "t": loc.t.tolist() if loc.ok else None,
-                "predict_ms": 1000 * (t1 - t0),
-                "localize_ms": 1000 * (t2 - t1),
+                "predict_ms": pm,
+                "localize_ms": lm,
             }
         )
-    return rows
+    return rows, timing
 
 
 def summarise(rows: list[dict]) -> dict:
@@ -487,7 +522,8 @@ def summarise(rows: list[dict]) -> dict:
         "median_position_error_m": med(pe),
         "median_rotation_error_deg": med(re),
         "valid_20cm_20deg": float(np.mean([r["valid"] for r in rows])),
-        # The first calls of each shape compile; the median is the steady state.
+        # Batched frames share one timed call (compiled before); single frames include
+        # their compilation, which the median mostly excludes.
         "localize_ms_median": float(np.median([r["localize_ms"] for r in rows])),
         "localize_ms_mean": float(np.mean([r["localize_ms"] for r in rows])),
         "predict_ms_median": float(np.median([r["predict_ms"] for r in rows])),
@@ -586,17 +622,23 @@ def main(argv=None) -> dict:
     t_train = time.perf_counter()
     nets, records = train_networks(setup, args, out)
     t_train = time.perf_counter() - t_train
-    per_method = {}
+    per_method, timings = {}, {}
     for method in METHODS:
         cache = out / f"localization_{method}.json"
-        key = {"detections": _detections_json(setup.test, dets), "budget": args.budget}
+        key = {
+            "detections": _detections_json(setup.test, dets),
+            "budget": args.budget,
+            "refine": args.refine,
+        }
         if cache.is_file():
             got = json.loads(cache.read_text())
             if got.get("key") == key:
-                per_method[method] = got["frames"]
+                per_method[method], timings[method] = got["frames"], got["timing"]
                 continue
-        per_method[method] = localize_frames(setup, dets, nets, args, method)
-        write_json_atomic(cache, {"key": key, "frames": per_method[method]})
+        per_method[method], timings[method] = localize_frames(setup, dets, nets, args, method)
+        write_json_atomic(
+            cache, {"key": key, "frames": per_method[method], "timing": timings[method]}
+        )
     groups = sorted({f.group for f in setup.test})
     summary = {"all": {m: summarise(r) for m, r in per_method.items()}}
     if len(groups) > 1:
@@ -614,6 +656,7 @@ def main(argv=None) -> dict:
         "networks": records,
         "detections": source,
         "summary": summary,
+        "localize_timing": timings,
         "train_seconds_total": train_s,
         "train_seconds_this_run": t_train,
         "seconds": seconds,
@@ -633,6 +676,12 @@ def main(argv=None) -> dict:
         "",
         f"Training: {len(records)} networks, {train_s:.0f} s in all "
         f"(mean best validation IoU {np.mean(iou) if iou else float('nan'):.3f}).",
+        "",
+        *(
+            f"Localisation ({m}): {t['batched_frames']} frames in one batched call, "
+            f"{t['batch_call_s']:.2f} s ({t['batch_first_call_s']:.1f} s with compilation)."
+            for m, t in timings.items()
+        ),
         "",
         "![per-frame errors](frame_errors.png)",
         "",

@@ -29,7 +29,7 @@ def test_files_and_schema(run):
     assert 0.0 < levels[1]["mean_box_shift_px"] <= 8.0
     for lv in levels:
         for m in detection_noise.METHODS:
-            assert set(lv[m]) == set(detection_noise.METRICS)
+            assert set(lv[m]) == {*detection_noise.METRICS, "p1e_solved"}
             assert 0.0 <= lv[m]["add_10"] <= 1.0
 
 

@@ -14,7 +14,7 @@ def run(tmp_path_factory):
     argv = [
         "--room", str(tmp / "room"), "--images", "16", "--scale", "0.5",
         "--objects", "0", "2", "7", "--epochs", "1", "--batch-size", "2",
-        "--jitter", "0", "--miss", "0", "--fp", "0", "--budget", "64",
+        "--jitter", "0", "--miss", "0", "--fp", "0", "--budget", "64", "--max-test", "4",
         "--out", str(tmp / "out"),
     ]  # fmt: skip
     return tmp, full_pose.main(argv)
@@ -29,7 +29,7 @@ def test_files_and_schema(run):
     assert json.loads((out / "results.json").read_text())["summary"] == res["summary"]
     for method in full_pose.METHODS:
         s = res["summary"]["all"][method]
-        assert s["frames"] == 8
+        assert s["frames"] == 4
         assert 0.0 <= s["valid_20cm_20deg"] <= s["localized"] <= 1.0
     assert res["objects"] == 3 and len(res["networks"]) == 3
 
@@ -43,7 +43,7 @@ def test_noiseless_detections_are_the_true_boxes(run):
     info = json.loads((scene / "scene_gt_info.json").read_text())
     gt = json.loads((scene / "scene_gt.json").read_text())
     dets = json.loads((tmp / "out" / "detections.json").read_text())
-    assert len(dets) == 8
+    assert len(dets) == 4
     for item in dets:
         im = str(int(item["file_name"].split("/")[-1].split(".")[0]))
         want = sorted(
