@@ -52,6 +52,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import textwrap
 import time
 import zlib
 from pathlib import Path
@@ -561,7 +562,7 @@ def error_plot(per_method: dict, path: Path, title: str) -> None:
         ax.grid(alpha=0.3)
     axs[0].legend(fontsize=8)
     axs[1].set_xlabel("test frame (grey: far group; failures at the top)")
-    axs[0].set_title(title, fontsize=9)
+    axs[0].set_title(title, fontsize=8)
     fig.tight_layout()
     import io
 
@@ -647,7 +648,7 @@ def main(argv=None) -> dict:
                 m: summarise([x for x in r if x["group"] == g]) for m, r in per_method.items()
             }
     title = f"{setup.info['data']}; detections {source}"
-    error_plot(per_method, out / "frame_errors.png", title[:110])
+    error_plot(per_method, out / "frame_errors.png", textwrap.fill(title, 110))
     seconds = time.perf_counter() - t0
     train_s = sum(r["train_seconds"] for r in records.values())
     results = {
