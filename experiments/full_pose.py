@@ -13,9 +13,10 @@ views at 3.65–4.85 m from the scene centre, the loop repeating with fresh jitt
 loop and by distance: the last loop (the last ``min(120, images // 2)`` views) is the test
 trajectory, the loops before it (two, like the paper's three training trajectories) the
 training ones, of which only the *nearer* half is used (horizontal distance to the cameras'
-centroid ≤ its median; ~120 views). Test frames are reported as ``near`` (≤ that median) and
-``far`` (farther than every training view, by up to ~0.6 m). The room's walls bound the
-distance: the paper's test 3 went to 8 m, this one to ~5 m.
+centroid ≤ its median; 120 views). Test frames are reported as ``near`` (≤ that median) and
+``far`` (farther than every training view; default scene: training views at 3.06–3.92 m, test
+views at 3.03–4.77 m, as the report prints). The room's walls bound the distance: the paper's
+test 3 went to 8 m, this one to < 5 m.
 
 **Scene model.** One ellipsoid per object instance, reconstructed (``build_scene_model``) from
 the ellipses inscribed in its visible boxes in ``--recon-views`` = 3 training views (the most
@@ -572,6 +573,19 @@ def error_plot(per_method: dict, path: Path, title: str) -> None:
     write_bytes_atomic(path, buf.getvalue())
 
 
+def _distances(info: dict) -> list[str]:
+    if "distance_threshold_m" not in info:
+        return []
+    a, b = info["train_distance_m"]
+    test = info.get("test_distance_m") or [float("nan")] * 2
+    return [
+        f"Split: {info['train_views']} training views at {a:.2f}–{b:.2f} m, test views at "
+        f"{test[0]:.2f}–{test[1]:.2f} m (horizontal distance to the cameras' centroid; "
+        f"far: > {info['distance_threshold_m']:.2f} m, beyond every training view).",
+        "",
+    ]
+
+
 def _fmt(v, spec):
     return "—" if v is None else format(v, spec)
 
@@ -675,6 +689,7 @@ def main(argv=None) -> dict:
         "",
         *_table(summary),
         "",
+        *_distances(setup.info),
         f"Training: {len(records)} networks, {train_s:.0f} s in all "
         f"(mean best validation IoU {np.mean(iou) if iou else float('nan'):.3f}).",
         "",
