@@ -27,7 +27,8 @@ quarter of its views if it is never seen whole).
 own), trained on its training crops (visible ≥ 50 %) labelled by projecting its ellipsoid,
 preset ``--preset``; the default ``cpu`` preset's 150 epochs are reduced to ``--epochs`` = 40
 (its learning-rate halvings moved in proportion) so that the 8 networks of the default scene
-train in a few minutes on the 2-core CPU (measured, see ``docs/results/full_pose.md``).
+train in a few minutes on the 2-core CPU: the whole default run, rendering included, took
+375 s on the shared CPU (``docs/results/full_pose.md``).
 
 **Detections.** Simulated per test frame (seeded by frame) from the true visible boxes of the
 instances ≥ ``--min-visib`` visible: each box corner coordinate moves by N(0, ``--jitter``²) px,
