@@ -2,8 +2,8 @@
 with noisy boxes, predicted vs inscribed ellipses.
 
     python -m experiments.detection_noise                       # synthetic LINEMOD-like default
-    python -m experiments.detection_noise --data /work/main/data/synth_linemod \\
-        --networks /work/main/results/linemod_position/runs     # reuse trained networks
+    python -m experiments.detection_noise --data data/synth_linemod \\
+        --networks results/linemod_position/runs               # reuse trained networks
     python -m experiments.detection_noise --noise 0 5 10 20 --objects driller cat duck
 
 The single-object setting of ``experiments.linemod_position`` (same frames, same 50/50 split,
