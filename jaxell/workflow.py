@@ -46,6 +46,7 @@ __all__ = [
     "evaluate_positions",
     "summarise_positions",
     "POSITION_METRICS",
+    "umeyama",
 ]
 
 
@@ -222,3 +223,29 @@ def summarise_positions(r: PositionResult, diameter: float) -> dict[str, float]:
     out["median_position_error_m"] = float(np.median(r.position_error))
     out["mean_iou"] = float(np.mean(r.iou))
     return out
+
+
+def umeyama(src, dst, with_scale: bool = True) -> tuple[float, np.ndarray, np.ndarray]:
+    """The similarity ``dst ≈ s R src + t`` minimising the squared error (Umeyama 1991).
+
+    **Arguments:** `src`, `dst`: ``(N, 3)`` corresponding points (N ≥ 3, not all collinear);
+    `with_scale`: False fixes ``s = 1`` (a rigid motion).
+    **Returns:** ``(s, R (3, 3), t (3,))``. Used to bring an SfM reconstruction, defined up to
+    a similarity, into a reference frame from its camera centres. ``ValueError`` on bad shapes
+    or degenerate points.
+    """
+    src = np.asarray(src, np.float64)
+    dst = np.asarray(dst, np.float64)
+    if src.ndim != 2 or src.shape[1] != 3 or src.shape != dst.shape:
+        raise ValueError(f"src and dst must both be (N, 3), got {src.shape} and {dst.shape}")
+    if len(src) < 3 or not (np.all(np.isfinite(src)) and np.all(np.isfinite(dst))):
+        raise ValueError(f"umeyama needs >= 3 finite point pairs, got {len(src)}")
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    a, b = src - mu_s, dst - mu_d
+    U, S, Vt = np.linalg.svd(b.T @ a / len(src))
+    if S[1] <= 1e-12 * max(S[0], 1e-300):
+        raise ValueError("umeyama: the points are (nearly) collinear; the rotation is undefined")
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U) * np.linalg.det(Vt))])
+    R = U @ D @ Vt
+    s = float(np.trace(np.diag(S) @ D) / np.mean(np.sum(a * a, axis=1))) if with_scale else 1.0
+    return s, R, mu_d - s * R @ mu_s
