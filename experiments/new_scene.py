@@ -401,6 +401,36 @@ def _localise(test, scene, K, sim, nets, method: str) -> list[dict]:
     return rows
 
 
+def _ellipse_ious(test, scene, q_t, nets) -> list[float]:
+    """IoU of the ellipse each detection gets for its own instance (predicted by that
+    instance's network, or inscribed in the box) with the projection of the instance's aligned
+    ellipsoid ``q_t`` (truth frame) by the true camera: the quality of the regressor's input to
+    the pose."""
+    from jaxell.data._files import read_image
+    from jaxell.geometry import Ellipse, ellipse_from_box, ellipse_iou, project_ellipsoid
+
+    ious = []
+    index = {int(o): n for n, o in enumerate(scene.object_ids)}
+    for f in test:
+        image = read_image(f.image_path)[..., :3] if nets is not None else None
+        det, objs = _detections(f, scene, nets, image)
+        P = _truth_camera(f).P
+        for d, o in enumerate(objs):
+            n = index.get(o.gt_index)
+            if n is None:
+                continue
+            if det.ellipses is None:
+                e = ellipse_from_box(det.boxes[d])
+            else:
+                same = scene.object_ids[scene.category_ids == scene.category_ids[n]]
+                e = det.ellipses[d, int(np.flatnonzero(same == o.gt_index)[0])]
+            lab, ok = project_ellipsoid(q_t[n], P)
+            if bool(ok):
+                e = Ellipse(*(np.asarray(x) for x in (e.center, e.axes, e.angle)))
+                ious.append(float(ellipse_iou(e, lab)))
+    return ious
+
+
 def _summary(rows: list[dict]) -> dict:
     pe = np.array([r.get("position_error_m", np.inf) for r in rows])
     oe = np.array([r.get("orientation_error_deg", np.inf) for r in rows])
@@ -519,6 +549,10 @@ def main(argv=None) -> dict:
         lap("localise (predicted)")
     write_json_atomic(loc_path, methods)
     summary = {m: _summary(r) for m, r in methods.items()}
+    for m in summary:
+        iou = np.array(_ellipse_ious(test, scene, q_sfm_t, nets if m == "predicted" else None))
+        summary[m]["ellipse_iou_mean"] = float(iou.mean()) if len(iou) else float("nan")
+        summary[m]["ellipse_iou_gt_0.8"] = float(np.mean(iou > 0.8)) if len(iou) else float("nan")
 
     from jaxell.viz import cumulative_plot
 
@@ -603,14 +637,15 @@ def _report(r: dict, args) -> str:
         "## Test poses (truth frame)",
         "",
         "| ellipses | localised | median position (m) | median orientation (°) "
-        "| < 20 cm & 20° | < 10 cm & 10° |",
-        "|---|---|---|---|---|---|",
+        "| < 20 cm & 20° | < 10 cm & 10° | ellipse IoU mean | IoU > 0.8 |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for m, v in r["localisation"].items():
         lines.append(
             f"| {m} | {v['localised']}/{v['images']} | {v['median_position_error_m']:.3f} "
             f"| {v['median_orientation_error_deg']:.2f} | {v['within_20cm_20deg']:.2f} "
-            f"| {v['within_10cm_10deg']:.2f} |"
+            f"| {v['within_10cm_10deg']:.2f} | {v['ellipse_iou_mean']:.3f} "
+            f"| {v['ellipse_iou_gt_0.8']:.2f} |"
         )
     lines += ["", "Wall time per stage (s): " + ", ".join(
         f"{k} {v:.0f}" for k, v in r["stages_s"].items()) + "."]  # fmt: skip

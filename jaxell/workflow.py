@@ -47,6 +47,8 @@ __all__ = [
     "summarise_positions",
     "POSITION_METRICS",
     "umeyama",
+    "train_regressor",
+    "predict_frames",
 ]
 
 
@@ -249,3 +251,33 @@ def umeyama(src, dst, with_scale: bool = True) -> tuple[float, np.ndarray, np.nd
     R = U @ D @ Vt
     s = float(np.trace(np.diag(S) @ D) / np.mean(np.sum(a * a, axis=1))) if with_scale else 1.0
     return s, R, mu_d - s * R @ mu_s
+
+
+def train_regressor(frames: Sequence[ObjectFrame], labels: Ellipse, config, run_dir, seed: int):
+    """One object's regressor trained on ``frames`` with ``labels (N,)`` as the paper does: a
+    sixth of the frames (seeded) validates and picks the best checkpoint. ``config``: a
+    ``jaxell.nn.train.TrainConfig``; the run lives in ``run_dir`` (resumed if there).
+    **Returns:** ``(network of the best checkpoint, TrainResult)``."""
+    from jaxell.nn.predict import load_network
+    from jaxell.nn.train import train
+
+    data = ellipse_data(frames, labels, masks=config.masking == "mask")
+    rng = np.random.default_rng(seed)
+    val_idx = np.sort(rng.permutation(len(data))[: max(4, len(data) // 6)])
+    fit_idx = np.setdiff1d(np.arange(len(data)), val_idx)
+    result = train(data.subset(fit_idx), data.subset(val_idx), config, run_dir, progress=False)
+    return load_network(Path(run_dir) / "best"), result
+
+
+def predict_frames(frames: Sequence[ObjectFrame], network, images=None) -> Ellipse:
+    """The ellipse ``network`` predicts from each frame's box crop, image pixels ``(N,)``.
+    ``images``: the frames' RGB images if already in memory (else read from disk)."""
+    from jaxell.nn.predict import predict_ellipses
+
+    if images is None:
+        images = [read_image(f.image_path)[..., :3] for f in frames]
+    parts = [
+        predict_ellipses(im, f.box[None], network) for im, f in zip(images, frames, strict=True)
+    ]
+    return Ellipse(*(np.concatenate([np.asarray(getattr(p, k))[:, 0] for p in parts])
+                     for k in ("center", "axes", "angle")))  # fmt: skip

@@ -1,0 +1,236 @@
+"""Background masking during training: ``none`` / ``ellipse`` / ``mask``, on seen and unseen
+backgrounds (the paper's Sec. 5.3 study of over-fitting to the training background).
+
+    python -m experiments.background_masks                  # synthetic LINEMOD-like cat
+    python -m experiments.background_masks --object driller --test-images 60
+
+One object's regressor is trained three times on the same training images, with the three
+strategies of ``jaxell.nn`` (``TrainConfig.masking``): ``none`` (the crop as it is),
+``ellipse`` (outside the label ellipse replaced by a random procedural background) and
+``mask`` (outside the object's visible mask replaced). Each network is tested on
+
+- ``same``: the held-out test images of the training scene (same table, wall, clutter, lights);
+- ``unseen``: images of the same object in another synthetic scene — ``jaxell.data.synth``
+  varies the background per scene: a new seed draws another table material (wood, felt,
+  tiles or cloth, in other colours), wall colour, clutter objects and lights. The world frame
+  is the object's model frame in both scenes, so the ellipsoid reconstructed in the training
+  scene labels the unseen images exactly.
+
+Reported per strategy and background: the mean IoU of the predicted ellipse with the projected
+ellipsoid and the fraction with IoU > 0.8, with the inscribed ellipse as a baseline. Default
+run, measured: ``cat``, 160 training-scene images (the data of ``linemod_position``), 80
+unseen-background images, three ``cpu`` trainings of 150 epochs; about 6 min on the 2-core CPU.
+Writes ``results.json``, ``report.md`` and ``crops_<background>.png`` into ``--out``;
+resumable (finished strategies and training runs are reused).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from jaxell.io import write_json_atomic, write_text_atomic
+
+DEFAULT_OBJECT = "cat"
+DEFAULT_DATA = Path("data/synth_linemod")
+DEFAULT_IMAGES = 160
+DEFAULT_TEST_IMAGES = 80
+STRATEGIES = ("none", "ellipse", "mask")
+BACKGROUNDS = ("same", "unseen")
+
+
+def _parser():
+    p = argparse.ArgumentParser(
+        prog="python -m experiments.background_masks", description=__doc__.split("\n\n")[0]
+    )
+    p.add_argument("--data", type=Path, default=DEFAULT_DATA, help="training scene (generated)")
+    p.add_argument("--unseen-data", type=Path, help="unseen-background scene (generated)")
+    p.add_argument("--object", default=DEFAULT_OBJECT, help="a synthetic LINEMOD name")
+    p.add_argument("--images", type=int, default=DEFAULT_IMAGES, help="training-scene images")
+    p.add_argument("--test-images", type=int, default=DEFAULT_TEST_IMAGES, help="unseen images")
+    p.add_argument("--strategies", nargs="+", default=list(STRATEGIES), choices=STRATEGIES)
+    p.add_argument("--preset", choices=["cpu", "paper"], default="cpu")
+    p.add_argument("--epochs", type=int, help="override the preset's epochs")
+    p.add_argument("--out", type=Path, default=Path("results/background_masks"))
+    p.add_argument("--seed", type=int, default=0)
+    return p
+
+
+def _check(args):
+    from jaxell.data.synth import LINEMOD_NAMES
+
+    if args.object not in LINEMOD_NAMES:
+        raise SystemExit(f"--object: unknown object {args.object!r}; known: {list(LINEMOD_NAMES)}")
+    if args.images < 20:
+        raise SystemExit(f"--images must be >= 20, got {args.images}")
+    if args.test_images < 4:
+        raise SystemExit(f"--test-images must be >= 4, got {args.test_images}")
+    if args.epochs is not None and args.epochs < 1:
+        raise SystemExit(f"--epochs must be >= 1, got {args.epochs}")
+
+
+def _frames(root: Path, obj_id: int, n: int):
+    from jaxell.data import BopDataset
+    from jaxell.workflow import object_frames
+
+    return object_frames(BopDataset(root, "test", scenes=[obj_id]), obj_id)[:n]
+
+
+def _iou_stats(pred, labels) -> dict:
+    from jaxell.geometry import ellipse_iou
+
+    iou = np.asarray(ellipse_iou(pred, labels))
+    return {"mean_iou": float(iou.mean()), "iou_gt_0.8": float(np.mean(iou > 0.8)), "n": len(iou)}
+
+
+def run_strategy(masking, train_f, labels_tr, tests, args, out) -> dict:
+    """Train with one masking strategy and test on every background; cached."""
+    from jaxell.nn.train import TRAIN_PRESETS
+    from jaxell.workflow import predict_frames, train_regressor
+
+    cache = out / "strategies" / f"{masking}.json"
+    if cache.is_file():
+        return json.loads(cache.read_text())
+    t0 = time.perf_counter()
+    cfg = dataclasses.replace(TRAIN_PRESETS[args.preset], seed=args.seed, masking=masking)
+    if args.epochs:
+        cfg = dataclasses.replace(
+            cfg, epochs=args.epochs, eval_every=min(cfg.eval_every, args.epochs)
+        )
+    net, result = train_regressor(train_f, labels_tr, cfg, out / "runs" / masking, args.seed)
+    entry = {"masking": masking, "best_val_iou": float(result.best_iou), "backgrounds": {}}
+    for bg, (frames, labels) in tests.items():
+        pred = predict_frames(frames, net)
+        entry["backgrounds"][bg] = _iou_stats(pred, labels)
+        entry["backgrounds"][bg]["predicted"] = {
+            k: np.asarray(getattr(pred, k)).tolist() for k in ("center", "axes", "angle")
+        }
+    entry["seconds"] = time.perf_counter() - t0
+    write_json_atomic(cache, entry)
+    return entry
+
+
+def main(argv=None) -> dict:
+    args = _parser().parse_args(argv)
+    _check(args)
+    t0 = time.perf_counter()
+    out = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    from jaxell.data.synth import generate, library
+    from jaxell.geometry import Ellipse, ellipse_from_box
+    from jaxell.workflow import project_labels, reconstruct_from_boxes, split_frames, spread_views
+
+    name = args.object
+    obj_id = library([name])[name].obj_id
+    unseen_root = args.unseen_data or Path(f"{args.data}_bg{args.seed + 1}")
+    generate("linemod", args.data, objects=[name], images=args.images, seed=args.seed)
+    # Another scene seed: the same object in front of another table, wall, clutter and lights.
+    generate("linemod", unseen_root, objects=[name], images=args.test_images, seed=args.seed + 1)
+    frames = _frames(args.data, obj_id, args.images)
+    unseen = _frames(unseen_root, obj_id, args.test_images)
+    if len(frames) < 10 or len(unseen) < 4:
+        raise SystemExit(f"{name}: too few usable frames ({len(frames)} / {len(unseen)})")
+    tr, te = split_frames(len(frames), args.seed)
+    train_f, test_f = [frames[i] for i in tr], [frames[i] for i in te]
+    q = reconstruct_from_boxes([train_f[i] for i in spread_views(train_f, 3)])
+    tests = {}
+    for bg, fs in (("same", test_f), ("unseen", unseen)):
+        lab, ok = project_labels(q, fs)
+        fs = [f for f, k in zip(fs, ok, strict=True) if k]
+        tests[bg] = (fs, lab[np.asarray(ok)])
+    labels_tr, ok_tr = project_labels(q, train_f)
+    train_f = [f for f, k in zip(train_f, ok_tr, strict=True) if k]
+    labels_tr = labels_tr[np.asarray(ok_tr)]
+
+    from tqdm import tqdm
+
+    rows = {}
+    for m in tqdm(args.strategies, desc="strategies", unit="run"):
+        rows[m] = run_strategy(m, train_f, labels_tr, tests, args, out)
+    inscribed = {}
+    for bg, (fs, lab) in tests.items():
+        inscribed[bg] = _iou_stats(ellipse_from_box(np.stack([f.box for f in fs])), lab)
+
+    from jaxell.data._files import read_image
+    from jaxell.viz import GREEN, RED, crop_grid, save_png
+
+    for bg, (fs, lab) in tests.items():
+        k = min(12, len(fs))
+        images = [read_image(f.image_path)[..., :3] for f in fs[:k]]
+        boxes = np.stack([f.box for f in fs[:k]])
+        drawn = [(lab[:k], RED)]
+        for m, color in zip(args.strategies, (GREEN, (60, 120, 255), (240, 200, 0)), strict=False):
+            p = rows[m]["backgrounds"][bg]["predicted"]
+            drawn.append((Ellipse(*(np.asarray(p[f])[:k] for f in ("center", "axes", "angle"))),
+                          color))  # fmt: skip
+        save_png(out / f"crops_{bg}.png", crop_grid(images, boxes, drawn, size=112))
+
+    seconds = time.perf_counter() - t0
+    results = {
+        "object": name,
+        "obj_id": obj_id,
+        "train_images": len(train_f),
+        "test_images": {bg: len(v[0]) for bg, v in tests.items()},
+        "unseen_data": str(unseen_root),
+        "strategies": {
+            m: {
+                "best_val_iou": e["best_val_iou"],
+                **{bg: {k: v for k, v in s.items() if k != "predicted"}
+                   for bg, s in e["backgrounds"].items()},
+            }
+            for m, e in rows.items()
+        },
+        "inscribed": inscribed,
+        "preset": args.preset,
+        "seconds": seconds,
+    }  # fmt: skip
+    write_json_atomic(out / "results.json", results)
+    report = _report(results, args)
+    write_text_atomic(out / "report.md", report)
+    print(report)
+    print(f"wrote {out}/results.json, report.md and figures in {seconds / 60:.1f} min")
+    return results
+
+
+def _report(r, args) -> str:
+    lines = [
+        "# Background masking during training, on seen and unseen backgrounds",
+        "",
+        f"Object `{r['object']}` (synthetic LINEMOD-like); {r['train_images']} training images; "
+        f"test: {r['test_images']['same']} held-out images of the training scene (same) and "
+        f"{r['test_images']['unseen']} images of another scene (unseen background: seed "
+        f"{args.seed + 1}); preset `{r['preset']}`; {r['seconds'] / 60:.1f} min.",
+        "",
+        "| strategy | val IoU | same: mean IoU | same: IoU > 0.8 | unseen: mean IoU "
+        "| unseen: IoU > 0.8 |",
+        "|---|---|---|---|---|---|",
+    ]
+    for m, e in r["strategies"].items():
+        lines.append(
+            f"| {m} | {e['best_val_iou']:.3f} | {e['same']['mean_iou']:.3f} "
+            f"| {e['same']['iou_gt_0.8']:.3f} | {e['unseen']['mean_iou']:.3f} "
+            f"| {e['unseen']['iou_gt_0.8']:.3f} |"
+        )
+    i = r["inscribed"]
+    lines += [
+        f"| inscribed (no network) | – | {i['same']['mean_iou']:.3f} | "
+        f"{i['same']['iou_gt_0.8']:.3f} | {i['unseen']['mean_iou']:.3f} "
+        f"| {i['unseen']['iou_gt_0.8']:.3f} |",
+        "",
+        "Crops (red: projected ellipsoid; green: `none`, blue: `ellipse`, yellow: `mask`):",
+        "",
+        "![same background](crops_same.png)",
+        "",
+        "![unseen background](crops_unseen.png)",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    main()

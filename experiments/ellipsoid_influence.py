@@ -1,0 +1,323 @@
+"""Does the choice of ellipsoid matter? One object, three ellipsoids, one regressor each.
+
+    python -m experiments.ellipsoid_influence                 # synthetic LINEMOD-like cat
+    python -m experiments.ellipsoid_influence --object driller --scale-pct 30
+
+The paper's claim (Sec. 5.2): the ellipsoid is only a *convention* shared by the scene model
+and the network; any reasonable ellipsoid works, as long as the network is trained to predict
+its projections. Here the setting of ``experiments.linemod_position`` (P1E camera positions
+from one object, orientation perturbed by U(−2°, 2°) per Euler angle) is run with three
+ellipsoids of the same object:
+
+- ``reconstructed``: from the ellipses inscribed in the boxes of 3 well-spread training views;
+- ``scaled``: its semi-axes scaled anisotropically by (1 + p, 1 − p, 1), p = ``--scale-pct``;
+- ``scaled+rotated``: semi-axes × (1 − p, 1 + p, 1) and the ellipsoid turned by
+  ``--rotate-deg`` about the diagonal of its axes (not a symmetry axis of it).
+
+For each, every training image is labelled by projecting *that* ellipsoid, a regressor is
+trained (``--preset``), and the test positions are computed by P1E with that ellipsoid. The
+positions should barely differ between the rows. The ellipse inscribed in the box is given
+for each ellipsoid as context (no training). Default run, measured: the synthetic ``cat``
+(160 images, the data of ``linemod_position``), three ``cpu`` trainings of 150 epochs, about
+5 min on the 2-core CPU. Writes ``results.json``, ``report.md``, ``position_error.png`` and
+``crops.png`` into ``--out``; resumable (finished variants and training runs are reused).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from jaxell.io import write_json_atomic, write_text_atomic
+
+DEFAULT_OBJECT = "cat"
+DEFAULT_DATA = Path("data/synth_linemod")
+DEFAULT_IMAGES = 160
+VARIANTS = ("reconstructed", "scaled", "scaled+rotated")
+
+
+def _parser():
+    p = argparse.ArgumentParser(
+        prog="python -m experiments.ellipsoid_influence", description=__doc__.split("\n\n")[0]
+    )
+    p.add_argument("--data", type=Path, help="BOP LINEMOD root (default: the synthetic one)")
+    p.add_argument(
+        "--synthetic-data", type=Path, default=DEFAULT_DATA, help="where the synthetic one goes"
+    )
+    p.add_argument("--split", default="test")
+    p.add_argument("--object", default=DEFAULT_OBJECT, help="name or obj_id")
+    p.add_argument("--images", type=int, default=DEFAULT_IMAGES, help="synthetic images")
+    p.add_argument("--scale-pct", type=float, default=20.0, help="anisotropic axis scaling, %%")
+    p.add_argument("--rotate-deg", type=float, default=10.0, help="rotation of the third one")
+    p.add_argument("--preset", choices=["cpu", "paper"], default="cpu")
+    p.add_argument("--epochs", type=int, help="override the preset's epochs")
+    p.add_argument("--noise-deg", type=float, default=2.0, help="orientation noise per Euler angle")
+    p.add_argument("--out", type=Path, default=Path("results/ellipsoid_influence"))
+    p.add_argument("--seed", type=int, default=0)
+    return p
+
+
+def _check(args):
+    if not 0 <= args.scale_pct < 100:
+        raise SystemExit(f"--scale-pct must be in [0, 100), got {args.scale_pct}")
+    if not 0 <= args.rotate_deg <= 90:
+        raise SystemExit(f"--rotate-deg must be in [0, 90], got {args.rotate_deg}")
+    if args.epochs is not None and args.epochs < 1:
+        raise SystemExit(f"--epochs must be >= 1, got {args.epochs}")
+    if args.images < 20:
+        raise SystemExit(f"--images must be >= 20, got {args.images}")
+
+
+def _axis_angle(axis, deg: float) -> np.ndarray:
+    k = np.asarray(axis, float) / np.linalg.norm(axis)
+    a = np.radians(deg)
+    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(a) * Kx + (1 - np.cos(a)) * Kx @ Kx
+
+
+def deformed(q, variant: str, pct: float, deg: float):
+    """The ellipsoid ``q`` (unbatched) of a variant: see the module docstring."""
+    from jaxell.geometry import Ellipsoid
+
+    p = pct / 100
+    c, a, R = (np.asarray(x, np.float64) for x in (q.center, q.axes, q.rotation))
+    if variant == "reconstructed":
+        return Ellipsoid(c, a, R)
+    if variant == "scaled":
+        return Ellipsoid(c, a * np.array([1 + p, 1 - p, 1.0]), R)
+    if variant == "scaled+rotated":
+        turn = _axis_angle(R.sum(axis=1), deg)
+        return Ellipsoid(c, a * np.array([1 - p, 1 + p, 1.0]), turn @ R)
+    raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
+
+
+def _object_id(root: Path, name: str, synthetic: bool) -> tuple[int, str]:
+    if name.isdigit():
+        return int(name), name
+    if not synthetic:
+        raise SystemExit(f"--object on a real dataset must be an obj_id, got {name!r}")
+    from jaxell.data.synth import LINEMOD_NAMES, library
+
+    if name not in LINEMOD_NAMES:
+        raise SystemExit(f"--object: unknown object {name!r}; known: {list(LINEMOD_NAMES)}")
+    return library([name])[name].obj_id, name
+
+
+def run_variant(variant, q, train_f, test_f, R_noisy, pts, diameter, args, out) -> dict:
+    """Label, train, predict and evaluate one ellipsoid; cached in ``out/variants``."""
+    from jaxell.geometry import ellipse_from_box
+    from jaxell.nn.train import TRAIN_PRESETS
+    from jaxell.workflow import (
+        evaluate_positions,
+        predict_frames,
+        project_labels,
+        summarise_positions,
+        train_regressor,
+    )
+
+    slug = variant.replace("+", "_")
+    cache = out / "variants" / f"{slug}.json"
+    if cache.is_file():
+        return json.loads(cache.read_text())
+    t0 = time.perf_counter()
+    labels_tr, ok_tr = project_labels(q, train_f)
+    labels_te, ok_te = project_labels(q, test_f)
+    if not (ok_tr.all() and ok_te.all()):
+        raise SystemExit(f"{variant}: the ellipsoid is not in front of every camera")
+    cfg = dataclasses.replace(TRAIN_PRESETS[args.preset], seed=args.seed)
+    if args.epochs:
+        cfg = dataclasses.replace(
+            cfg, epochs=args.epochs, eval_every=min(cfg.eval_every, args.epochs)
+        )
+    net, result = train_regressor(train_f, labels_tr, cfg, out / "runs" / slug, args.seed)
+    pred = predict_frames(test_f, net)
+    boxes = np.stack([f.box for f in test_f])
+    ins = ellipse_from_box(boxes)
+    res, errs = {}, {}
+    for method, ell in (("predicted", pred), ("inscribed", ins)):
+        r = evaluate_positions(ell, q, test_f, R_noisy, pts, labels_te)
+        res[method] = summarise_positions(r, diameter)
+        errs[method] = [float(v) if np.isfinite(v) else None for v in r.position_error]
+    entry = {
+        "variant": variant,
+        "ellipsoid": {
+            "center": np.asarray(q.center).tolist(),
+            "axes": np.asarray(q.axes).tolist(),
+            "rotation": np.asarray(q.rotation).tolist(),
+        },
+        "best_val_iou": float(result.best_iou),
+        "metrics": res,
+        "position_errors_m": errs,
+        "predicted": {
+            k: np.asarray(getattr(pred, k)).tolist() for k in ("center", "axes", "angle")
+        },
+        "seconds": time.perf_counter() - t0,
+    }
+    write_json_atomic(cache, entry)
+    return entry
+
+
+def main(argv=None) -> dict:
+    args = _parser().parse_args(argv)
+    _check(args)
+    t0 = time.perf_counter()
+    out = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    from jaxell.data import BopDataset
+    from jaxell.data.bop import model_points, models_info
+
+    synthetic = args.data is None
+    root = args.synthetic_data if synthetic else args.data
+    obj_id, name = _object_id(root, str(args.object), synthetic)
+    if synthetic:
+        from jaxell.data.synth import generate
+
+        generate("linemod", root, objects=[name], images=args.images, seed=args.seed,
+                 split=args.split)  # fmt: skip
+    from jaxell.workflow import (
+        POSITION_METRICS,
+        euler_noise,
+        object_frames,
+        reconstruct_from_boxes,
+        split_frames,
+        spread_views,
+    )
+
+    scene_dir = root / args.split / f"{obj_id:06d}"
+    ds = (
+        BopDataset(root, args.split, scenes=[obj_id])
+        if scene_dir.is_dir()
+        else BopDataset(root, args.split)
+    )
+    frames = object_frames(ds, obj_id)
+    if synthetic:
+        frames = frames[: args.images]
+    if len(frames) < 10:
+        raise SystemExit(f"object {name}: only {len(frames)} usable frames in {root}")
+    tr, te = split_frames(len(frames), args.seed)
+    train_f, test_f = [frames[i] for i in tr], [frames[i] for i in te]
+    q0 = reconstruct_from_boxes([train_f[i] for i in spread_views(train_f, 3)])
+    R_noisy = euler_noise(np.random.default_rng([args.seed, obj_id]), len(test_f), args.noise_deg)
+    R_noisy = R_noisy @ np.stack([f.R for f in test_f])
+    pts = model_points(root, obj_id)
+    if len(pts) > 2000:
+        pts = pts[np.random.default_rng(0).choice(len(pts), 2000, replace=False)]
+    diameter = models_info(root)[obj_id].diameter
+
+    from tqdm import tqdm
+
+    rows = {}
+    for v in tqdm(VARIANTS, desc="ellipsoids", unit="ellipsoid"):
+        q = deformed(q0, v, args.scale_pct, args.rotate_deg)
+        rows[v] = run_variant(v, q, train_f, test_f, R_noisy, pts, diameter, args, out)
+
+    from jaxell.geometry import Ellipsoid
+    from jaxell.viz import BLUE, GREEN, RED, crop_grid, cumulative_plot, save_png
+    from jaxell.workflow import project_labels
+
+    curves = {}
+    for v, e in rows.items():
+        curves[f"{v}: predicted"] = 100 * np.array(
+            [np.inf if x is None else x for x in e["position_errors_m"]["predicted"]]
+        )
+    finite = np.concatenate(list(curves.values()))
+    cumulative_plot(
+        curves,
+        out / "position_error.png",
+        "camera position error (cm)",
+        xmax=float(np.percentile(finite[np.isfinite(finite)], 95)),
+        title=f"{name}: P1E, three ellipsoids, one regressor each",
+    )
+    # Crops: the three ellipsoids' projections (red, green, blue) on the first test images.
+    from jaxell.data._files import read_image
+
+    k = min(12, len(test_f))
+    images = [read_image(f.image_path)[..., :3] for f in test_f[:k]]
+    boxes = np.stack([f.box for f in test_f[:k]])
+    drawn = []
+    for v, color in zip(VARIANTS, (RED, GREEN, BLUE), strict=True):
+        q = Ellipsoid(
+            *(np.asarray(rows[v]["ellipsoid"][f]) for f in ("center", "axes", "rotation"))
+        )
+        drawn.append((project_labels(q, test_f[:k])[0], color))
+    save_png(out / "crops.png", crop_grid(images, boxes, drawn, size=112))
+
+    seconds = time.perf_counter() - t0
+    metrics = {v: e["metrics"] for v, e in rows.items()}
+    results = {
+        "object": name,
+        "obj_id": obj_id,
+        "train_images": len(train_f),
+        "test_images": len(test_f),
+        "scale_pct": args.scale_pct,
+        "rotate_deg": args.rotate_deg,
+        "variants": {v: {k: e[k] for k in ("ellipsoid", "best_val_iou", "metrics")}
+                     for v, e in rows.items()},
+        "spread": {m: float(max(metrics[v]["predicted"][m] for v in metrics)
+                            - min(metrics[v]["predicted"][m] for v in metrics))
+                   for m in POSITION_METRICS},
+        "preset": args.preset,
+        "synthetic": synthetic,
+        "seconds": seconds,
+    }  # fmt: skip
+    write_json_atomic(out / "results.json", results)
+    report = _report(results, args)
+    write_text_atomic(out / "report.md", report)
+    print(report)
+    print(f"wrote {out}/results.json, report.md and figures in {seconds / 60:.1f} min")
+    return results
+
+
+def _report(r, args) -> str:
+    from jaxell.workflow import POSITION_METRICS
+
+    head = "| ellipsoid | axes (m) | val IoU | " + " | ".join(POSITION_METRICS) + " |"
+    rule = "|---" * (len(POSITION_METRICS) + 3) + "|"
+
+    def table(method):
+        lines = [head, rule]
+        for v, e in r["variants"].items():
+            ax = ", ".join(f"{a:.3f}" for a in e["ellipsoid"]["axes"])
+            vals = " | ".join(f"{e['metrics'][method][k]:.3f}" for k in POSITION_METRICS)
+            iou = f"{e['best_val_iou']:.3f}" if method == "predicted" else "–"
+            lines.append(f"| {v} | {ax} | {iou} | {vals} |")
+        return lines
+
+    spread = " | ".join(f"{r['spread'][k]:.3f}" for k in POSITION_METRICS)
+    return "\n".join(
+        [
+            "# Influence of the ellipsoid (one object, three ellipsoids, one regressor each)",
+            "",
+            f"Object `{r['object']}` ({'synthetic LINEMOD-like' if r['synthetic'] else 'BOP'}), "
+            f"{r['train_images']} training / {r['test_images']} test images; axes scaled by "
+            f"±{r['scale_pct']:g} %, third ellipsoid turned by {r['rotate_deg']:g}°; P1E with "
+            f"U(−{args.noise_deg:g}°, {args.noise_deg:g}°) orientation noise; preset "
+            f"`{r['preset']}`; {r['seconds'] / 60:.1f} min.",
+            "",
+            "## Predicted ellipses (a regressor trained for each ellipsoid)",
+            "",
+            *table("predicted"),
+            f"| spread (max − min) | | | {spread} |",
+            "",
+            "## Inscribed ellipses (the same box for every ellipsoid; no training)",
+            "",
+            *table("inscribed"),
+            "",
+            "![cumulative position error](position_error.png)",
+            "",
+            "Test crops with the projections of the three ellipsoids (red: reconstructed, green: "
+            "scaled, blue: scaled+rotated):",
+            "",
+            "![crops](crops.png)",
+            "",
+        ]
+    )
+
+
+if __name__ == "__main__":
+    main()

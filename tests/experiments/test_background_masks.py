@@ -1,0 +1,60 @@
+"""Smoke test of ``experiments.background_masks`` on a tiny synthetic object."""
+
+import json
+
+import numpy as np
+import pytest
+
+from experiments import background_masks as bm
+from jaxell.data._files import read_image
+from jaxell.geometry import ellipse_from_box, ellipse_iou
+from jaxell.workflow import (
+    object_frames,
+    project_labels,
+    reconstruct_from_boxes,
+    split_frames,
+    spread_views,
+)
+
+
+def test_tiny_run(tmp_path):
+    out = tmp_path / "out"
+    args = ["--data", str(tmp_path / "lm"), "--out", str(out), "--images", "40"]
+    args += ["--test-images", "6", "--epochs", "1", "--strategies", "none", "mask"]
+    r = bm.main(args)
+    for name in ("results.json", "report.md", "crops_same.png", "crops_unseen.png"):
+        assert (out / name).is_file()
+    assert json.loads((out / "results.json").read_text())["strategies"] == r["strategies"]
+    assert list(r["strategies"]) == ["none", "mask"]
+    for e in r["strategies"].values():
+        for bg in bm.BACKGROUNDS:
+            assert 0 <= e[bg]["mean_iou"] <= 1 and 0 <= e[bg]["iou_gt_0.8"] <= 1
+    assert r["test_images"]["unseen"] == 6
+    # Independent truth: the inscribed baseline on the unseen scene, recomputed here.
+    from jaxell.data import BopDataset
+
+    frames = object_frames(BopDataset(tmp_path / "lm", "test"), r["obj_id"])[:40]
+    train_f = [frames[i] for i in split_frames(len(frames), 0)[0]]
+    q = reconstruct_from_boxes([train_f[i] for i in spread_views(train_f, 3)])
+    unseen = object_frames(BopDataset(r["unseen_data"], "test"), r["obj_id"])[:6]
+    lab, ok = project_labels(q, unseen)
+    assert ok.all()
+    iou = np.asarray(ellipse_iou(ellipse_from_box(np.stack([f.box for f in unseen])), lab))
+    assert r["inscribed"]["unseen"]["mean_iou"] == pytest.approx(float(iou.mean()), abs=1e-5)
+
+    # The unseen scene really has another background: its images differ from the training
+    # scene's beyond the object (mean colour outside the object's mask).
+    def background_colour(f):
+        im, m = read_image(f.image_path)[..., :3], read_image(f.mask_path) > 0
+        return im[~m].mean(axis=0)
+
+    a = np.mean([background_colour(f) for f in frames[:6]], axis=0)
+    b = np.mean([background_colour(f) for f in unseen], axis=0)
+    assert np.abs(a - b).max() > 5
+
+
+def test_bad_arguments(tmp_path):
+    with pytest.raises(SystemExit, match="--object"):
+        bm.main(["--object", "teapot", "--out", str(tmp_path)])
+    with pytest.raises(SystemExit, match="--test-images"):
+        bm.main(["--test-images", "1", "--out", str(tmp_path)])

@@ -1,0 +1,60 @@
+"""Smoke test of ``experiments.ellipsoid_influence`` on a tiny synthetic object."""
+
+import json
+
+import numpy as np
+import pytest
+
+from experiments import ellipsoid_influence as ei
+from jaxell.geometry import Ellipsoid, ellipse_from_box, ellipse_iou
+
+
+def test_deformed_ellipsoids():
+    R = np.linalg.qr(np.random.default_rng(0).standard_normal((3, 3)))[0]
+    R = R * np.sign(np.linalg.det(R))
+    q = Ellipsoid(np.array([0.1, 0.0, 0.2]), np.array([0.05, 0.04, 0.03]), R)
+    s = ei.deformed(q, "scaled", 20, 10)
+    np.testing.assert_allclose(s.axes / q.axes, [1.2, 0.8, 1.0])
+    np.testing.assert_allclose(s.rotation, R)
+    t = ei.deformed(q, "scaled+rotated", 20, 10)
+    np.testing.assert_allclose(t.axes / q.axes, [0.8, 1.2, 1.0])
+    turn = t.rotation @ R.T
+    np.testing.assert_allclose(turn @ turn.T, np.eye(3), atol=1e-12)
+    angle = np.degrees(np.arccos((np.trace(turn) - 1) / 2))
+    assert angle == pytest.approx(10.0)
+    np.testing.assert_allclose(t.center, q.center)
+    with pytest.raises(ValueError, match="variant"):
+        ei.deformed(q, "bent", 20, 10)
+
+
+def test_tiny_run(tmp_path):
+    out = tmp_path / "out"
+    args = ["--synthetic-data", str(tmp_path / "lm"), "--out", str(out), "--images", "40"]
+    args += ["--epochs", "1"]
+    r = ei.main(args)
+    for name in ("results.json", "report.md", "position_error.png", "crops.png"):
+        assert (out / name).is_file()
+    assert json.loads((out / "results.json").read_text())["spread"] == r["spread"]
+    assert list(r["variants"]) == list(ei.VARIANTS)
+    axes = [np.array(v["ellipsoid"]["axes"]) for v in r["variants"].values()]
+    np.testing.assert_allclose(axes[1] / axes[0], [1.2, 0.8, 1.0])
+    # The inscribed baseline's IoU equals the IoU computed directly against each ellipsoid.
+    from jaxell.data import BopDataset
+    from jaxell.workflow import object_frames, project_labels, split_frames
+
+    frames = object_frames(BopDataset(tmp_path / "lm", "test"), r["obj_id"])[:40]
+    test_f = [frames[i] for i in split_frames(len(frames), 0)[1]]
+    ins = ellipse_from_box(np.stack([f.box for f in test_f]))
+    for v in r["variants"].values():
+        q = Ellipsoid(*(np.asarray(v["ellipsoid"][k]) for k in ("center", "axes", "rotation")))
+        iou = np.asarray(ellipse_iou(ins, project_labels(q, test_f)[0]))
+        assert v["metrics"]["inscribed"]["mean_iou"] == pytest.approx(float(iou.mean()), abs=1e-5)
+    # Resuming reuses every variant.
+    assert ei.main(args)["variants"] == r["variants"]
+
+
+def test_bad_arguments(tmp_path):
+    with pytest.raises(SystemExit, match="--scale-pct"):
+        ei.main(["--scale-pct", "120", "--out", str(tmp_path)])
+    with pytest.raises(SystemExit, match="--object"):
+        ei.main(["--object", "teapot", "--out", str(tmp_path), "--data", str(tmp_path)])
