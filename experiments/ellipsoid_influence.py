@@ -256,7 +256,9 @@ def main(argv=None) -> dict:
         "test_images": len(test_f),
         "scale_pct": args.scale_pct,
         "rotate_deg": args.rotate_deg,
-        "variants": {v: {k: e[k] for k in ("ellipsoid", "best_val_iou", "metrics")}
+        "variants": {v: {**{k: e[k] for k in ("ellipsoid", "best_val_iou", "metrics")},
+                         "p1e_failures": {m: sum(x is None for x in errs)
+                                          for m, errs in e["position_errors_m"].items()}}
                      for v, e in rows.items()},
         "spread": {m: float(max(metrics[v]["predicted"][m] for v in metrics)
                             - min(metrics[v]["predicted"][m] for v in metrics))
@@ -276,8 +278,8 @@ def main(argv=None) -> dict:
 def _report(r, args) -> str:
     from jaxell.workflow import POSITION_METRICS
 
-    head = "| ellipsoid | axes (m) | val IoU | " + " | ".join(POSITION_METRICS) + " |"
-    rule = "|---" * (len(POSITION_METRICS) + 3) + "|"
+    head = "| ellipsoid | axes (m) | val IoU | " + " | ".join(POSITION_METRICS) + " | P1E failed |"
+    rule = "|---" * (len(POSITION_METRICS) + 4) + "|"
 
     def table(method):
         lines = [head, rule]
@@ -285,7 +287,8 @@ def _report(r, args) -> str:
             ax = ", ".join(f"{a:.3f}" for a in e["ellipsoid"]["axes"])
             vals = " | ".join(f"{e['metrics'][method][k]:.3f}" for k in POSITION_METRICS)
             iou = f"{e['best_val_iou']:.3f}" if method == "predicted" else "–"
-            lines.append(f"| {v} | {ax} | {iou} | {vals} |")
+            fails = f"{e['p1e_failures'][method]}/{r['test_images']}"
+            lines.append(f"| {v} | {ax} | {iou} | {vals} | {fails} |")
         return lines
 
     spread = " | ".join(f"{r['spread'][k]:.3f}" for k in POSITION_METRICS)
@@ -302,7 +305,10 @@ def _report(r, args) -> str:
             "## Predicted ellipses (a regressor trained for each ellipsoid)",
             "",
             *table("predicted"),
-            f"| spread (max − min) | | | {spread} |",
+            f"| spread (max − min) | | | {spread} | |",
+            "",
+            "A frame where P1E finds no position counts as an infinite error (so a median is "
+            "infinite when more than half fail).",
             "",
             "## Inscribed ellipses (the same box for every ellipsoid; no training)",
             "",
