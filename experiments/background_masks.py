@@ -19,7 +19,9 @@ strategies of ``jaxell.nn`` (``TrainConfig.masking``): ``none`` (the crop as it 
 Reported per strategy and background: the mean IoU of the predicted ellipse with the projected
 ellipsoid and the fraction with IoU > 0.8, with the inscribed ellipse as a baseline. Default
 run, measured: ``cat``, 160 training-scene images (the data of ``linemod_position``), 80
-unseen-background images, three ``cpu`` trainings of 150 epochs; about 6 min on the 2-core CPU.
+unseen-background images, three ``cpu`` trainings of 150 epochs: 4.8 min on the 2-core CPU
+shared with other jobs, with the training scene already rendered (it takes ~40 s more
+otherwise; docs/results/background_masks.md).
 Writes ``results.json``, ``report.md`` and ``crops_<background>.png`` into ``--out``;
 resumable (finished strategies and training runs are reused).
 """

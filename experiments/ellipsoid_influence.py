@@ -18,9 +18,11 @@ For each, every training image is labelled by projecting *that* ellipsoid, a reg
 trained (``--preset``), and the test positions are computed by P1E with that ellipsoid. The
 positions should barely differ between the rows. The ellipse inscribed in the box is given
 for each ellipsoid as context (no training). Default run, measured: the synthetic ``cat``
-(160 images, the data of ``linemod_position``), three ``cpu`` trainings of 150 epochs, about
-5 min on the 2-core CPU. Writes ``results.json``, ``report.md``, ``position_error.png`` and
-``crops.png`` into ``--out``; resumable (finished variants and training runs are reused).
+(160 images, the data of ``linemod_position``), three ``cpu`` trainings of 150 epochs: 5.8 min
+on the 2-core CPU shared with other jobs, rendering included
+(docs/results/ellipsoid_influence.md). Writes ``results.json``, ``report.md``,
+``position_error.png`` and ``crops.png`` into ``--out``; resumable (finished variants and
+training runs are reused).
 """
 
 from __future__ import annotations
