@@ -23,9 +23,11 @@ predicted ellipses and with the ellipses inscribed in the boxes (no training nee
 
 Images: ``--images`` views of the room's camera loop (default 60: half of the loop, 2–6 m
 from the objects); every 4th is a test image, the others train. Default run (measured, see
-docs/results/new_scene.md): rendering ~1 min, SfM ~1.5 min, 8–12 networks of the ``cpu``
-preset with ``--epochs 40`` on ``--samples 64`` crops each (resampled, so that every network
-shares one compilation) ~4 min; ≤ 10 min on the 2-core CPU. Writes ``results.json``,
+docs/results/new_scene.md, on the 2-core CPU shared with other jobs): 8.8 min in all —
+rendering 90 s, SfM 97 s, the 8 networks of the room (the ``cpu`` preset's model, ``--epochs
+40`` on ``--samples 64`` crops each, resampled so that every network shares one compilation)
+276 s, localisation 42 s. The preset's 150-epoch schedule would not fit 10 minutes for eight
+networks; 40 epochs at its initial rate do (validation IoU 0.52–0.86). Writes ``results.json``,
 ``report.md``, ``position_error.png`` and ``localisation.png`` into ``--out``; resumable (SfM,
 scene models, training runs and the localisation are cached there).
 """
@@ -452,11 +454,12 @@ def _figure(f, scene, K, rows, nets, out: Path):
     from jaxell.viz import GREEN, RED, draw_ellipse, save_png
 
     image = read_image(f.image_path)[..., :3]
-    det, _ = _detections(f, scene, nets, image if nets else None)
+    det, objs = _detections(f, scene, nets, image if nets else None)
     canvas = image.copy()
     if det.ellipses is not None:
-        for d in range(len(det)):
-            h = 0
+        for d, o in enumerate(objs):  # the ellipse of the box's own instance's network
+            same = scene.object_ids[scene.category_ids == o.obj_id]
+            h = int(np.flatnonzero(same == o.gt_index)[0]) if o.gt_index in same else 0
             canvas = draw_ellipse(canvas, det.ellipses[d, h], GREEN)
     row = next(r for r in rows if r["image"] == f.image_path.name)
     if row["ok"]:
@@ -465,10 +468,10 @@ def _figure(f, scene, K, rows, nets, out: Path):
         e, ok = project_ellipsoid(scene.ellipsoids, np.broadcast_to(P, (n, 3, 4)))
         for n in np.flatnonzero(np.asarray(ok)):
             canvas = draw_ellipse(canvas, e[n], RED)
-    if canvas.shape[1] > 640:  # keep the figure small (a report's image, not a dataset's)
+    if canvas.shape[1] > 512:  # keep the figure small (a report's image, not a dataset's)
         import cv2
 
-        f = 640 / canvas.shape[1]
+        f = 512 / canvas.shape[1]
         canvas = cv2.resize(canvas, None, fx=f, fy=f, interpolation=cv2.INTER_AREA)
     save_png(out, canvas)
 
