@@ -23,13 +23,14 @@ predicted ellipses and with the ellipses inscribed in the boxes (no training nee
 
 Images: ``--images`` views of the room's camera loop (default 60: half of the loop, 2–6 m
 from the objects); every 4th is a test image, the others train. Default run (measured, see
-docs/results/new_scene.md, on the 2-core CPU shared with other jobs): 8.8 min in all —
-rendering 90 s, SfM 97 s, the 8 networks of the room (the ``cpu`` preset's model, ``--epochs
-40`` on ``--samples 64`` crops each, resampled so that every network shares one compilation)
-276 s, localisation 42 s. The preset's 150-epoch schedule would not fit 10 minutes for eight
-networks; 40 epochs at its initial rate do (validation IoU 0.52–0.86). Writes ``results.json``,
-``report.md``, ``position_error.png`` and ``localisation.png`` into ``--out``; resumable (SfM,
-scene models, training runs and the localisation are cached there).
+docs/results/new_scene.md, on the 2-core CPU shared with other jobs): 5.4 min in all —
+rendering 24 s, SfM 22 s, the 8 networks of the room (the ``cpu`` preset's model, ``--epochs
+100`` at the preset's initial rate on ``--samples 64`` crops each, resampled so that every
+network shares one compilation) 253 s, localisation 16 s. 100 epochs rather than the
+preset's 150 keep the default run within 10 minutes even under the heavier load seen during
+development (the same training took 326 s then, rendering 90 s and SfM 97 s). Writes
+``results.json``, ``report.md``, ``position_error.png`` and ``localisation.png`` into
+``--out``; resumable (SfM, scene models, training runs and the localisation are cached there).
 """
 
 from __future__ import annotations
@@ -47,7 +48,7 @@ from jaxell.io import write_json_atomic, write_text_atomic
 
 DEFAULT_IMAGES = 60
 DEFAULT_SCALE = 1.6  # 1024×768: pycolmap's SfM registers the room at this size
-DEFAULT_EPOCHS = 40
+DEFAULT_EPOCHS = 100
 DEFAULT_SAMPLES = 64
 #: A detection (test) or a training crop needs this much of the object visible.
 MIN_VISIB = 0.3
@@ -326,7 +327,7 @@ def _detections(f, scene, nets=None, image=None):
     """The frame's visible boxes of the scene's categories (a detector's output), with the
     ellipses predicted by every candidate instance's network when ``nets`` is given."""
     from jaxell.detections import Detections
-    from jaxell.geometry import Ellipse
+    from jaxell.geometry import Ellipse, ellipse_from_box
     from jaxell.nn.predict import predict_ellipses
 
     cats = set(int(c) for c in scene.category_ids)
@@ -350,8 +351,6 @@ def _detections(f, scene, nets=None, image=None):
             oids = scene.object_ids[scene.category_ids == c]
             cand = [nets.get(int(o)) for o in oids]
             have = [h for h, n in enumerate(cand) if n is not None]
-            from jaxell.geometry import ellipse_from_box
-
             ins = ellipse_from_box(boxes[rows])
             for h in range(len(oids)):  # an instance without a network: its inscribed ellipse
                 center[rows, h], axes[rows, h] = np.asarray(ins.center), np.asarray(ins.axes)
@@ -366,7 +365,7 @@ def _detections(f, scene, nets=None, image=None):
     return Detections(boxes, cat, np.ones(len(objs)), ell), objs
 
 
-def _localise(test, scene, K, sim, nets, method: str) -> list[dict]:
+def _localise(test, scene, K, sim, nets) -> list[dict]:
     """Every test frame localised; poses moved to the truth frame and scored. Frames with ≥ 3
     usable detections go through one batched RANSAC (one compilation), the others alone."""
     from jaxell.data._files import read_image
@@ -533,9 +532,11 @@ def main(argv=None) -> dict:
     nets_info = {}
     loc_path = out / "localisation.json"
     cached = json.loads(loc_path.read_text()) if loc_path.is_file() else {}
-    methods["inscribed"] = cached.get("inscribed") or _localise(
-        test, scene, K, sim, None, "inscribed"
-    )
+    # Predicted poses depend on the networks: reuse them only for the same training settings.
+    train_key = {"preset": args.preset, "epochs": args.epochs, "samples": args.samples}
+    if cached.pop("training", None) != train_key:
+        cached.pop("predicted", None)
+    methods["inscribed"] = cached.get("inscribed") or _localise(test, scene, K, sim, None)
     lap("localise (inscribed)")
     nets = None
     if not args.no_train:
@@ -546,11 +547,9 @@ def main(argv=None) -> dict:
             o: load_network(Path(i["run"]) / "best") for o, i in nets_info.items() if i["trained"]
         }
         lap("training")
-        methods["predicted"] = cached.get("predicted") or _localise(
-            test, scene, K, sim, nets, "predicted"
-        )
+        methods["predicted"] = cached.get("predicted") or _localise(test, scene, K, sim, nets)
         lap("localise (predicted)")
-    write_json_atomic(loc_path, methods)
+    write_json_atomic(loc_path, {**methods, "training": train_key})
     summary = {m: _summary(r) for m, r in methods.items()}
     for m in summary:
         iou = np.array(_ellipse_ious(test, scene, q_sfm_t, nets if m == "predicted" else None))
