@@ -131,37 +131,13 @@ class ObjectData:
 
 
 def object_data(root: Path, split: str, obj_id: int, name: str, seed: int) -> ObjectData:
-    from jaxell.data import BopDataset
-    from jaxell.workflow import (
-        ellipse_data,
-        object_frames,
-        project_labels,
-        reconstruct_from_boxes,
-        split_frames,
-        spread_views,
-    )
+    from jaxell.workflow import ellipse_data, labelled, split_object
 
-    ds = (
-        BopDataset(root, split, scenes=[obj_id])
-        if (root / split / f"{obj_id:06d}").is_dir()
-        else BopDataset(root, split)
-    )
-    frames = object_frames(ds, obj_id)
-    if len(frames) < 20:
-        raise SystemExit(
-            f"object {name} ({obj_id}): only {len(frames)} usable frames in {root}/{split}"
-        )
-    tr, te = split_frames(len(frames), seed)
-    train_f = [frames[i] for i in tr]
-    test_f = [frames[i] for i in te]
-    views = spread_views(train_f, 3)
-    ellipsoid = reconstruct_from_boxes([train_f[i] for i in views])
+    obj = split_object(root, split, obj_id, seed, min_frames=20)
     parts = []
-    for fs in (train_f, test_f):
-        labels, ok = project_labels(ellipsoid, fs)
-        ok = np.asarray(ok)
-        fs = [f for f, k in zip(fs, ok, strict=True) if k]
-        parts.append(ellipse_data(fs, labels[ok], masks=False))
+    for fs in (obj.train, obj.test):
+        fs, labels = labelled(obj.ellipsoid, fs)
+        parts.append(ellipse_data(fs, labels, masks=False))
     data, test = parts
     # A sixth of the training images validates (best checkpoint), as the reference does.
     rng = np.random.default_rng(seed)

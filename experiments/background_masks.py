@@ -125,7 +125,7 @@ def main(argv=None) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     from jaxell.data.synth import generate, library
     from jaxell.geometry import Ellipse, ellipse_from_box
-    from jaxell.workflow import project_labels, reconstruct_from_boxes, split_frames, spread_views
+    from jaxell.workflow import labelled, reconstruct_from_boxes, split_frames, spread_views
 
     name = args.object
     obj_id = library([name])[name].obj_id
@@ -140,14 +140,8 @@ def main(argv=None) -> dict:
     tr, te = split_frames(len(frames), args.seed)
     train_f, test_f = [frames[i] for i in tr], [frames[i] for i in te]
     q = reconstruct_from_boxes([train_f[i] for i in spread_views(train_f, 3)])
-    tests = {}
-    for bg, fs in (("same", test_f), ("unseen", unseen)):
-        lab, ok = project_labels(q, fs)
-        fs = [f for f, k in zip(fs, ok, strict=True) if k]
-        tests[bg] = (fs, lab[np.asarray(ok)])
-    labels_tr, ok_tr = project_labels(q, train_f)
-    train_f = [f for f, k in zip(train_f, ok_tr, strict=True) if k]
-    labels_tr = labels_tr[np.asarray(ok_tr)]
+    tests = {bg: labelled(q, fs) for bg, fs in (("same", test_f), ("unseen", unseen))}
+    train_f, labels_tr = labelled(q, train_f)
 
     from tqdm import tqdm
 

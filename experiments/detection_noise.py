@@ -114,42 +114,36 @@ def _predict(net, images, boxes):
 def _network(root, split, obj_id, name, args, out, train_f, labels_tr):
     """The object's network: reused from ``--networks`` when there, else trained (cached)."""
     from jaxell.nn.predict import load_network
-    from jaxell.nn.train import TRAIN_PRESETS, train
-    from jaxell.workflow import ellipse_data
+    from jaxell.nn.train import TRAIN_PRESETS
+    from jaxell.workflow import train_regressor
 
     if args.networks is not None and (args.networks / name / "best" / "train.json").is_file():
         return load_network(args.networks / name / "best"), str(args.networks / name / "best")
     run = out / "runs" / name
-    data = ellipse_data(train_f, labels_tr)
-    # A sixth of the training images validates (best checkpoint), as linemod_position does.
-    rng = np.random.default_rng(args.seed)
-    val_idx = np.sort(rng.permutation(len(data))[: max(4, len(data) // 6)])
-    fit_idx = np.setdiff1d(np.arange(len(data)), val_idx)
     cfg = dataclasses.replace(TRAIN_PRESETS[args.preset], seed=args.seed)
     if args.epochs:
         cfg = dataclasses.replace(cfg, epochs=args.epochs)
     if args.batch_size:
         cfg = dataclasses.replace(cfg, batch_size=args.batch_size)
-    if len(fit_idx) < cfg.batch_size:
-        raise SystemExit(f"object {name}: {len(fit_idx)} training images < batch size")
-    train(data.subset(fit_idx), data.subset(val_idx), cfg, run, progress=False)
+    if len(train_f) - max(4, len(train_f) // 6) < cfg.batch_size:
+        raise SystemExit(
+            f"object {name}: {len(train_f)} training images too few for the batch size"
+        )
+    # A sixth of the training images validates (best checkpoint), as linemod_position does.
+    train_regressor(train_f, labels_tr, cfg, run, args.seed)
     return load_network(run / "best"), str(run / "best")
 
 
 def run_object(root: Path, split: str, obj_id: int, name: str, args, out: Path) -> dict:
     """One object at every noise level; cached in ``out/objects/<name>.json``."""
-    from jaxell.data import BopDataset
     from jaxell.data._files import read_image
-    from jaxell.data.bop import model_points, models_info
     from jaxell.geometry import ellipse_from_box
     from jaxell.workflow import (
-        euler_noise,
         evaluate_positions,
-        object_frames,
-        project_labels,
-        reconstruct_from_boxes,
-        split_frames,
-        spread_views,
+        labelled,
+        model_sample,
+        noisy_orientations,
+        split_object,
         summarise_positions,
     )
 
@@ -162,37 +156,19 @@ def run_object(root: Path, split: str, obj_id: int, name: str, args, out: Path) 
     t0 = time.perf_counter()
     # The procedure of experiments.linemod_position, step for step (same split, same
     # ellipsoid), so that its trained networks apply.
-    ds = (
-        BopDataset(root, split, scenes=[obj_id])
-        if (root / split / f"{obj_id:06d}").is_dir()
-        else BopDataset(root, split)
-    )
-    frames = object_frames(ds, obj_id)
-    if len(frames) < 10:
-        raise SystemExit(f"object {name} ({obj_id}): only {len(frames)} usable frames in {root}")
-    tr, te = split_frames(len(frames), args.seed)
-    train_f = [frames[i] for i in tr]
-    test_f = [frames[i] for i in te]
-    ellipsoid = reconstruct_from_boxes([train_f[i] for i in spread_views(train_f, 3)])
-    labels_tr, ok_tr = project_labels(ellipsoid, train_f)
-    labels_te, ok_te = project_labels(ellipsoid, test_f)
-    train_f = [f for f, k in zip(train_f, ok_tr, strict=True) if k]
-    net, net_path = _network(root, split, obj_id, name, args, out, train_f, labels_tr[ok_tr])
+    obj = split_object(root, split, obj_id, args.seed)
+    ellipsoid = obj.ellipsoid
+    train_f, labels_tr = labelled(ellipsoid, obj.train)
+    test_f, labels_te = labelled(ellipsoid, obj.test)
+    net, net_path = _network(root, split, obj_id, name, args, out, train_f, labels_tr)
     t_net = time.perf_counter() - t0
-    keep = np.asarray(ok_te)
-    test_f = [f for f, k in zip(test_f, keep, strict=True) if k]
-    labels_te = labels_te[keep]
     images = [read_image(f.image_path)[..., :3] for f in test_f]
     h, w = images[0].shape[:2]
     boxes = np.stack([f.box for f in test_f])
     rng = np.random.default_rng([args.seed, obj_id, 7])
     unit = rng.uniform(-1.0, 1.0, boxes.shape)
-    R_noisy = euler_noise(np.random.default_rng([args.seed, obj_id]), len(test_f), args.noise_deg)
-    R_noisy = R_noisy @ np.stack([f.R for f in test_f])
-    pts = model_points(root, obj_id)
-    if len(pts) > 2000:
-        pts = pts[np.random.default_rng(0).choice(len(pts), 2000, replace=False)]
-    diameter = models_info(root)[obj_id].diameter
+    R_noisy = noisy_orientations(test_f, [args.seed, obj_id], args.noise_deg)
+    pts, diameter = model_sample(root, obj_id)
     levels = []
     for half in args.noise:
         noisy = perturb_boxes(boxes, unit, half, w, h)

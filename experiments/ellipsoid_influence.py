@@ -170,9 +170,6 @@ def main(argv=None) -> dict:
     t0 = time.perf_counter()
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
-    from jaxell.data import BopDataset
-    from jaxell.data.bop import model_points, models_info
-
     synthetic = args.data is None
     root = args.synthetic_data if synthetic else args.data
     obj_id, name = _object_id(root, str(args.object), synthetic)
@@ -183,33 +180,17 @@ def main(argv=None) -> dict:
                  split=args.split)  # fmt: skip
     from jaxell.workflow import (
         POSITION_METRICS,
-        euler_noise,
-        object_frames,
-        reconstruct_from_boxes,
-        split_frames,
-        spread_views,
+        model_sample,
+        noisy_orientations,
+        split_object,
     )
 
-    scene_dir = root / args.split / f"{obj_id:06d}"
-    ds = (
-        BopDataset(root, args.split, scenes=[obj_id])
-        if scene_dir.is_dir()
-        else BopDataset(root, args.split)
+    obj = split_object(
+        root, args.split, obj_id, args.seed, limit=args.images if synthetic else None
     )
-    frames = object_frames(ds, obj_id)
-    if synthetic:
-        frames = frames[: args.images]
-    if len(frames) < 10:
-        raise SystemExit(f"object {name}: only {len(frames)} usable frames in {root}")
-    tr, te = split_frames(len(frames), args.seed)
-    train_f, test_f = [frames[i] for i in tr], [frames[i] for i in te]
-    q0 = reconstruct_from_boxes([train_f[i] for i in spread_views(train_f, 3)])
-    R_noisy = euler_noise(np.random.default_rng([args.seed, obj_id]), len(test_f), args.noise_deg)
-    R_noisy = R_noisy @ np.stack([f.R for f in test_f])
-    pts = model_points(root, obj_id)
-    if len(pts) > 2000:
-        pts = pts[np.random.default_rng(0).choice(len(pts), 2000, replace=False)]
-    diameter = models_info(root)[obj_id].diameter
+    train_f, test_f, q0 = obj.train, obj.test, obj.ellipsoid
+    R_noisy = noisy_orientations(test_f, [args.seed, obj_id], args.noise_deg)
+    pts, diameter = model_sample(root, obj_id)
 
     from tqdm import tqdm
 

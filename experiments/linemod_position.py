@@ -109,22 +109,19 @@ def _safe_name(lib, i):
 
 def run_object(root: Path, split: str, obj_id: int, name: str, args, out: Path) -> dict:
     """One object end to end; cached in ``out/objects/<name>.json``."""
-    from jaxell.data import BopDataset
-    from jaxell.data.bop import model_points, models_info
-    from jaxell.geometry import Ellipse, ellipse_from_box
-    from jaxell.nn.predict import load_network, predict_ellipses
-    from jaxell.nn.train import TRAIN_PRESETS, train
+    from jaxell.data._files import read_image
+    from jaxell.geometry import ellipse_from_box
+    from jaxell.nn.train import TRAIN_PRESETS
     from jaxell.viz import GREEN, RED, crop_grid, save_png
     from jaxell.workflow import (
-        ellipse_data,
-        euler_noise,
         evaluate_positions,
-        object_frames,
-        project_labels,
-        reconstruct_from_boxes,
-        split_frames,
-        spread_views,
+        labelled,
+        model_sample,
+        noisy_orientations,
+        predict_frames,
+        split_object,
         summarise_positions,
+        train_regressor,
     )
 
     cache = out / "objects" / f"{name}.json"
@@ -133,59 +130,26 @@ def run_object(root: Path, split: str, obj_id: int, name: str, args, out: Path) 
         if entry.get("version") == CACHE_VERSION:
             return entry
     t0 = time.perf_counter()
-    ds = (
-        BopDataset(root, split, scenes=[obj_id])
-        if (root / split / f"{obj_id:06d}").is_dir()
-        else BopDataset(root, split)
-    )
-    frames = object_frames(ds, obj_id)
-    if len(frames) < 10:
-        raise SystemExit(
-            f"object {name} ({obj_id}): only {len(frames)} usable frames in {root}/{split}"
-        )
-    tr, te = split_frames(len(frames), args.seed)
-    train_f = [frames[i] for i in tr]
-    test_f = [frames[i] for i in te]
-    views = spread_views(train_f, 3)
-    ellipsoid = reconstruct_from_boxes([train_f[i] for i in views])
-    labels_tr, ok_tr = project_labels(ellipsoid, train_f)
-    labels_te, ok_te = project_labels(ellipsoid, test_f)
-    train_f = [f for f, k in zip(train_f, ok_tr, strict=True) if k]
-    labels_tr = labels_tr[ok_tr]
-    data = ellipse_data(train_f, labels_tr)
-    # A sixth of the training images validates (best checkpoint), as the reference does.
-    rng = np.random.default_rng(args.seed)
-    val_idx = np.sort(rng.permutation(len(data))[: max(4, len(data) // 6)])
-    fit_idx = np.setdiff1d(np.arange(len(data)), val_idx)
+    obj = split_object(root, split, obj_id, args.seed)
+    ellipsoid = obj.ellipsoid
+    train_f, labels_tr = labelled(ellipsoid, obj.train)
+    test_f, labels_te = labelled(ellipsoid, obj.test)
     cfg = dataclasses.replace(TRAIN_PRESETS[args.preset], seed=args.seed)
     if args.epochs:
         cfg = dataclasses.replace(cfg, epochs=args.epochs)
     if args.batch_size:
         cfg = dataclasses.replace(cfg, batch_size=args.batch_size)
-    result = train(data.subset(fit_idx), data.subset(val_idx), cfg, out / "runs" / name)
-    net = load_network(out / "runs" / name / "best")
-
-    keep = np.asarray(ok_te)
-    test_f = [f for f, k in zip(test_f, keep, strict=True) if k]
-    labels_te = labels_te[keep]
-    from jaxell.data._files import read_image
+    # A sixth of the training images validates (best checkpoint), as the reference does.
+    net, result = train_regressor(
+        train_f, labels_tr, cfg, out / "runs" / name, args.seed, progress=True
+    )
 
     images = [read_image(f.image_path)[..., :3] for f in test_f]
     boxes = np.stack([f.box for f in test_f])
-    pred = Ellipse(*(np.concatenate(x) for x in zip(*[
-        tuple(np.asarray(v)[:, 0] for v in (p.center, p.axes, p.angle))
-        for p in (predict_ellipses(im, b[None], net) for im, b in zip(images, boxes, strict=True))
-    ], strict=True)))  # fmt: skip
+    pred = predict_frames(test_f, net, images)
     inscribed = ellipse_from_box(boxes)
-    inscribed = Ellipse(
-        *(np.asarray(x) for x in (inscribed.center, inscribed.axes, inscribed.angle))
-    )
-    R_noisy = euler_noise(np.random.default_rng([args.seed, obj_id]), len(test_f), args.noise_deg)
-    R_noisy = R_noisy @ np.stack([f.R for f in test_f])
-    pts = model_points(root, obj_id)
-    if len(pts) > 2000:
-        pts = pts[np.random.default_rng(0).choice(len(pts), 2000, replace=False)]
-    diameter = models_info(root)[obj_id].diameter
+    R_noisy = noisy_orientations(test_f, [args.seed, obj_id], args.noise_deg)
+    pts, diameter = model_sample(root, obj_id)
     res = {}
     per_frame = {}
     # "projected": the projected ellipsoid itself (the training label), the floor that the

@@ -49,6 +49,11 @@ __all__ = [
     "umeyama",
     "train_regressor",
     "predict_frames",
+    "ObjectSplit",
+    "split_object",
+    "labelled",
+    "noisy_orientations",
+    "model_sample",
 ]
 
 
@@ -253,10 +258,13 @@ def umeyama(src, dst, with_scale: bool = True) -> tuple[float, np.ndarray, np.nd
     return s, R, mu_d - s * R @ mu_s
 
 
-def train_regressor(frames: Sequence[ObjectFrame], labels: Ellipse, config, run_dir, seed: int):
+def train_regressor(
+    frames: Sequence[ObjectFrame], labels: Ellipse, config, run_dir, seed: int, progress=False
+):
     """One object's regressor trained on ``frames`` with ``labels (N,)`` as the paper does: a
     sixth of the frames (seeded) validates and picks the best checkpoint. ``config``: a
-    ``jaxell.nn.train.TrainConfig``; the run lives in ``run_dir`` (resumed if there).
+    ``jaxell.nn.train.TrainConfig``; the run lives in ``run_dir`` (resumed if there);
+    ``progress``: a progress bar per step.
     **Returns:** ``(network of the best checkpoint, TrainResult)``."""
     from jaxell.nn.predict import load_network
     from jaxell.nn.train import train
@@ -265,7 +273,7 @@ def train_regressor(frames: Sequence[ObjectFrame], labels: Ellipse, config, run_
     rng = np.random.default_rng(seed)
     val_idx = np.sort(rng.permutation(len(data))[: max(4, len(data) // 6)])
     fit_idx = np.setdiff1d(np.arange(len(data)), val_idx)
-    result = train(data.subset(fit_idx), data.subset(val_idx), config, run_dir, progress=False)
+    result = train(data.subset(fit_idx), data.subset(val_idx), config, run_dir, progress=progress)
     return load_network(Path(run_dir) / "best"), result
 
 
@@ -281,3 +289,62 @@ def predict_frames(frames: Sequence[ObjectFrame], network, images=None) -> Ellip
     ]
     return Ellipse(*(np.concatenate([np.asarray(getattr(p, k))[:, 0] for p in parts])
                      for k in ("center", "axes", "angle")))  # fmt: skip
+
+
+@dataclasses.dataclass(frozen=True)
+class ObjectSplit:
+    """One object of a BOP dataset prepared as the paper does: its frames split ~50/50 into
+    ``train`` and ``test``, and the ``ellipsoid`` reconstructed from the boxes of 3 well-spread
+    training views."""
+
+    train: list[ObjectFrame]
+    test: list[ObjectFrame]
+    ellipsoid: Ellipsoid
+
+
+def split_object(
+    root: Path, split: str, obj_id: int, seed: int, min_frames: int = 10, limit: int | None = None
+) -> ObjectSplit:
+    """``ObjectSplit`` of ``obj_id`` in the BOP dataset ``root/split`` (its own scene folder if
+    it has one, as in LINEMOD, else every scene); ``limit`` keeps the first frames only.
+    ``SystemExit`` naming the object and the folder if fewer than ``min_frames`` are usable."""
+    from jaxell.data import BopDataset
+
+    root = Path(root)
+    own = (root / split / f"{obj_id:06d}").is_dir()
+    ds = BopDataset(root, split, scenes=[obj_id]) if own else BopDataset(root, split)
+    frames = object_frames(ds, obj_id)[:limit]
+    if len(frames) < min_frames:
+        raise SystemExit(
+            f"object {obj_id}: only {len(frames)} usable frames in {root / split} "
+            f"(at least {min_frames} needed)"
+        )
+    tr, te = split_frames(len(frames), seed)
+    train = [frames[i] for i in tr]
+    test = [frames[i] for i in te]
+    ellipsoid = reconstruct_from_boxes([train[i] for i in spread_views(train, 3)])
+    return ObjectSplit(train, test, ellipsoid)
+
+
+def labelled(ellipsoid: Ellipsoid, frames: Sequence[ObjectFrame]):
+    """The frames where ``ellipsoid`` projects to an ellipse, and those projections ``(M,)``."""
+    labels, ok = project_labels(ellipsoid, frames)
+    return [f for f, k in zip(frames, ok, strict=True) if k], labels[ok]
+
+
+def noisy_orientations(frames: Sequence[ObjectFrame], seed, deg: float) -> np.ndarray:
+    """The true world→camera rotations of ``frames`` perturbed by U(−deg, deg) per Euler angle
+    (``euler_noise`` seeded by ``seed``, e.g. ``[seed, obj_id]``), ``(N, 3, 3)``."""
+    noise = euler_noise(np.random.default_rng(seed), len(frames), deg)
+    return noise @ np.stack([f.R for f in frames])
+
+
+def model_sample(root: Path, obj_id: int, n: int = 2000) -> tuple[np.ndarray, float]:
+    """At most ``n`` model points of ``obj_id`` (a fixed random subset) and its diameter, for
+    ADD and the 2D projection error."""
+    from jaxell.data.bop import model_points, models_info
+
+    pts = model_points(root, obj_id)
+    if len(pts) > n:
+        pts = pts[np.random.default_rng(0).choice(len(pts), n, replace=False)]
+    return pts, models_info(root)[obj_id].diameter

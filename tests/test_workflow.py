@@ -115,3 +115,17 @@ def test_summarise_positions_counts_thresholds():
     assert (m["add_10"], m["add_15"], m["add_25"]) == (0.25, 0.5, 0.5)
     assert m["median_position_error_m"] == pytest.approx(0.03)
     assert m["mean_iou"] == pytest.approx(0.75)
+
+
+def test_labelled_drops_frames_the_ellipsoid_is_not_in_front_of(rng):
+    from jaxell.workflow import labelled, noisy_orientations
+
+    q = Ellipsoid.create(np.zeros(3), np.full(3, 0.05), np.eye(3))
+    frames = _frames([[1.0, 0, 0], [0, 1.0, 0.2]], np.zeros(3), lambda R, t: np.zeros(4))
+    # A third camera looking away from the object.
+    R, t = look_at_np(np.array([0.0, 0, 1.0]), np.array([0.0, 0, 2.0]), up=(1.0, 0, 0))
+    frames.append(ObjectFrame(Path("unused.png"), K, R, t, np.zeros(4), None, 1.0))
+    kept, labels = labelled(q, frames)
+    assert kept == frames[:2] and labels.center.shape == (2, 2)
+    R0 = noisy_orientations(frames, [0, 1], 0.0)
+    np.testing.assert_allclose(R0, np.stack([f.R for f in frames]), atol=1e-12)

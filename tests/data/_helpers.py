@@ -3,20 +3,9 @@
 import numpy as np
 
 from jaxell.data import CalibratedImage
+from jaxell.testing import look_at_np as look_at  # noqa: F401  (re-exported for the tests)
 
 K640 = np.array([[600.0, 0.0, 319.5], [0.0, 600.0, 239.5], [0.0, 0.0, 1.0]])
-
-
-def look_at(eye, target, up=(0.0, 0.0, 1.0)):
-    """World→camera (R, t) of a camera at ``eye`` looking at ``target``; y down in the image."""
-    eye, target, up = (np.asarray(v, np.float64) for v in (eye, target, up))
-    z = target - eye
-    z /= np.linalg.norm(z)
-    x = np.cross(z, up)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z])
-    return R, -R @ eye
 
 
 def ring_cameras(target, n, radius=2.0, heights=(0.3, 1.2), K=K640, size=(640, 480), phase=0.0):
