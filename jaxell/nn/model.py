@@ -131,51 +131,120 @@ def _dot(a, b, contract=((1,), (0,))):
     return jax.lax.dot_general(a, b, (contract, ((), ())), preferred_element_type=jnp.float32)
 
 
-def _im2col3x3(x):
-    """``(B, H, W, C)`` → ``(B·H·W, 9·C)``: the 3×3 neighbourhoods (zero padded), row-major."""
-    B, H, W, C = x.shape
-    xp = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)))
-    cols = jnp.concatenate(
-        [xp[:, i : i + H, j : j + W, :] for i in range(3) for j in range(3)], axis=-1
-    )
-    return cols.reshape(B * H * W, 9 * C)
+def _bits(x):
+    """A 16-bit float array viewed as ``uint16`` (other dtypes unchanged).
+
+    XLA's CPU backend has no bfloat16 pad, slice or concatenate: it widens them to float32 and
+    back, which doubled the memory traffic of the im2col copies and added a conversion pass per
+    copy (measured with ``benchmarks/train_step.py``). On the integer view they are plain moves.
+    """
+    return jax.lax.bitcast_convert_type(x, jnp.uint16) if x.dtype.itemsize == 2 else x
 
 
-def _im2col3x3_t(x):
-    """The transpose of ``_im2col3x3(x)``, ``(9·C, B·H·W)``, built from a channel-major copy."""
+def _unbits(x, dtype):
+    return jax.lax.bitcast_convert_type(x, dtype) if x.dtype == jnp.uint16 else x
+
+
+#: Bytes of one chunk's im2col matrix: small enough to stay in this CPU's L2 cache between its
+#: construction and its matrix product (2 MiB was the best of 0.25–4 MiB, per layer size of
+#: VGG-19 at 128 px, measured with a one-layer timing of forward and kernel gradient).
+_CHUNK_BYTES = 2 << 20
+
+
+def _chunking(B: int, H: int, W: int, C: int) -> tuple[int, int]:
+    """``(images, rows)`` per chunk: ``rows`` divides ``H``; whole images are grouped (``images``
+    divides ``B``) once one image is smaller than the target."""
+    per_row = W * 9 * C * 2
+    rows = max(1, min(H, _CHUNK_BYTES // per_row))
+    while H % rows:
+        rows -= 1
+    images = 1
+    if rows == H:
+        images = max(1, min(B, _CHUNK_BYTES // (per_row * H)))
+        while B % images:
+            images -= 1
+    return images, rows
+
+
+def _windows(x, images: int, rows: int):
+    """``(B, H, W, C)`` → ``(n, images, rows + 2, W + 2, C)``: the zero-padded chunks of
+    ``rows`` output rows with their one-pixel halo, as ``uint16`` for a 16-bit ``x``."""
     B, H, W, C = x.shape
-    xc = jnp.pad(jnp.transpose(x, (3, 0, 1, 2)), ((0, 0), (0, 0), (1, 1), (1, 1)))
-    cols = jnp.concatenate(
-        [xc[:, :, i : i + H, j : j + W] for i in range(3) for j in range(3)], axis=0
-    )
-    return cols.reshape(9 * C, B * H * W)
+    xp = jnp.pad(_bits(x), ((0, 0), (1, 1), (1, 1), (0, 0)))
+    if rows < H:
+        starts = np.arange(H // rows)[:, None] * rows
+        xp = xp[:, (starts + np.arange(rows + 2)[None]).reshape(-1)]
+    # One of ``images`` and ``H // rows`` is 1, so chunks in (image group, row chunk) order
+    # are a plain reshape, here and in the callers (a transpose would copy the activations).
+    return xp.reshape(-1, images, rows + 2, W + 2, C)
+
+
+def _conv_chunks(x, kernel):
+    """``conv3x3`` by im2col, one chunk of output rows at a time (``lax.scan``).
+
+    A whole-batch im2col matrix is nine times the activation (150 MB at 128 px for VGG's first
+    block): building it streams through memory several times and cost more than the matrix
+    product. Chunks of ``_CHUNK_BYTES`` stay in cache; measured on this CPU's first VGG-19
+    layer at 128 px (batch 8), the forward pass went from 147 ms to 53 ms.
+    """
+    B, H, W, C = x.shape
+    O = kernel.shape[-1]
+    images, rows = _chunking(B, H, W, C)
+    k = kernel.astype(x.dtype).reshape(9 * C, O)
+
+    def chunk(_, w):
+        cols = jnp.concatenate(
+            [w[:, i : i + rows, j : j + W] for i in range(3) for j in range(3)], axis=-1
+        )
+        return None, _dot(_unbits(cols.reshape(-1, 9 * C), x.dtype), k)
+
+    _, ys = jax.lax.scan(chunk, None, _windows(x, images, rows))
+    return ys.reshape(B, H, W, O)
+
+
+def _kernel_grad_chunks(x, g):
+    """``Σ_{b,h,w} x[b, h+i−1, w+j−1, c] · g[b, h, w, o]`` as ``(3, 3, C, O)``, by chunks.
+
+    Each chunk's product contracts its long axis as the minor axis of both operands (columns
+    ``(9·C, n)`` channel-major, ``gᵀ (O, n)``), where XLA's CPU matrix kernels and their
+    bfloat16 AMX path are fast; contracting the major axis of both ran 3–10× slower.
+    """
+    B, H, W, C = x.shape
+    O = g.shape[-1]
+    images, rows = _chunking(B, H, W, C)
+    gb = _bits(g).reshape(-1, images, rows, W, O)
+
+    def chunk(acc, wg):
+        w, gc = wg
+        wc = jnp.moveaxis(w, -1, 0)  # (C, images, rows + 2, W + 2)
+        cols = jnp.concatenate(
+            [wc[:, :, i : i + rows, j : j + W] for i in range(3) for j in range(3)], axis=0
+        )
+        cols = _unbits(cols.reshape(9 * C, -1), x.dtype)
+        gt = _unbits(jnp.moveaxis(gc, -1, 0).reshape(O, -1), x.dtype)
+        return acc + _dot(cols, gt, ((1,), (1,))), None
+
+    zero = jnp.zeros((9 * C, O), jnp.float32)
+    acc, _ = jax.lax.scan(chunk, zero, (_windows(x, images, rows), gb))
+    return acc.reshape(3, 3, C, O)
 
 
 @jax.custom_vjp
 def _conv_im2col(x, kernel):
-    B, H, W, _ = x.shape
-    k = kernel.astype(x.dtype).reshape(-1, kernel.shape[-1])
-    return _dot(_im2col3x3(x), k).reshape(B, H, W, -1)
+    return _conv_chunks(x, kernel)
 
 
 def _conv_im2col_fwd(x, kernel):
-    return _conv_im2col(x, kernel), (x, kernel)
+    return _conv_chunks(x, kernel), (x, kernel)
 
 
 def _conv_im2col_bwd(res, g):
-    # Each of the three products has the long B·H·W axis where XLA's CPU matrix kernels (and
-    # their bfloat16 AMX path) are fast: as rows of the left operand, or contracted as the
-    # minor axis of both. The naive kernel gradient, colsᵀ · g, contracts the major axis of
-    # both and runs 3–10× slower in bfloat16 (measured with benchmarks/train_step.py).
     x, kernel = res
-    B, H, W, C = x.shape
-    O = kernel.shape[-1]
     g = g.astype(x.dtype)
     # Input gradient: the convolution of g with the flipped kernel, inputs and outputs swapped.
-    kf = jnp.flip(kernel, (0, 1)).transpose(0, 1, 3, 2).astype(x.dtype).reshape(9 * O, C)
-    dx = _dot(_im2col3x3(g), kf).reshape(B, H, W, C)
-    gt = jnp.transpose(g, (3, 0, 1, 2)).reshape(O, B * H * W)
-    dk = _dot(_im2col3x3_t(x), gt, ((1,), (1,))).reshape(3, 3, C, O)
+    kf = jnp.flip(kernel, (0, 1)).transpose(0, 1, 3, 2)
+    dx = _conv_chunks(g, kf)
+    dk = _kernel_grad_chunks(x, g)
     return dx.astype(x.dtype), dk.astype(kernel.dtype)
 
 

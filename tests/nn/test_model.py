@@ -122,13 +122,20 @@ def test_bfloat16_features_stay_close(rng):
     assert np.abs(a - b).max() <= 0.05 * np.abs(a).max()
 
 
+# Chunks of the im2col convolution: whole images grouped (default), 3 of 6 rows, single rows.
+@pytest.mark.parametrize("chunk_bytes", [None, 6 * 9 * 5 * 2 * 3, 1])
 @pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
-def test_im2col_and_xla_convolutions_agree_with_gradients(dtype, rng):
+def test_im2col_and_xla_convolutions_agree_with_gradients(dtype, chunk_bytes, rng, monkeypatch):
+    from jaxell.nn import model
     from jaxell.nn.model import conv3x3
 
-    x = jnp.asarray(rng.normal(size=(2, 7, 6, 5)), jnp.dtype(dtype))
+    if chunk_bytes is not None:
+        monkeypatch.setattr(model, "_CHUNK_BYTES", chunk_bytes)
+    x = jnp.asarray(rng.normal(size=(2, 6, 6, 5)), jnp.dtype(dtype))
     k = jnp.asarray(rng.normal(size=(3, 3, 5, 4)), jnp.float32)
-    g = jnp.asarray(rng.normal(size=(2, 7, 6, 4)), jnp.float32)
+    g = jnp.asarray(rng.normal(size=(2, 6, 6, 4)), jnp.float32)
+    images, rows = model._chunking(2, 6, 6, 5)
+    assert (images, rows) == {None: (2, 6), 1620: (1, 3), 1: (1, 1)}[chunk_bytes]
 
     @jax.jit
     def both(x, k):
@@ -148,7 +155,7 @@ def test_im2col_and_xla_convolutions_agree_with_gradients(dtype, rng):
     xp = np.pad(np.asarray(x, np.float64), ((0, 0), (1, 1), (1, 1), (0, 0)))
     kk = np.asarray(k.astype(x.dtype), np.float64)
     ref = sum(
-        np.einsum("bhwc,co->bhwo", xp[:, i : i + 7, j : j + 6], kk[i, j])
+        np.einsum("bhwc,co->bhwo", xp[:, i : i + 6, j : j + 6], kk[i, j])
         for i in range(3)
         for j in range(3)
     )
