@@ -9,10 +9,17 @@ problem from Python, and PoseLib's native cost per RANSAC iteration: ``estimate_
 on 3 points with ``min_iterations = max_iterations`` (P3P plus a 3-point score, all in C++: the
 native floor). Also the fraction of problems whose true pose is among the valid solutions
 (rotation error < 1e-6, relative translation error < 1e-6; float32 at 1e-3).
+
+``--stages`` adds where the time goes (float64, batch 10⁴): the solver's three stages timed
+cumulatively, on every core of the process and pinned to one, with the number of XLA loop
+fusions of each program.
 """
 
 from __future__ import annotations
 
+import importlib
+import os
+import re
 import time
 
 import jax
@@ -23,6 +30,9 @@ from benchmarks._common import best_time, machine, parser, table, write_json
 from jaxell.pose import p3p
 from jaxell.testing import p3p_problems
 
+# The solver's module, for its stages (``jaxell.pose.p3p`` is also the function's name).
+_solver = importlib.import_module("jaxell.pose.p3p")
+
 
 def recovered(R, t, valid, R_true, t_true, tol):
     R, t, valid = map(np.asarray, (R, t, valid))
@@ -31,11 +41,56 @@ def recovered(R, t, valid, R_true, t_true, tol):
     return float(np.mean((valid & (rot < tol) & (rel < tol)).any(axis=1)))
 
 
+def _stage_programs(n_cubic: int = 5, n_refine: int = 2) -> dict:
+    """Prefixes of the solver (``jaxell.pose.p3p``'s stages), each a jittable function."""
+    S = _solver
+
+    def split(b, p):
+        y = tuple(tuple(b[..., i, k] for k in range(3)) for i in range(3))
+        x = tuple(tuple(p[..., i, k] for k in range(3)) for i in range(3))
+        return y, x
+
+    def rays(b, p):
+        return S._rays(*split(b, p), n_cubic)
+
+    def depths(b, p):
+        y, x = split(b, p)
+        r, ok = S._barrier(S._rays(y, x, n_cubic))
+        return [S._depths(y, x, ri, oi, n_refine) for ri, oi in zip(r, ok, strict=True)]
+
+    return {
+        "1 candidate rays (cubic, lines, quadratics)": rays,
+        "1+2 + depths (scale, Gauss-Newton, validity)": depths,
+        "1+2+3 + poses (full p3p, stacked output)": p3p,
+    }
+
+
+def stage_costs(y: np.ndarray, X: np.ndarray, repeats: int) -> list[dict]:
+    """µs per problem of each solver prefix at batch ``len(y)``, float64, two cores and one."""
+    yb, Xb = jnp.asarray(y, jnp.float64), jnp.asarray(X, jnp.float64)
+    rows = []
+    cores = os.sched_getaffinity(0)
+    for name, fn in _stage_programs().items():
+        compiled = jax.jit(fn).lower(yb, Xb).compile()
+        fusions = len(re.findall(r" fusion\(", compiled.as_text()))
+        row = {"stage": name, "fusions": fusions}
+        for label, mask in (("us_all_cores", cores), ("us_one_core", {min(cores)})):
+            os.sched_setaffinity(0, mask)
+            try:
+                sec = best_time(lambda c=compiled: c(yb, Xb), repeats)
+            finally:
+                os.sched_setaffinity(0, cores)
+            row[label] = sec / len(y) * 1e6
+        rows.append(row)
+    return rows
+
+
 def main(argv=None) -> dict:
     p = parser(__doc__.split("\n\n")[0])
     p.add_argument("--problems", type=int, default=100_000)
     p.add_argument("--python-problems", type=int, default=3000, help="for the per-call peers")
     p.add_argument("--native-iterations", type=int, default=100_000)
+    p.add_argument("--stages", action="store_true", help="also time the solver's stages")
     args = p.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
     rng = np.random.default_rng(args.seed)
@@ -153,6 +208,21 @@ def main(argv=None) -> dict:
         f"jaxell float64 best: {best['float64']:.3f} µs/problem; PoseLib native "
         f"{native:.3f} µs/iteration; ratio native/jaxell = {ratio:.2f}"
     )
+    if args.stages:
+        stages = stage_costs(y[:10_000], X[:10_000], args.repeats)
+        print("where the time goes (float64, batch 10,000; cumulative stages):")
+        print(
+            table(
+                stages,
+                [
+                    ("stage", "stages", "s"),
+                    ("us_all_cores", f"µs/problem, {len(os.sched_getaffinity(0))} cores", ".3f"),
+                    ("us_one_core", "µs/problem, 1 core", ".3f"),
+                    ("fusions", "XLA loop fusions", "d"),
+                ],
+            )
+        )
+        out["stages"] = stages
     write_json(args.json, out)
     return out
 

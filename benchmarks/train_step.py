@@ -1,6 +1,7 @@
 """Training speed of the ellipse regressor: jaxell (JAX/Flax NNX) against PyTorch, on this CPU.
 
-    python -m benchmarks.train_step [--sizes 64 128 256] [--depth 19] [--width 1.0] [--json PATH]
+    python -m benchmarks.train_step [--sizes 64 128 256] [--dtype bfloat16] [--torch-bf16]
+                                    [--threads 2] [--json PATH]
 
 One training step = forward, sampling loss (25×25 grid), backward and Adam, on the same
 network (``jaxell.nn.model.EllipseRegressor`` and its PyTorch twin ``TorchRegressor`` below,
@@ -10,6 +11,11 @@ a load change on the shared machine hits both; the best of ``--repeats`` is repo
 Both use every core of the process's affinity mask (``--threads 1`` pins it to one core:
 on a shared machine, a one-thread comparison is far less sensitive to other jobs, which hit
 torch's OpenMP barriers much harder than XLA's thread pool).
+
+jaxell runs its convolutions in bfloat16 by default (float32 parameters and accumulation, the
+``im2col`` path of ``jaxell.nn.model``) and torch in float32, as the reference trains;
+``--dtype float32`` and ``--torch-bf16`` (torch under bfloat16 autocast) give the like-for-like
+comparisons.
 """
 
 from __future__ import annotations
@@ -234,8 +240,9 @@ def main(argv=None) -> dict:
     p.add_argument("--batch", type=int, nargs="+", help="batch per size (default 16, 8, 2)")
     p.add_argument("--depth", type=int, default=19)
     p.add_argument("--width", type=float, default=1.0)
-    p.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32",
-                   help="jaxell's convolution precision")  # fmt: skip
+    p.add_argument("--dtype", choices=("float32", "bfloat16"), default="bfloat16",
+                   help="jaxell's convolution precision (bfloat16, float32 accumulation: the "
+                        "fast CPU path)")  # fmt: skip
     p.add_argument("--conv", choices=("auto", "im2col", "xla"), default="auto")
     p.add_argument("--torch-bf16", action="store_true", help="torch under bfloat16 autocast")
     p.add_argument("--threads", type=int, choices=(1, 2), default=2,

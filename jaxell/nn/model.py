@@ -67,12 +67,14 @@ class ModelConfig:
     - `dtype`: computation dtype of the convolutions (``"float32"`` or ``"bfloat16"``, with
       float32 accumulation); parameters, the MLP, the heads and the loss stay float32.
     - `conv`: how a 3×3 convolution is computed: ``"xla"`` (``lax.conv_general_dilated``;
-      cuDNN on a GPU), ``"im2col"`` (nine shifted copies side by side and matrix products with
-      a hand-written backward pass, see ``_conv_im2col_bwd``) or ``"auto"``: ``im2col`` for
-      bfloat16 on a CPU, else ``xla``. Measured with ``benchmarks/train_step.py`` (VGG-19, one
-      core): in bfloat16, im2col runs on AMX at 9.8 img/s at 64 px where XLA's bfloat16
-      convolution is slower than its float32 one (5.1 vs 7.7); in float32, ``xla`` is faster
-      (7.7 vs 5.3 img/s) and compiles faster. Same numbers either way, up to rounding.
+      cuDNN on a GPU), ``"im2col"`` (nine shifted copies side by side and a matrix product,
+      built one cache-sized chunk of rows at a time, with a hand-written backward pass, see
+      ``_conv_chunks``) or ``"auto"``: ``im2col`` for bfloat16 on a CPU, else ``xla``.
+      Measured with ``benchmarks/train_step.py`` (VGG-19, batch 8 at 128 px, two cores): in
+      bfloat16, im2col runs its products on AMX and is the fast CPU path (about 6 img/s, where
+      XLA's own bfloat16 convolution is no faster than its float32 one); in float32, im2col and
+      ``xla`` are within 10 % of each other and ``xla`` compiles faster. Same numbers either way,
+      up to rounding.
     """
 
     depth: int = 19
