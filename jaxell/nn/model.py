@@ -186,8 +186,9 @@ def _conv_chunks(x, kernel):
 
     A whole-batch im2col matrix is nine times the activation (150 MB at 128 px for VGG's first
     block): building it streams through memory several times and cost more than the matrix
-    product. Chunks of ``_CHUNK_BYTES`` stay in cache; measured on this CPU's first VGG-19
-    layer at 128 px (batch 8), the forward pass went from 147 ms to 53 ms.
+    product. Chunks of ``_CHUNK_BYTES`` stay in cache: on this CPU, VGG-19's 64 → 64-channel
+    layer at 128 px (batch 8) went from 147 ms to 53–92 ms forward (over runs), its kernel
+    gradient from 278 ms to 84–106 ms.
     """
     B, H, W, C = x.shape
     O = kernel.shape[-1]
