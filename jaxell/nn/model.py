@@ -69,7 +69,8 @@ class ModelConfig:
     - `conv`: how a 3×3 convolution is computed: ``"xla"`` (``lax.conv_general_dilated``;
       cuDNN on a GPU), ``"im2col"`` (nine shifted copies side by side and a matrix product,
       built one cache-sized chunk of rows at a time, with a hand-written backward pass, see
-      ``_conv_chunks``) or ``"auto"``: ``im2col`` for bfloat16 on a CPU, else ``xla``.
+      ``_conv_chunks``) or ``"auto"``: ``im2col`` for bfloat16 on a CPU (but ``xla`` for an input
+      of fewer than 16 channels), else ``xla``.
       Measured with ``benchmarks/train_step.py`` (VGG-19, batch 8 at 128 px, two cores): in
       bfloat16, im2col runs its products on AMX and is the fast CPU path (about 6 img/s, where
       XLA's own bfloat16 convolution is no faster than its float32 one); in float32, im2col and
@@ -260,8 +261,11 @@ def conv3x3(x, kernel, impl: str = "auto"):
     Computed in ``x.dtype`` with float32 accumulation; returns float32 ``(B, H, W, O)``.
     """
     if impl == "auto":
+        # im2col on a CPU in bfloat16, except for a thin input (the RGB layer): with 9·C = 27
+        # columns its product is a poor matrix shape, and XLA's convolution was faster there
+        # (forward + kernel gradient, 3 → 64 channels: 15.0 vs 27.3 ms at 64 px, batch 16).
         cpu_bf16 = jax.default_backend() == "cpu" and x.dtype == jnp.bfloat16
-        impl = "im2col" if cpu_bf16 else "xla"
+        impl = "im2col" if cpu_bf16 and x.shape[-1] >= 16 else "xla"
     if impl == "xla":
         return jax.lax.conv_general_dilated(
             x, kernel.astype(x.dtype), (1, 1), ((1, 1), (1, 1)),
