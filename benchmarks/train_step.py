@@ -232,6 +232,12 @@ def measure(
     }
 
 
+def _chunk_bytes() -> int:
+    from jaxell.nn import model as _model
+
+    return _model._CHUNK_BYTES
+
+
 def main(argv=None) -> dict:
     import torch
 
@@ -245,10 +251,18 @@ def main(argv=None) -> dict:
                         "fast CPU path)")  # fmt: skip
     p.add_argument("--conv", choices=("auto", "im2col", "xla"), default="auto")
     p.add_argument("--torch-bf16", action="store_true", help="torch under bfloat16 autocast")
+    p.add_argument("--chunk-bytes", type=int,
+                   help="bytes of one im2col chunk (jaxell.nn.model._CHUNK_BYTES)")  # fmt: skip
     p.add_argument("--threads", type=int, choices=(1, 2), default=2,
                    help="1: pin the process to one core and give torch one thread")  # fmt: skip
     p.set_defaults(repeats=3)
     args = p.parse_args(argv)
+    if args.chunk_bytes is not None:
+        if args.chunk_bytes < 1:
+            p.error(f"--chunk-bytes must be positive, got {args.chunk_bytes}")
+        from jaxell.nn import model as _model
+
+        _model._CHUNK_BYTES = args.chunk_bytes
     if args.threads == 1:
         # Before XLA's CPU client exists: its thread pool follows the affinity mask.
         os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
@@ -271,7 +285,7 @@ def main(argv=None) -> dict:
     torch_dtype = "bf16 autocast" if args.torch_bf16 else "f32"
     print(
         f"training step (forward, loss, backward, Adam), VGG-{args.depth} ×{args.width}, "
-        f"jaxell {args.dtype} conv={args.conv}, torch {torch_dtype}; "
+        f"jaxell {args.dtype} conv={args.conv} chunks={_chunk_bytes()} B, torch {torch_dtype}; "
         f"{machine()['processor']}, {len(os.sched_getaffinity(0))} cores, "
         f"jax {jax.__version__}, "
         f"torch {torch.__version__}, XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}"
@@ -292,7 +306,8 @@ def main(argv=None) -> dict:
     )
     out = {
         "depth": args.depth, "width": args.width, "jaxell_dtype": args.dtype, "conv": args.conv,
-        "torch_bf16": args.torch_bf16, "threads": args.threads, "machine": machine(),
+        "chunk_bytes": _chunk_bytes(), "torch_bf16": args.torch_bf16, "threads": args.threads,
+        "machine": machine(),
         "sizes": rows,
     }  # fmt: skip
     write_json(args.json, out)

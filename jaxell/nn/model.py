@@ -148,10 +148,12 @@ def _unbits(x, dtype):
     return jax.lax.bitcast_convert_type(x, dtype) if x.dtype == jnp.uint16 else x
 
 
-#: Bytes of one chunk's im2col matrix: small enough to stay in this CPU's L2 cache between its
-#: construction and its matrix product (2 MiB was the best of 0.25–4 MiB, per layer size of
-#: VGG-19 at 128 px, measured with a one-layer timing of forward and kernel gradient).
-_CHUNK_BYTES = 2 << 20
+#: Bytes of one chunk's im2col matrix (bfloat16): small enough to stay in cache between its
+#: construction and its matrix product, large enough that the scan's per-chunk costs (one
+#: dispatch per operation, the products' own setup) are few. Chosen by timing whole VGG-19
+#: training steps (``python -m benchmarks.train_step --chunk-bytes N``): 8 MiB was the fastest
+#: of 1–64 MiB at 128 px and of 2, 8 and 16 MiB at 64 and 256 px.
+_CHUNK_BYTES = 8 << 20
 
 
 def _chunking(B: int, H: int, W: int, C: int) -> tuple[int, int]:
@@ -188,8 +190,8 @@ def _conv_chunks(x, kernel):
     A whole-batch im2col matrix is nine times the activation (150 MB at 128 px for VGG's first
     block): building it streams through memory several times and cost more than the matrix
     product. Chunks of ``_CHUNK_BYTES`` stay in cache: on this CPU, VGG-19's 64 → 64-channel
-    layer at 128 px (batch 8) went from 147 ms to 53–92 ms forward (over runs), its kernel
-    gradient from 278 ms to 84–106 ms.
+    layer at 128 px (batch 8) went from 147 ms to 53–92 ms forward (over runs, 2 MiB chunks),
+    its kernel gradient from 278 ms to 84–106 ms.
     """
     B, H, W, C = x.shape
     O = kernel.shape[-1]
