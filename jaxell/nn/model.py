@@ -72,7 +72,7 @@ class ModelConfig:
       ``_conv_chunks``) or ``"auto"``: ``im2col`` for bfloat16 on a CPU (but ``xla`` for an input
       of fewer than 16 channels), else ``xla``.
       Measured with ``benchmarks/train_step.py`` (VGG-19, batch 8 at 128 px, two cores): in
-      bfloat16, im2col runs its products on AMX and is the fast CPU path (about 6 img/s, where
+      bfloat16, im2col runs its products on AMX and is the fast CPU path (6–7 img/s, where
       XLA's own bfloat16 convolution is no faster than its float32 one); in float32, im2col and
       ``xla`` are within 10 % of each other and ``xla`` compiles faster. Same numbers either way,
       up to rounding.
@@ -150,9 +150,11 @@ def _unbits(x, dtype):
 
 #: Bytes of one chunk's im2col matrix (bfloat16): small enough to stay in cache between its
 #: construction and its matrix product, large enough that the scan's per-chunk costs (one
-#: dispatch per operation, the products' own setup) are few. Chosen by timing whole VGG-19
-#: training steps (``python -m benchmarks.train_step --chunk-bytes N``): 8 MiB was the fastest
-#: of 1–64 MiB at 128 px and of 2, 8 and 16 MiB at 64 and 256 px.
+#: dispatch per operation, the products' own setup) are few. Chosen by timing the VGG-19 step
+#: of ``benchmarks/train_step.py`` (``--chunk-bytes N``): at 128 px, 1 to 64 MiB gave 4.4, 5.1,
+#: 5.7, 6.9–7.7, 7.7, 7.1 and 5.3 img/s; at 64 and 256 px 8 MiB was within 6 % of the best of 2,
+#: 8 and 16 MiB. In one benchmark run, 8 MiB against 2 MiB: 24.8 / 6.7 / 1.58 against
+#: 24.0 / 6.3 / 1.51 img/s at 64 / 128 / 256 px.
 _CHUNK_BYTES = 8 << 20
 
 
