@@ -45,16 +45,11 @@ def _stage_programs(n_cubic: int = 5, n_refine: int = 2) -> dict:
     """Prefixes of the solver (``jaxell.pose.p3p``'s stages), each a jittable function."""
     S = _solver
 
-    def split(b, p):
-        y = tuple(tuple(b[..., i, k] for k in range(3)) for i in range(3))
-        x = tuple(tuple(p[..., i, k] for k in range(3)) for i in range(3))
-        return y, x
-
     def rays(b, p):
-        return S._rays(*split(b, p), n_cubic)
+        return S._rays(*S._split(b, p), n_cubic)
 
     def depths(b, p):
-        y, x = split(b, p)
+        y, x = S._split(b, p)
         r, ok = S._barrier(S._rays(y, x, n_cubic))
         return [S._depths(y, x, ri, oi, n_refine) for ri, oi in zip(r, ok, strict=True)]
 
@@ -66,7 +61,8 @@ def _stage_programs(n_cubic: int = 5, n_refine: int = 2) -> dict:
 
 
 def stage_costs(y: np.ndarray, X: np.ndarray, repeats: int) -> list[dict]:
-    """µs per problem of each solver prefix at batch ``len(y)``, float64, two cores and one."""
+    """µs per problem of each solver prefix at batch ``len(y)``, float64, on every core of the
+    process's affinity mask and pinned to one."""
     yb, Xb = jnp.asarray(y, jnp.float64), jnp.asarray(X, jnp.float64)
     rows = []
     cores = os.sched_getaffinity(0)

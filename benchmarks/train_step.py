@@ -31,6 +31,7 @@ from flax import nnx
 
 from benchmarks._common import machine, parser, table, write_json
 from jaxell.geometry import Ellipse
+from jaxell.nn import model as nn_model
 from jaxell.nn.losses import sampling_loss
 from jaxell.nn.model import EllipseRegressor, ModelConfig, decode
 
@@ -232,12 +233,6 @@ def measure(
     }
 
 
-def _chunk_bytes() -> int:
-    from jaxell.nn import model as _model
-
-    return _model._CHUNK_BYTES
-
-
 def main(argv=None) -> dict:
     import torch
 
@@ -260,9 +255,7 @@ def main(argv=None) -> dict:
     if args.chunk_bytes is not None:
         if args.chunk_bytes < 1:
             p.error(f"--chunk-bytes must be positive, got {args.chunk_bytes}")
-        from jaxell.nn import model as _model
-
-        _model._CHUNK_BYTES = args.chunk_bytes
+        nn_model._CHUNK_BYTES = args.chunk_bytes
     if args.threads == 1:
         # Before XLA's CPU client exists: its thread pool follows the affinity mask.
         os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
@@ -285,7 +278,8 @@ def main(argv=None) -> dict:
     torch_dtype = "bf16 autocast" if args.torch_bf16 else "f32"
     print(
         f"training step (forward, loss, backward, Adam), VGG-{args.depth} ×{args.width}, "
-        f"jaxell {args.dtype} conv={args.conv} chunks={_chunk_bytes()} B, torch {torch_dtype}; "
+        f"jaxell {args.dtype} conv={args.conv} chunks={nn_model._CHUNK_BYTES} B, "
+        f"torch {torch_dtype}; "
         f"{machine()['processor']}, {len(os.sched_getaffinity(0))} cores, "
         f"jax {jax.__version__}, "
         f"torch {torch.__version__}, XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}"
@@ -306,8 +300,8 @@ def main(argv=None) -> dict:
     )
     out = {
         "depth": args.depth, "width": args.width, "jaxell_dtype": args.dtype, "conv": args.conv,
-        "chunk_bytes": _chunk_bytes(), "torch_bf16": args.torch_bf16, "threads": args.threads,
-        "machine": machine(),
+        "chunk_bytes": nn_model._CHUNK_BYTES, "torch_bf16": args.torch_bf16,
+        "threads": args.threads, "machine": machine(),
         "sizes": rows,
     }  # fmt: skip
     write_json(args.json, out)

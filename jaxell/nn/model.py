@@ -73,9 +73,9 @@ class ModelConfig:
       of fewer than 16 channels), else ``xla``.
       Measured with ``benchmarks/train_step.py`` (VGG-19, batch 8 at 128 px, two cores): in
       bfloat16, im2col runs its products on AMX and is the fast CPU path (6–7 img/s, where
-      XLA's own bfloat16 convolution is no faster than its float32 one); in float32, im2col and
-      ``xla`` are within 10 % of each other and ``xla`` compiles faster. Same numbers either way,
-      up to rounding.
+      XLA's own bfloat16 convolution is no faster than its float32 one); in float32 neither wins
+      at every size (one run: ``xla`` 13.5 / 2.9 / 0.57 img/s at 64 / 128 / 256 px, im2col
+      9.4 / 2.7 / 0.72) and ``xla`` compiles faster. Same numbers either way, up to rounding.
     """
 
     depth: int = 19
@@ -137,9 +137,10 @@ def _dot(a, b, contract=((1,), (0,))):
 def _bits(x):
     """A 16-bit float array viewed as ``uint16`` (other dtypes unchanged).
 
-    XLA's CPU backend has no bfloat16 pad, slice or concatenate: it widens them to float32 and
-    back, which doubled the memory traffic of the im2col copies and added a conversion pass per
-    copy (measured with ``benchmarks/train_step.py``). On the integer view they are plain moves.
+    XLA's CPU backend has no bfloat16 pad, slice or concatenate: the optimised HLO of the
+    training step widened them to float32 and back, which doubled the memory traffic of the
+    im2col copies and added a conversion pass per copy. On the integer view they are plain
+    moves.
     """
     return jax.lax.bitcast_convert_type(x, jnp.uint16) if x.dtype.itemsize == 2 else x
 
@@ -148,7 +149,7 @@ def _unbits(x, dtype):
     return jax.lax.bitcast_convert_type(x, dtype) if x.dtype == jnp.uint16 else x
 
 
-#: Bytes of one chunk's im2col matrix (bfloat16): small enough to stay in cache between its
+#: Bytes of one chunk's im2col matrix: small enough to stay in cache between its
 #: construction and its matrix product, large enough that the scan's per-chunk costs (one
 #: dispatch per operation, the products' own setup) are few. Chosen by timing the VGG-19 step
 #: of ``benchmarks/train_step.py`` (``--chunk-bytes N``): at 128 px, 1 to 64 MiB gave 4.4, 5.1,
@@ -158,10 +159,11 @@ def _unbits(x, dtype):
 _CHUNK_BYTES = 8 << 20
 
 
-def _chunking(B: int, H: int, W: int, C: int) -> tuple[int, int]:
-    """``(images, rows)`` per chunk: ``rows`` divides ``H``; whole images are grouped (``images``
-    divides ``B``) once one image is smaller than the target."""
-    per_row = W * 9 * C * 2
+def _chunking(x) -> tuple[int, int]:
+    """``(images, rows)`` per chunk of ``x (B, H, W, C)``: ``rows`` divides ``H``; whole images
+    are grouped (``images`` divides ``B``) once one image's im2col is smaller than the target."""
+    B, H, W, C = x.shape
+    per_row = W * 9 * C * x.dtype.itemsize
     rows = max(1, min(H, _CHUNK_BYTES // per_row))
     while H % rows:
         rows -= 1
@@ -186,6 +188,18 @@ def _windows(x, images: int, rows: int):
     return xp.reshape(-1, images, rows + 2, W + 2, C)
 
 
+def _shifted(w, axis: int, rows: int, W: int):
+    """The nine 3×3-neighbourhood views of windows ``w`` whose rows and columns are axes
+    ``axis`` and ``axis + 1`` (sizes ``rows + 2`` and ``W + 2``), in (i, j) row-major order."""
+    return [
+        jax.lax.slice_in_dim(
+            jax.lax.slice_in_dim(w, i, i + rows, axis=axis), j, j + W, axis=axis + 1
+        )
+        for i in range(3)
+        for j in range(3)
+    ]
+
+
 def _conv_chunks(x, kernel):
     """``conv3x3`` by im2col, one chunk of output rows at a time (``lax.scan``).
 
@@ -197,13 +211,11 @@ def _conv_chunks(x, kernel):
     """
     B, H, W, C = x.shape
     O = kernel.shape[-1]
-    images, rows = _chunking(B, H, W, C)
+    images, rows = _chunking(x)
     k = kernel.astype(x.dtype).reshape(9 * C, O)
 
-    def chunk(_, w):
-        cols = jnp.concatenate(
-            [w[:, i : i + rows, j : j + W] for i in range(3) for j in range(3)], axis=-1
-        )
+    def chunk(_, w):  # w: (images, rows + 2, W + 2, C)
+        cols = jnp.concatenate(_shifted(w, 1, rows, W), axis=-1)
         return None, _dot(_unbits(cols.reshape(-1, 9 * C), x.dtype), k)
 
     _, ys = jax.lax.scan(chunk, None, _windows(x, images, rows))
@@ -219,15 +231,13 @@ def _kernel_grad_chunks(x, g):
     """
     B, H, W, C = x.shape
     O = g.shape[-1]
-    images, rows = _chunking(B, H, W, C)
+    images, rows = _chunking(x)
     gb = _bits(g).reshape(-1, images, rows, W, O)
 
     def chunk(acc, wg):
         w, gc = wg
         wc = jnp.moveaxis(w, -1, 0)  # (C, images, rows + 2, W + 2)
-        cols = jnp.concatenate(
-            [wc[:, :, i : i + rows, j : j + W] for i in range(3) for j in range(3)], axis=0
-        )
+        cols = jnp.concatenate(_shifted(wc, 2, rows, W), axis=0)
         cols = _unbits(cols.reshape(9 * C, -1), x.dtype)
         gt = _unbits(jnp.moveaxis(gc, -1, 0).reshape(O, -1), x.dtype)
         return acc + _dot(cols, gt, ((1,), (1,))), None

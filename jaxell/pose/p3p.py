@@ -337,6 +337,13 @@ def _poses(y, x, lams, oks):
     return R, t, jnp.stack(valid, axis=-1)
 
 
+def _split(bearings, points):
+    """``(..., 3, 3)`` bearings and points as tuples of three points, each 3 scalar arrays."""
+    y = tuple(tuple(bearings[..., i, k] for k in range(3)) for i in range(3))
+    x = tuple(tuple(points[..., i, k] for k in range(3)) for i in range(3))
+    return y, x
+
+
 def _p3p_scalar(y, x, n_cubic, n_refine):
     """Batched-scalar solver. ``y``, ``x``: tuples of three points, each a tuple of 3 arrays.
 
@@ -374,6 +381,4 @@ def p3p(
         n_cubic = 5 if dtype == jnp.float64 else 4
     if n_refine is None:
         n_refine = 2
-    y = tuple(tuple(bearings[..., i, k] for k in range(3)) for i in range(3))
-    x = tuple(tuple(points[..., i, k] for k in range(3)) for i in range(3))
-    return _p3p_scalar(y, x, n_cubic, n_refine)
+    return _p3p_scalar(*_split(bearings, points), n_cubic, n_refine)

@@ -123,19 +123,19 @@ def test_bfloat16_features_stay_close(rng):
 
 
 # Chunks of the im2col convolution: whole images grouped (default), 3 of 6 rows, single rows.
-@pytest.mark.parametrize("chunk_bytes", [None, 6 * 9 * 5 * 2 * 3, 1])
+@pytest.mark.parametrize("chunk_rows", [None, 3, 1])
 @pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
-def test_im2col_and_xla_convolutions_agree_with_gradients(dtype, chunk_bytes, rng, monkeypatch):
+def test_im2col_and_xla_convolutions_agree_with_gradients(dtype, chunk_rows, rng, monkeypatch):
     from jaxell.nn import model
     from jaxell.nn.model import conv3x3
 
-    if chunk_bytes is not None:
-        monkeypatch.setattr(model, "_CHUNK_BYTES", chunk_bytes)
     x = jnp.asarray(rng.normal(size=(2, 6, 6, 5)), jnp.dtype(dtype))
     k = jnp.asarray(rng.normal(size=(3, 3, 5, 4)), jnp.float32)
     g = jnp.asarray(rng.normal(size=(2, 6, 6, 4)), jnp.float32)
-    images, rows = model._chunking(2, 6, 6, 5)
-    assert (images, rows) == {None: (2, 6), 1620: (1, 3), 1: (1, 1)}[chunk_bytes]
+    if chunk_rows is not None:  # bytes of `chunk_rows` rows of x's im2col matrix
+        monkeypatch.setattr(model, "_CHUNK_BYTES", chunk_rows * 6 * 9 * 5 * x.dtype.itemsize)
+    images, rows = model._chunking(x)
+    assert (images, rows) == {None: (2, 6), 3: (1, 3), 1: (1, 1)}[chunk_rows]
 
     @jax.jit
     def both(x, k):
