@@ -2,6 +2,8 @@
 
 from jaxell.geometry.camera import (
     camera_center,
+    det3,
+    inv3,
     look_at,
     project_ellipsoid,
     project_ellipsoid_gaussian,
@@ -46,6 +48,8 @@ __all__ = [
     "Ellipsoid",
     "bhattacharyya",
     "camera_center",
+    "det3",
+    "inv3",
     "canonical",
     "conic_to_ellipse",
     "dual_to_ellipse",

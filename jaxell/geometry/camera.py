@@ -22,12 +22,27 @@ __all__ = [
     "project_ellipsoid_gaussian",
     "look_at",
     "det3",
+    "inv3",
 ]
 
 
 def det3(M: Float[Array, "*batch 3 3"]) -> Float[Array, "*batch"]:
     """Closed-form 3×3 determinant (``jnp.linalg.det`` is slow on small batches)."""
     return jnp.sum(M[..., 0, :] * cross3(M[..., 1, :], M[..., 2, :]), axis=-1)
+
+
+def inv3(M: Float[Array, "*batch 3 3"]) -> Float[Array, "*batch 3 3"]:
+    """Closed-form 3×3 inverse, ``adj(M) / det(M)`` (inf/nan where ``M`` is singular).
+
+    Used instead of ``jnp.linalg.inv``/``solve`` inside jitted code: those are LAPACK custom
+    calls, which are slow on 3×3 batches and, on XLA:CPU, can deadlock when several run at once
+    (each waits in the shared intra-op pool for work that no free thread is left to run).
+    """
+    r0, r1, r2 = M[..., 0, :], M[..., 1, :], M[..., 2, :]
+    # The columns of adj(M) are the cross products of pairs of rows.
+    adj = jnp.stack([cross3(r1, r2), cross3(r2, r0), cross3(r0, r1)], axis=-1)
+    det = jnp.sum(r0 * adj[..., :, 0], axis=-1)
+    return adj / det[..., None, None]
 
 
 def _check_krt(K, R, t, *args, **kwargs):

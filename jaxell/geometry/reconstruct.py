@@ -162,6 +162,13 @@ def _kernel(ellipses: Ellipse, P, mask):
     b = (rhs * w[..., None]).reshape(rhs.shape[:-2] + (6 * V,))
     A = jnp.concatenate([A, pin[..., 4:]], axis=-2)
     b = jnp.concatenate([b, jnp.zeros(w.shape, dtype)], axis=-1)
+    # Keep the module's LAPACK calls in one chain: unordered ones in one XLA:CPU program can
+    # deadlock its thread pool (jaxell.hlo). Nothing else orders this SVD after the free
+    # solution's SVD and eigh, so scale the system by a factor read from their result: 1 or 2,
+    # which leaves the solution unchanged, and which XLA cannot fold away as it does an
+    # optimization barrier (tests/test_hlo.py checks the compiled program).
+    f = jnp.where(ellipsoid.axes[..., :1] >= 0, 1.0, 2.0).astype(dtype)
+    A, b = A * f[..., None], b * f
     x = _lstsq(A, b)
     S = _unvech3(x[..., :6])
     lam, vec = jnp.linalg.eigh(S)

@@ -38,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
-from jaxell.geometry import Ellipse, Ellipsoid
+from jaxell.geometry import Ellipse, Ellipsoid, inv3
 from jaxell.pose.p1e import p1e_direction
 
 __all__ = ["p2e", "up_frame"]
@@ -127,7 +127,7 @@ def _up_p2p(v1, v2, c1, c2, theta):
 
 def _bearing(ellipse: Ellipse, K):
     h = jnp.concatenate([ellipse.center, jnp.ones_like(ellipse.center[..., :1])], -1)
-    v = jnp.linalg.solve(K, h[..., None])[..., 0]
+    v = jnp.einsum("...ij,...j->...i", inv3(K), h)
     return v / jnp.linalg.norm(v, axis=-1, keepdims=True)
 
 

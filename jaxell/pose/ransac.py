@@ -38,8 +38,10 @@ from jaxell.detections import Detections
 from jaxell.geometry import (
     Ellipse,
     Ellipsoid,
+    det3,
     ellipse_from_box,
     ellipse_iou,
+    inv3,
     project_ellipsoid,
     shape_matrix,
 )
@@ -159,7 +161,7 @@ def _prescore(R, t, E_c, E_S, cand, q: Ellipsoid, K):
     ]
     g = [m[i][0] * cx[0] + m[i][1] * cx[1] + m[i][2] * cx[2] + Kt[:, i][:, None] for i in range(3)]
     gz = g[2]
-    front = gz * jnp.sign(jnp.linalg.det(KR))[:, None] > 0
+    front = gz * jnp.sign(det3(KR))[:, None] > 0
     gzs = jnp.where(gz != 0, gz, 1.0)
     mx, my = g[0] / gzs, g[1] / gzs
     n0 = [S[0][j] - mx * S[2][j] for j in range(3)]
@@ -244,7 +246,7 @@ def _score(R, t, pose_ok, minimal, E, det_ok, cand, cand_ok, q, K, top_k, presco
 
 def _bearings(centers, K):
     h = jnp.concatenate([centers, jnp.ones_like(centers[..., :1])], -1)
-    Kinv = jnp.linalg.inv(K)
+    Kinv = inv3(K)
     v = jnp.einsum("ij,...j->...i", Kinv, h)
     return v / jnp.linalg.norm(v, axis=-1, keepdims=True)
 

@@ -11,9 +11,11 @@ from jaxell.geometry import (
     Ellipse,
     Ellipsoid,
     camera_center,
+    det3,
     dual_to_ellipsoid,
     ellipsoid_points,
     ellipsoid_to_dual,
+    inv3,
     look_at,
     project_ellipsoid,
     project_points,
@@ -208,3 +210,16 @@ def test_validation_names_argument_and_value():
         projection_matrix(np.eye(3), R, np.array([0.0, np.inf, 0]))
     with pytest.raises(ValueError, match=r"P must have shape \(\.\.\., 3, 4\)"):
         project_ellipsoid(Ellipsoid.create([0.0, 0, 3], [1.0, 1, 1]), np.eye(3))
+
+
+@pytest.mark.parametrize("shape", [(), (5,), (2, 3)])
+def test_det3_and_inv3_match_numpy(shape, dtype, tol):
+    rng = np.random.default_rng(7)
+    M = rng.normal(size=shape + (3, 3)) + 3 * np.eye(3)  # well conditioned
+    Mi = np.asarray(inv3(jnp.asarray(M, dtype)), np.float64)
+    np.testing.assert_allclose(Mi, np.linalg.inv(M), rtol=10 * tol, atol=10 * tol)
+    d = np.asarray(det3(jnp.asarray(M, dtype)), np.float64)
+    np.testing.assert_allclose(d, np.linalg.det(M), rtol=10 * tol)
+    # Upper-triangular intrinsics, the common case: K⁻¹ K = I.
+    K = np.array([[600.0, 0.5, 319.5], [0, 610.0, 239.5], [0, 0, 1]])
+    np.testing.assert_allclose(np.asarray(inv3(jnp.asarray(K))) @ K, np.eye(3), atol=1e-12)

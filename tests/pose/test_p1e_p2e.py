@@ -192,3 +192,25 @@ def test_p2e_error_grows_with_roll(rng):
     )
     assert rows[0][1] < rows[1][1]  # more roll, more error
     assert rows[0][1] < 3.0  # 1° of roll stays a small error
+
+
+def test_p1e_eigenpair_matches_numpy_eigh_with_nearly_double_eigenvalues(rng, dtype, tol):
+    """The closed-form lone-sign eigenpair against ``numpy.linalg.eigh``: random inertia
+    (−, +, +) and (−, −, +), the other two eigenvalues equal up to 0, 1e-9 or 1e-3 (noise-free
+    P1E has them exactly double), scales from 1e-6 to 1e6."""
+    from jaxell.pose.p1e import _lone_eigenpair
+
+    n = 600
+    lone = rng.uniform(0.05, 3.0, n) * rng.choice([-1.0, 1.0], n)
+    pair = -np.sign(lone) * rng.uniform(0.05, 3.0, n)
+    split = rng.choice([0.0, 1e-9, 1e-3], n) * pair
+    w = np.stack([lone, pair, pair + split], -1) * 10.0 ** rng.uniform(-6, 6, (n, 1))
+    V = random_rotations(rng, (n,))
+    S = np.einsum("nij,nj,nkj->nik", V, w, V)
+    lam_s, vec, lam_d = (np.asarray(x, np.float64) for x in _lone_eigenpair(jnp.asarray(S, dtype)))
+    scale = np.abs(w).max(-1)
+    np.testing.assert_allclose(lam_s / scale, w[:, 0] / scale, atol=tol)
+    np.testing.assert_allclose(lam_d / scale, 0.5 * (w[:, 1] + w[:, 2]) / scale, atol=tol)
+    # Eigenvectors up to sign: |cos| between ours and the true one.
+    cos = np.abs(np.sum(vec * V[:, :, 0], -1))
+    np.testing.assert_allclose(cos, 1.0, atol=10 * tol)

@@ -108,6 +108,30 @@ def test_p1e_path_with_known_orientation(world):
     assert not no_orientation.ok and "orientation" in no_orientation.reason
 
 
+def test_kernels_make_no_lapack_call(world):
+    """Every solver's RANSAC kernel is free of LAPACK calls (``jaxell.hlo``: several in one
+    XLA:CPU program can deadlock it; the P2E kernel had 115 and hung CI). Traced, not run."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxell.pose import ransac
+
+    scene, frames = world
+    f = frames[0]
+    dt = np.float64
+    q, Kj = ransac._scene_arrays(scene, dt), jnp.asarray(K, dt)
+    extra = {
+        "p3p": jax.random.key(0),
+        "p2e": jnp.asarray(scene.up, dt),
+        "p1e": jnp.asarray(f["R"], dt),
+    }
+    for solver, extra_arg in extra.items():
+        frame = ransac.prepare_frame(f["detections"], scene, dt, 4)
+        kernel = ransac._compiled(solver, CFG.budget, CFG.top_k, CFG.prescore, False)
+        text = kernel.lower(*jax.tree.map(jnp.asarray, frame), q, Kj, extra_arg).as_text()
+        assert "lapack" not in text, solver
+
+
 def test_robust_to_false_positives_and_repeated_categories():
     arrays, frames = localization_frames(np.random.default_rng(3), 10, 6)
     scene = scene_model(arrays)
@@ -199,7 +223,7 @@ def test_sharded_over_two_cpu_devices(tmp_path):
         capture_output=True,
         text=True,
         cwd=root,
-        timeout=600,
+        timeout=360,
     )
     assert out.returncode == 0, out.stderr[-3000:]
     assert "OK 4" in out.stdout

@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxell.data.synth.primitives import Solids
-from jaxell.geometry import Ellipsoid, ellipse_bbox, project_ellipsoid
+from jaxell.geometry import Ellipsoid, ellipse_bbox, inv3, project_ellipsoid
 
 __all__ = ["SceneArrays", "Lights", "prepare", "render", "render_exact", "MAX_INSTANCES"]
 
@@ -375,7 +375,7 @@ def _rays(Kmat, R, tiles_y, tiles_x, tile, supersample):
     v = jnp.broadcast_to(v, (tiles_y, tiles_x, tile * tile)).reshape(nt, -1)
     u = (u[:, :, None] + offs[None, None, :, 0]).reshape(nt, -1)  # (NT, M)
     v = (v[:, :, None] + offs[None, None, :, 1]).reshape(nt, -1)
-    Kinv = jnp.linalg.inv(Kmat)
+    Kinv = inv3(Kmat)
     dc = [Kinv[i, 0] * u + Kinv[i, 1] * v + Kinv[i, 2] for i in range(3)]
     return [R[0, i] * dc[0] + R[1, i] * dc[1] + R[2, i] * dc[2] for i in range(3)]  # Rᵀ d_cam
 
