@@ -22,9 +22,10 @@ The eigenproblem is symmetrised with ``A^{-1/2} = R_e diag(axes) R_eᵀ`` and so
 form (``_lone_eigenpair``: the trigonometric roots of the characteristic cubic, and the
 eigenvector as a cross product of two rows of ``S − λ_s I``). Only the simple eigenpair is
 needed, and it is always well conditioned: the other two eigenvalues have the other sign, so
-the gap is at least ``|λ_d|``. No LAPACK call: ``jnp.linalg.eigh`` was ~25× slower on 3×3
-batches and, with several in one program (P2E runs P1E twice per iteration), deadlocked the
-XLA:CPU intra-op pool.
+the gap is at least ``|λ_d|``. No LAPACK call (``jnp.linalg.eigh`` was used before): several
+in one program (P2E runs P1E twice per iteration) deadlocked the XLA:CPU thread pool
+(``jaxell.hlo``), and the closed form is also faster; the tests hold it to ``numpy.linalg.eigh``
+with nearly double eigenvalues and to noise-free P1E at 1e-8 m.
 """
 
 from __future__ import annotations
