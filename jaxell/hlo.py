@@ -4,11 +4,12 @@ Why this exists: on XLA:CPU, ``jnp.linalg`` lowers to LAPACK custom calls, and a
 splits its batch over the intra-op thread pool and *waits* for the parts. When as many such calls
 run at once as the pool has threads (two on a 2-core machine), every thread waits for work that
 no thread is left to run, and the program hangs for ever (seen in this project's CI: a jitted
-P2E, with 115 LAPACK calls, hung about once in a few hundred runs). XLA runs the instructions of
-a computation concurrently whenever no data dependence orders them, so the rule jaxell keeps is:
-*no two LAPACK calls of one program may be unordered*. The pose solvers and RANSAC kernels make
-none (closed forms: ``det3``, ``inv3``, the P1E eigenpair); ``reconstruct_ellipsoid`` chains its
-SVDs and eigendecompositions. :func:`unordered_lapack_pairs` checks a program for the rule.
+P2E with 115 LAPACK calls; run in a loop on 2 cores, it hung within 100 runs, 3 times in 3).
+XLA runs the instructions of a computation concurrently whenever no data dependence orders
+them, so the rule jaxell keeps is: *no two LAPACK calls of one program may be unordered*.
+The pose solvers and RANSAC kernels make none (closed forms: ``det3``, ``inv3``, the P1E
+eigenpair); ``reconstruct_ellipsoid`` chains its SVDs and eigendecompositions.
+:func:`unordered_lapack_pairs` checks a program for the rule.
 
 Usage::
 

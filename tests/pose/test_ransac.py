@@ -110,7 +110,7 @@ def test_p1e_path_with_known_orientation(world):
 
 def test_kernels_make_no_lapack_call(world):
     """Every solver's RANSAC kernel is free of LAPACK calls (``jaxell.hlo``: several in one
-    XLA:CPU program can deadlock it; the P2E kernel had 115 and hung CI). Traced, not run."""
+    XLA:CPU program can deadlock it; a jitted P2E had 115 and hung CI). Traced, not run."""
     import jax
     import jax.numpy as jnp
 
