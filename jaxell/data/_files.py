@@ -94,6 +94,41 @@ def as_array(value: Any, shape: tuple[int, ...], path: Path, name: str, dtype=np
     return a
 
 
+class AnnotationNoiseWarning(UserWarning):
+    """A dataset's annotations needed correcting (e.g. rotations that are not orthonormal)."""
+
+
+#: Largest |RᵀR − I| accepted as annotation noise and corrected by `as_rotation`. Real LINEMOD-
+#: Occluded ground truth reaches 9.4e-3 (det 1.0137, scene 2: 348 of 1517 matrices above 1e-3);
+#: 0.05 leaves a 5× margin, while a reflection, a shear or a scale error above ~2.5 % is refused.
+ROTATION_NOISE_TOL = 0.05
+#: Below this |RᵀR − I| a matrix is a rotation as written (float32 and 8-digit text give ≲ 1e-7).
+ROTATION_EXACT_TOL = 1e-6
+
+
+def as_rotation(
+    value: Any, path: Path, name: str, tol: float = ROTATION_NOISE_TOL
+) -> tuple[np.ndarray, float]:
+    """``value`` (9 numbers or 3×3) as the nearest rotation, and its error |RᵀR − I| (max entry).
+
+    A matrix within ``tol`` of a rotation with a positive determinant is orthonormalised by SVD
+    (the polar factor ``U Vᵀ``, the rotation nearest in the Frobenius norm); anything else
+    raises a ``ValueError`` naming ``path`` and ``name`` with the error and the determinant.
+    Callers count the returned errors above `ROTATION_EXACT_TOL` to report the corrections.
+    """
+    R = as_array(value, (3, 3), path, name)
+    with np.errstate(over="ignore", invalid="ignore"):
+        err = float(np.abs(R.T @ R - np.eye(3)).max())
+        det = float(np.linalg.det(R))
+    if not (err <= tol and det > 0):
+        raise ValueError(
+            f"{path}: {name} is not a rotation matrix (|RᵀR - I| = {err:.1e}, det = {det:.4f}; "
+            f"annotation noise up to |RᵀR - I| = {tol:g} with det > 0 is corrected)"
+        )
+    u, _, vt = np.linalg.svd(R)
+    return u @ vt, err
+
+
 def as_int(value: Any, path: Path, name: str) -> int:
     """An integer (a JSON int, or a string of digits as in BOP's dict keys)."""
     if isinstance(value, bool):

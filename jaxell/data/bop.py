@@ -26,14 +26,19 @@ from __future__ import annotations
 import dataclasses
 import os
 import threading
+import warnings
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 import numpy as np
 
 from jaxell.data._files import (
+    ROTATION_EXACT_TOL,
+    ROTATION_NOISE_TOL,
+    AnnotationNoiseWarning,
     as_array,
     as_int,
+    as_rotation,
     get,
     key_path,
     read_image,
@@ -46,6 +51,7 @@ from jaxell.data.types import CalibratedImage
 from jaxell.io import write_json_atomic
 
 __all__ = [
+    "AnnotationNoiseWarning",
     "BopDataset",
     "BopFrame",
     "BopObject",
@@ -243,15 +249,6 @@ def _list_images(folder: Path) -> dict[int, Path]:
     return out
 
 
-def _rotation(value, path, name) -> np.ndarray:
-    R = as_array(value, (3, 3), path, name)
-    err = np.abs(R.T @ R - np.eye(3)).max()
-    if err > 1e-3 or np.linalg.det(R) < 0:
-        raise ValueError(f"{path}: {name} is not a rotation matrix (|RᵀR - I| = {err:.1e})")
-    u, _, vt = np.linalg.svd(R)
-    return u @ vt
-
-
 def _camera_size(root: Path) -> tuple[int, int] | None:
     path = root / "camera.json"
     if not path.is_file():
@@ -266,7 +263,14 @@ def _camera_size(root: Path) -> tuple[int, int] | None:
     )
 
 
-def _read_scene(scene_dir: Path, size, known_ids) -> list[BopFrame]:
+def _read_scene(scene_dir: Path, size, known_ids, errors: list[float]) -> list[BopFrame]:
+    """The frames of one scene folder; appends each rotation's |RᵀR − I| to ``errors``."""
+
+    def rotation(value, path, name):
+        R, err = as_rotation(value, path, name)
+        errors.append(err)
+        return R
+
     scene_id = int(scene_dir.name)
     cam_path = scene_dir / "scene_camera.json"
     gt_path = scene_dir / "scene_gt.json"
@@ -291,7 +295,7 @@ def _read_scene(scene_dir: Path, size, known_ids) -> list[BopFrame]:
             raise ValueError(f"{cam_path}: {key}.depth_scale must be positive")
         R_w2c = t_w2c = None
         if "cam_R_w2c" in cam:
-            R_w2c = _rotation(cam["cam_R_w2c"], cam_path, f"{key}.cam_R_w2c")
+            R_w2c = rotation(cam["cam_R_w2c"], cam_path, f"{key}.cam_R_w2c (image {im_id})")
             t_w2c = (
                 as_array(get(cam, "cam_t_w2c", cam_path, key), (3,), cam_path, f"{key}.cam_t_w2c")
                 * _MM
@@ -324,7 +328,11 @@ def _read_scene(scene_dir: Path, size, known_ids) -> list[BopFrame]:
                     f"{gt_path}: {w_}.obj_id {oid} is not in models_info.json "
                     f"(known: {sorted(known_ids)})"
                 )
-            R = _rotation(get(g, "cam_R_m2c", gt_path, w_), gt_path, f"{w_}.cam_R_m2c")
+            R = rotation(
+                get(g, "cam_R_m2c", gt_path, w_),
+                gt_path,
+                f"{w_}.cam_R_m2c (image {im_id}, instance {i})",
+            )
             t = as_array(get(g, "cam_t_m2c", gt_path, w_), (3,), gt_path, f"{w_}.cam_t_m2c")
             extra = {}
             if info_list is not None:
@@ -386,6 +394,13 @@ class BopDataset(Sequence[BopFrame]):
 
     Indexing returns a `BopFrame`; ``len()`` is the number of frames. All JSON files are read
     at construction; images only on demand.
+
+    Rotations are taken as real annotation tools write them: LINEMOD-family ground truth is
+    not orthonormal (|RᵀR − I| up to 9.4e-3, det up to 1.014 in LM-O). A matrix within
+    ``ROTATION_NOISE_TOL`` (0.05) of a rotation, with a positive determinant, is replaced by the
+    nearest rotation (SVD); the split's count is `rotations_corrected`, reported once by an
+    `AnnotationNoiseWarning`. Anything else (a reflection, a matrix far from any rotation) raises
+    a ``ValueError`` naming the file, the image id and the instance index.
     """
 
     def __init__(
@@ -404,11 +419,24 @@ class BopDataset(Sequence[BopFrame]):
         size = _camera_size(self.root)
         wanted = None if scenes is None else {int(s) for s in scenes}
         self.frames: list[BopFrame] = []
+        errors: list[float] = []
         dirs = sorted(d for d in split_dir.iterdir() if d.is_dir() and d.name.isdigit())
         for d in dirs:
             if wanted is not None and int(d.name) not in wanted:
                 continue
-            self.frames.extend(_read_scene(d, size, known))
+            self.frames.extend(_read_scene(d, size, known, errors))
+        errors_ = np.asarray(errors)
+        #: How many of the split's rotations (``cam_R_m2c`` and ``cam_R_w2c``) were not
+        #: orthonormal as written and were replaced by the nearest rotation.
+        self.rotations_corrected = int((errors_ > ROTATION_EXACT_TOL).sum())
+        if self.rotations_corrected:
+            warnings.warn(
+                f"{split_dir}: {self.rotations_corrected} of {len(errors)} rotation matrices are "
+                f"not orthonormal (|RᵀR - I| up to {errors_.max():.1e}, annotation noise below "
+                f"{ROTATION_NOISE_TOL:g}); each was replaced by the nearest rotation (SVD)",
+                AnnotationNoiseWarning,
+                stacklevel=2,
+            )
         if wanted is not None:
             missing = wanted - {int(d.name) for d in dirs}
             if missing:

@@ -2,6 +2,7 @@
 
 import json
 import struct
+import warnings
 
 import cv2
 import numpy as np
@@ -237,7 +238,9 @@ def test_bad_values_name_the_key(bop_root):
     cam = json.loads(cam_path.read_text())
     cam["3"]["cam_R_w2c"] = [1, 0, 0, 0, 1, 0, 0, 0, 2]
     cam_path.write_text(json.dumps(cam))
-    with pytest.raises(ValueError, match=r"scene_camera\.json: 3\.cam_R_w2c is not a rotation"):
+    with pytest.raises(
+        ValueError, match=r"scene_camera\.json: 3\.cam_R_w2c \(image 3\) is not a rotation"
+    ):
         BopDataset(bop_root, "test")
     cam["3"]["cam_R_w2c"] = R_B
     cam["0"]["cam_K"] = [1, 2, 3]
@@ -294,3 +297,54 @@ def test_writer_round_trip_and_resume(tmp_path, rng):
     assert boxes[0].bbox == (29.5, 14.5, 44.5, 19.5)
     assert boxes[0].image == ds[0].calibrated().name
     assert ds.box_annotations(min_visib=0.6) == []
+
+
+def _noisy(R, scale):
+    """``R @ diag(scale)`` written as LINEMOD's files are (8 significant digits): a matrix
+    whose nearest rotation is ``R`` (polar factor), with |RᵀR − I| = max(scale² − 1)."""
+    return [float(f"{v:.8g}") for v in (np.reshape(R, (3, 3)) @ np.diag(scale)).ravel()]
+
+
+def test_annotation_noise_in_rotations_is_corrected_once(bop_root):
+    """The measured worst case of LM-O (|RᵀR − I| = 9.4e-3, det = 1.0137) is read as the
+    nearest rotation, with one warning that counts the corrections; a reflection or a matrix
+    far from any rotation is refused naming the file, the image id and the index."""
+    gt_path = bop_root / "test" / "000002" / "scene_gt.json"
+    gt = json.loads(gt_path.read_text())
+    worst = [1.0047, 1.0045, 1.0044]  # det 1.01365, |RᵀR − I| = 9.42e-3
+    gt["0"][0]["cam_R_m2c"] = _noisy(R_A, worst)
+    gt["3"][0]["cam_R_m2c"] = _noisy(R_B, [1.001, 0.9995, 1.0])
+    gt_path.write_text(json.dumps(gt))
+    R = np.reshape(gt["0"][0]["cam_R_m2c"], (3, 3))
+    assert np.abs(R.T @ R - np.eye(3)).max() == pytest.approx(9.42e-3, rel=1e-3)
+    assert np.linalg.det(R) == pytest.approx(1.0137, abs=1e-4)
+    with pytest.warns(UserWarning, match=r"2 of 4 rotation matrices are not orthonormal"):
+        ds = BopDataset(bop_root, "test")
+    assert ds.rotations_corrected == 2
+    np.testing.assert_allclose(ds[0].objects[0].R, np.reshape(R_A, (3, 3)), atol=1e-7)
+    np.testing.assert_allclose(ds[1].objects[0].R, np.reshape(R_B, (3, 3)), atol=1e-7)
+    assert ds[0].calibrated(world_obj=1).R.shape == (3, 3)  # a valid CalibratedImage
+    for bad, what in (
+        (
+            np.reshape(R_A, (3, 3)) @ np.diag([1.0, 1.0, -1.0]),
+            r"\|RᵀR - I\| = 0\.0e\+00, det = -1\.0000",
+        ),  # reflection
+        (
+            np.reshape(R_A, (3, 3)) @ np.diag([1.0, 1.0, 1.2]),
+            r"\|RᵀR - I\| = 4\.4e-01, det = 1\.2000",
+        ),
+    ):
+        gt["3"][0]["cam_R_m2c"] = bad.ravel().tolist()
+        gt_path.write_text(json.dumps(gt))
+        with pytest.raises(
+            ValueError,
+            match=rf"scene_gt\.json: 3\[0\]\.cam_R_m2c \(image 3, instance 0\) is not a "
+            rf"rotation matrix \({what}",
+        ):
+            BopDataset(bop_root, "test")
+
+
+def test_exact_rotations_raise_no_warning(bop_root):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert BopDataset(bop_root, "test").rotations_corrected == 0
