@@ -4,7 +4,13 @@ import cv2
 import numpy as np
 import pytest
 
-from jaxell.data.sevenscenes import DEFAULT_K, SevenScenes, read_pose
+from jaxell.data.sevenscenes import (
+    DEFAULT_K,
+    REFERENCE_FRAMES,
+    REFERENCE_K,
+    SevenScenes,
+    read_pose,
+)
 from tests.data._helpers import rotation_z
 
 
@@ -81,3 +87,48 @@ def test_bad_files_name_the_file_and_line(root):
         SevenScenes(root, "fire")
     with pytest.raises(ValueError, match="split must be"):
         SevenScenes(root, "chess", "val")
+
+
+def test_reference_frame_moves_the_poses_into_the_reference_scene_model(root):
+    """``frame="reference"``: a point given in the reference scene model's frame lands where its
+    7-Scenes coordinates ``X_7s = R_corr X_ref + t_corr`` land with the dataset's pose; the
+    reference frame is Z-up (a level camera looking along the 7-Scenes z axis sees +Z as up);
+    the reference calibration is the default; only Chess has a frame."""
+    ds = SevenScenes(root, "chess", "all", width=64, height=48)
+    ref = SevenScenes(root, "chess", "all", width=64, height=48, frame="reference")
+    R_corr, t_corr = REFERENCE_FRAMES["chess"]
+    rng = np.random.default_rng(0)
+    X_ref = rng.normal(size=(5, 3))
+    X_7s = X_ref @ R_corr.T + t_corr
+    for a, b in zip(ds, ref, strict=True):
+        assert a.name == b.name
+        np.testing.assert_allclose(X_ref @ b.R.T + b.t, X_7s @ a.R.T + a.t, atol=1e-12)
+        np.testing.assert_allclose(
+            b.calibrated().center, R_corr.T @ (a.calibrated().center - t_corr)
+        )
+        np.testing.assert_array_equal(b.K, REFERENCE_K)
+        np.testing.assert_array_equal(a.K, DEFAULT_K)
+    # The 7-Scenes world starts at a camera (y down, z forward): identity pose → up is +Z.
+    pose = root / "chess" / "seq-01" / "frame-000000.pose.txt"
+    write_pose(pose, np.eye(4))
+    f = SevenScenes(root, "chess", "train", frame="reference")[0]
+    up = f.R.T @ np.array([0.0, -1.0, 0.0])  # the camera's up (−y) in the world
+    assert up[2] > np.cos(np.radians(13.0))  # R_corr tilts by 12.1°
+    K = np.diag([600.0, 600.0, 1.0])
+    assert SevenScenes(root, "chess", "train", K=K, frame="reference")[0].K[0, 0] == 600.0
+    with pytest.raises(ValueError, match=r"published a scene frame only for \['chess'\], not for "
+                       r"scene 'fire'"):  # fmt: skip
+        SevenScenes(root, "fire", frame="reference")
+    with pytest.raises(ValueError, match="frame must be 'dataset' or 'reference', got 'ref'"):
+        SevenScenes(root, "chess", frame="ref")
+
+
+def test_comma_separated_pose_files(tmp_path):
+    T = c2w(0.7, [0.5, -1.0, 2.0])
+    tabs, commas = tmp_path / "a.pose.txt", tmp_path / "b.pose.txt"
+    write_pose(tabs, T)
+    commas.write_text("".join(", ".join(f"{v:.7e}" for v in row) + ",\n" for row in T))
+    for got, want in zip(read_pose(commas), read_pose(tabs), strict=True):
+        np.testing.assert_array_equal(got, want)
+    R, t = read_pose(commas)
+    np.testing.assert_allclose(-R.T @ t, [0.5, -1.0, 2.0], atol=1e-6)
