@@ -1,16 +1,25 @@
-"""COLMAP models (pycolmap 4.x): read calibrated images, and run SfM on a folder of images.
+"""COLMAP models (pycolmap 4.x): read calibrated images, undistort, run SfM on a folder of images.
 
 COLMAP's image coordinates put the origin at the top-left *corner* of the top-left pixel
 (the centre of that pixel is (0.5, 0.5)); jaxell's put it at that pixel's centre. So a COLMAP
 principal point ``(cx, cy)`` becomes ``(cx − ½, cy − ½)`` here, and a point COLMAP projects
 to ``u`` is at ``u − ½`` in jaxell. Poses are ``cam_from_world``, already world→camera.
-Only undistorted camera models (``SIMPLE_PINHOLE``, ``PINHOLE``) are read as they are; a model
-with distortion raises unless ``ignore_distortion=True`` (its distortion is then dropped).
+
+jaxell's cameras are pinhole. Only undistorted camera models (``SIMPLE_PINHOLE``, ``PINHOLE``)
+are read as they are. A real phone model is ``SIMPLE_RADIAL`` or ``OPENCV``, and dropping its
+distortion is not an option (on a 4032×3024 model with k = −0.021 it takes the mean
+reprojection error from 1.0 px to 6.0 px, 40 px at worst, and the ellipsoids and labels
+inherit it): `undistort_model` resamples the images and rewrites the model as ``PINHOLE``
+(``pycolmap.undistort_images``), so that the scene model, the labels, the training crops and
+the queries (`undistort_image`) all live in the undistorted images. `run_sfm` with a distorted
+``camera_model`` returns the undistorted model. `load_cameras` refuses a distorted model unless
+told to drop the distortion (``ignore_distortion=True``).
 """
 
 from __future__ import annotations
 
 import os
+import shutil
 import struct
 from pathlib import Path
 
@@ -19,7 +28,7 @@ import numpy as np
 from jaxell.data._files import require_dir
 from jaxell.data.types import CalibratedImage
 
-__all__ = ["load_cameras", "run_sfm", "UNDISTORTED_MODELS"]
+__all__ = ["load_cameras", "run_sfm", "undistort_model", "undistort_image", "UNDISTORTED_MODELS"]
 
 UNDISTORTED_MODELS = ("SIMPLE_PINHOLE", "PINHOLE")
 
@@ -145,13 +154,23 @@ def _intrinsics(camera, model_dir: Path, ignore_distortion: bool) -> np.ndarray:
     if name not in UNDISTORTED_MODELS and not ignore_distortion:
         raise ValueError(
             f"{model_dir}: camera {camera.camera_id} uses the distorted model {name}; undistort "
-            "the images (pycolmap.undistort_images) or pass ignore_distortion=True"
+            "the model and its images (jaxell.data.colmap.undistort_model, or `python -m "
+            "jaxell.data.colmap undistort`), or pass ignore_distortion=True to drop it"
         )
     if not camera.is_perspective():
         raise ValueError(f"{model_dir}: camera {camera.camera_id} ({name}) is not perspective")
     fx, fy = camera.focal_length_x, camera.focal_length_y
     cx, cy = camera.principal_point_x - 0.5, camera.principal_point_y - 0.5
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+
+def _workspace_images(model_dir: Path) -> Path | None:
+    """The image folder of a COLMAP undistortion workspace (``WS/sparse`` with ``WS/images``
+    and ``WS/stereo``, as `undistort_model` and ``colmap image_undistorter`` write it)."""
+    ws = model_dir.parent
+    if model_dir.name == "sparse" and (ws / "images").is_dir() and (ws / "stereo").is_dir():
+        return ws / "images"
+    return None
 
 
 def load_cameras(
@@ -162,10 +181,14 @@ def load_cameras(
     """The registered images of a COLMAP model (binary or text), sorted by name.
 
     **Arguments:** `model_dir` holding ``cameras``, ``images`` (and ``points3D``) files;
-    `ignore_distortion`: read distorted models by dropping their distortion; `image_dir`:
-    where the images are, to fill in `CalibratedImage.path`.
+    `ignore_distortion`: read distorted models by dropping their distortion (module docstring:
+    prefer `undistort_model`); `image_dir`: where the images are, to fill in
+    `CalibratedImage.path` (default: the ``images`` folder of an undistortion workspace, as
+    `undistort_model` writes it, else no paths).
     """
     model_dir = require_dir(model_dir, "COLMAP model folder")
+    if image_dir is None:
+        image_dir = _workspace_images(model_dir)
     rec = _read(model_dir)
     out = []
     for image in rec.images.values():
@@ -192,6 +215,109 @@ def load_cameras(
     return sorted(out, key=lambda im: im.name)
 
 
+def _undistort_options(max_image_size: int):
+    import pycolmap
+
+    options = pycolmap.UndistortCameraOptions()
+    options.max_image_size = int(max_image_size)
+    return options
+
+
+def undistort_model(
+    model_dir: str | os.PathLike,
+    image_dir: str | os.PathLike,
+    out_dir: str | os.PathLike,
+    max_image_size: int = -1,
+    num_threads: int = 2,
+) -> Path:
+    """Undistort a COLMAP model and its registered images (``pycolmap.undistort_images``).
+
+    Writes the workspace ``out_dir/images/`` (undistorted images, same names) and
+    ``out_dir/sparse/`` (the model with ``PINHOLE`` cameras and undistorted 2D points, the
+    same poses and 3D points); returns ``out_dir/sparse``, which `load_cameras` reads with
+    image paths into ``out_dir/images``. The undistorted images keep every pixel of the
+    originals (COLMAP's default: the image grows as far as needed, bounded by
+    ``max_image_size`` pixels on the longest side if positive). Boxes for `build_scene_model`
+    are drawn on the undistorted images; queries from the same camera go through
+    `undistort_image`. The workspace is written in a temporary sibling folder and moved into
+    place when complete. ``FileNotFoundError`` if a registered image is missing.
+    """
+    import pycolmap
+
+    model_dir = require_dir(model_dir, "COLMAP model folder")
+    image_dir = require_dir(image_dir, "image folder")
+    if isinstance(max_image_size, bool) or not isinstance(max_image_size, int):
+        raise ValueError(f"max_image_size must be an int, got {max_image_size!r}")
+    rec = _read(model_dir)
+    missing = [im.name for im in rec.images.values() if not (image_dir / im.name).is_file()]
+    if missing:  # pycolmap skips them with a log line and writes a model without their images
+        raise FileNotFoundError(
+            f"{image_dir}: {len(missing)} image(s) of the model {model_dir} are missing, "
+            f"e.g. {sorted(missing)[:3]}"
+        )
+    out_dir = Path(out_dir)
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out_dir.with_name(f".{out_dir.name}.{os.getpid()}.tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    try:
+        pycolmap.undistort_images(
+            tmp,
+            model_dir,
+            image_dir,
+            undistort_options=_undistort_options(max_image_size),
+            num_threads=num_threads,
+        )
+        if not (tmp / "sparse" / "cameras.bin").is_file():
+            raise ValueError(f"{model_dir}: pycolmap.undistort_images wrote no model")
+        if out_dir.exists():
+            shutil.rmtree(out_dir)
+        os.replace(tmp, out_dir)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return out_dir / "sparse"
+
+
+def undistort_image(
+    image: np.ndarray,
+    model_dir: str | os.PathLike,
+    camera_id: int | None = None,
+    max_image_size: int = -1,
+) -> tuple[np.ndarray, np.ndarray]:
+    """A new image of one of the model's (distorted) cameras, undistorted as `undistort_model`
+    undistorts the model's own images: a query taken with the phone that made the model.
+
+    **Arguments:** `image (H, W, 3)` uint8 RGB of the camera's size; `model_dir` the
+    *distorted* model; `camera_id` (default: the model's only camera); `max_image_size` as
+    for `undistort_model`.
+
+    **Returns:** ``(undistorted (H', W', 3) uint8, K (3, 3))``, ``K`` in jaxell's pixel
+    convention (the camera of the undistorted model).
+    """
+    import pycolmap
+
+    model_dir = require_dir(model_dir, "COLMAP model folder")
+    rec = _read(model_dir)
+    if camera_id is None:
+        if len(rec.cameras) != 1:
+            raise ValueError(
+                f"{model_dir}: {len(rec.cameras)} cameras (ids {sorted(rec.cameras)}): pass "
+                "camera_id"
+            )
+        camera_id = next(iter(rec.cameras))
+    if camera_id not in rec.cameras:
+        raise ValueError(f"{model_dir}: no camera {camera_id!r} (ids {sorted(rec.cameras)})")
+    cam = rec.cameras[camera_id]
+    image = np.asarray(image)
+    if image.dtype != np.uint8 or image.shape != (cam.height, cam.width, 3):
+        raise ValueError(
+            f"image must be uint8 RGB of the camera's size ({cam.height}, {cam.width}, 3), got "
+            f"{image.dtype} {image.shape}"
+        )
+    bitmap = pycolmap.Bitmap.from_array(np.ascontiguousarray(image))
+    out, ucam = pycolmap.undistort_image(_undistort_options(max_image_size), bitmap, cam)
+    return np.asarray(out.to_array()), _intrinsics(ucam, model_dir, False)
+
+
 def run_sfm(
     image_dir: str | os.PathLike,
     out_dir: str | os.PathLike,
@@ -205,12 +331,21 @@ def run_sfm(
     Writes ``out_dir/database.db`` and the reconstructions ``out_dir/sparse/<k>/``; returns the
     folder of the one with the most registered images (read it with `load_cameras`).
     ``camera_model`` ``PINHOLE`` (default) or ``SIMPLE_PINHOLE`` gives undistorted cameras that
-    jaxell reads directly. ``FileNotFoundError`` if the folder is missing; ``ValueError`` if no
-    model could be built.
+    jaxell reads directly: right for rendered or already undistorted images. Real lenses need
+    a distorted model (``SIMPLE_RADIAL``, COLMAP's default for a phone, or ``OPENCV``): the
+    chosen reconstruction is then undistorted (`undistort_model`) into
+    ``out_dir/undistorted/``, and the folder returned is its ``sparse`` model, whose
+    `load_cameras` images are the undistorted ones. ``FileNotFoundError`` if the folder is
+    missing; ``ValueError`` if no model could be built.
     """
     import pycolmap
 
     image_dir = require_dir(image_dir, "image folder")
+    known = [m.name for m in pycolmap.CameraModelId.__members__.values() if m.name != "INVALID"]
+    if camera_model not in known:
+        raise ValueError(
+            f"camera_model must be a COLMAP camera model {known}, got {camera_model!r}"
+        )
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     database = out_dir / "database.db"
@@ -244,4 +379,34 @@ def run_sfm(
     if not folder.is_dir():  # older pycolmap versions leave writing to the caller
         folder.mkdir(parents=True)
         models[best].write(folder)
+    if camera_model not in UNDISTORTED_MODELS:
+        return undistort_model(folder, image_dir, out_dir / "undistorted", num_threads=num_threads)
     return folder
+
+
+def main(argv=None) -> int:
+    import argparse
+
+    p = argparse.ArgumentParser(
+        prog="python -m jaxell.data.colmap", description="COLMAP models for jaxell."
+    )
+    sub = p.add_subparsers(dest="command", required=True)
+    u = sub.add_parser("undistort", help="undistort a model and its images (PINHOLE model)")
+    u.add_argument("--model", required=True, type=Path, help="the (distorted) COLMAP model")
+    u.add_argument("--images", required=True, type=Path, help="the folder of its images")
+    u.add_argument("--out", required=True, type=Path, help="the workspace to write")
+    u.add_argument("--max-image-size", type=int, default=-1, help="longest side, px (-1: any)")
+    args = p.parse_args(argv)
+    if args.max_image_size == 0 or args.max_image_size < -1:
+        p.error(f"--max-image-size must be -1 or positive, got {args.max_image_size}")
+    try:
+        sparse = undistort_model(args.model, args.images, args.out, args.max_image_size)
+    except (FileNotFoundError, ValueError) as e:
+        p.exit(2, f"{p.prog}: error: {e}\n")
+    n = len(load_cameras(sparse))
+    print(f"wrote {sparse} ({n} undistorted images in {sparse.parent / 'images'})")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
