@@ -1,4 +1,5 @@
-"""Datasets and the scene model: BOP, 7-Scenes and COLMAP readers, the synthetic generator.
+"""Datasets and the scene model: BOP, 7-Scenes, COLMAP and reference-code readers, the
+synthetic generator.
 
 Every reader yields `CalibratedImage`s (world→camera pose, metres, pixel-centre origin) and
 raises ``FileNotFoundError``/``ValueError`` naming the file and the key or line on bad input.
@@ -27,6 +28,10 @@ _EXPORTS = {
     "save_box_annotations": "scene",
     "save_labels": "scene",
     "SevenScenes": "sevenscenes",
+    "load_reference_dataset": "reference",
+    "save_reference_dataset": "reference",
+    "undistort_model": "colmap",
+    "undistort_image": "colmap",
     "CalibratedImage": "types",
 }
 
