@@ -7,12 +7,13 @@ Pose convention (DESIGN.md): world→camera, ``x_cam = R X + t``; camera centre 
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Bool, Float
 
-from jaxell.geometry import _checks
-from jaxell.geometry._checks import entry_point
+from jaxell.geometry import validation as _checks
 from jaxell.geometry.ellipse import Ellipse, ellipse_from_factors, gaussian_from_factors
 from jaxell.geometry.ellipsoid import Ellipsoid, cross3, shape_factor
+from jaxell.geometry.validation import entry_point
 
 __all__ = [
     "projection_matrix",
@@ -77,7 +78,24 @@ def project_points(
 
 def _check_project(ellipsoid, P, *args, **kwargs):
     _checks.ellipsoid("ellipsoid", ellipsoid)
-    _checks.matrix("P", P, (3, 4))
+    Pm = _checks.matrix("P", P, (3, 4)).astype(np.float64)
+    # g = P[:, :3] c + P[:, 3] cancels two terms as large as the coordinates: far from the
+    # origin (geo-referenced scenes) float32 loses the ellipse itself (at 1e8 m: 351 px off,
+    # reported valid). Refuse what the computing dtype cannot hold to 1 % of the smallest axis.
+    dtype = jnp.result_type(ellipsoid.center, ellipsoid.axes, ellipsoid.rotation, P)
+    eps = float(jnp.finfo(dtype).eps)
+    c = np.asarray(ellipsoid.center, np.float64)
+    M = Pm[..., :3]
+    big = np.maximum(np.abs(np.einsum("...ij,...j->...i", M, c)), np.abs(Pm[..., 3])).max(-1)
+    scale = np.abs(M).max(axis=(-1, -2)) * np.asarray(ellipsoid.axes, np.float64).min(-1)
+    bad = eps * big > 0.01 * scale
+    if np.any(bad):
+        raise ValueError(
+            f"{np.dtype(dtype).name} cannot project this ellipsoid: its coordinates "
+            f"(|P c| up to {float(np.max(big)):.3g}) are too large for its axes (as small as "
+            f"{float(np.min(np.asarray(ellipsoid.axes))):.3g}); re-centre the scene or use "
+            "float64 (jax_enable_x64)"
+        )
 
 
 @entry_point(_check_project)

@@ -19,8 +19,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
-from jaxell.geometry import _checks
-from jaxell.geometry._checks import entry_point
+from jaxell.geometry import validation as _checks
+from jaxell.geometry.validation import entry_point
 
 __all__ = [
     "Ellipse",

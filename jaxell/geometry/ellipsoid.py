@@ -15,8 +15,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
-from jaxell.geometry import _checks
-from jaxell.geometry._checks import entry_point
+from jaxell.geometry import validation as _checks
+from jaxell.geometry.validation import entry_point
 
 __all__ = [
     "Ellipsoid",

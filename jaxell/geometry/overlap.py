@@ -31,9 +31,9 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from jaxell.geometry import _checks
-from jaxell.geometry._checks import entry_point
+from jaxell.geometry import validation as _checks
 from jaxell.geometry.ellipse import Ellipse, shape_factor, shape_matrix
+from jaxell.geometry.validation import entry_point
 
 __all__ = [
     "ellipse_iou",

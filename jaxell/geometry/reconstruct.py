@@ -30,10 +30,10 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
-from jaxell.geometry import _checks
-from jaxell.geometry._checks import is_traced
+from jaxell.geometry import validation as _checks
 from jaxell.geometry.ellipse import Ellipse, ellipse_to_dual
 from jaxell.geometry.ellipsoid import Ellipsoid, dual_to_ellipsoid
+from jaxell.geometry.validation import is_traced
 
 __all__ = ["reconstruct_ellipsoid"]
 

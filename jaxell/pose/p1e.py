@@ -36,14 +36,14 @@ from jaxtyping import Array, Bool, Float
 from jaxell.geometry import (
     Ellipse,
     Ellipsoid,
-    _checks,
     det3,
     ellipse_to_conic,
     inv3,
     transform_ellipse,
 )
-from jaxell.geometry._checks import entry_point
+from jaxell.geometry import validation as _checks
 from jaxell.geometry.ellipsoid import cross3
+from jaxell.geometry.validation import entry_point
 
 __all__ = ["position_from_ellipse", "p1e_direction"]
 

@@ -1,4 +1,4 @@
-"""Input validation for the public, eager entry points of ``jaxell.geometry``.
+"""Input validation for the public, eager entry points of ``jaxell.geometry`` and ``jaxell.pose``.
 
 Jitted kernels never raise (DESIGN.md): they return masks. The public functions are plain
 Python wrappers that, when called with concrete arrays, validate them here and then call a
@@ -60,6 +60,20 @@ def finite(name: str, x: Any) -> np.ndarray:
     if bad.any():
         raise ValueError(f"{name} has non-finite values at {_describe(a, bad)}")
     return a
+
+
+def integers(name: str, x: Any) -> np.ndarray:
+    """``x`` as int64, raising ``ValueError`` naming ``name`` unless every entry is an integer
+    (integer dtype, or integral floats): ``1.7``, booleans and strings are refused, not cast."""
+    a = np.asarray(x)
+    if a.dtype.kind in "iu":
+        return a.astype(np.int64)
+    if a.dtype.kind == "f":
+        bad = ~np.isfinite(a) | (a != np.round(a))
+        if bad.any():
+            raise ValueError(f"{name} must be integers, got {_describe(a, bad)}")
+        return a.astype(np.int64)
+    raise ValueError(f"{name} must be integers, got dtype {a.dtype}")
 
 
 def shape_tail(name: str, x: Any, tail: tuple[int, ...]) -> np.ndarray:
