@@ -44,6 +44,8 @@ def read_json(path: str | os.PathLike, what: str = "JSON file") -> Any:
         raise ValueError(
             f"{path}: malformed JSON at line {e.lineno}, column {e.colno}: {e.msg}"
         ) from None
+    except RecursionError:
+        raise ValueError(f"{path}: JSON nested too deeply") from None
 
 
 def key_path(*parts: str | int) -> str:
@@ -78,20 +80,114 @@ def get(obj: Any, key: str | int, path: Path, where: str, kind: type | tuple = o
     return value
 
 
-def as_array(value: Any, shape: tuple[int, ...], path: Path, name: str, dtype=np.float64):
-    """``value`` as a finite array of ``shape`` (a flat list of the right size is reshaped)."""
+def _bad_leaf(value: Any, where: str = "") -> tuple[str, Any] | None:
+    """The first entry of a nested list that is not a JSON number (``(index, value)``)."""
+    if isinstance(value, list | tuple):
+        for i, v in enumerate(value):
+            bad = _bad_leaf(v, f"{where}[{i}]")
+            if bad is not None:
+                return bad
+        return None
+    if isinstance(value, np.ndarray):
+        return None if value.dtype.kind in "iuf" else (where, value.dtype)
+    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
+        return where, value
+    return None
+
+
+def as_array(
+    value: Any,
+    shape: tuple[int, ...],
+    path: Path,
+    name: str,
+    dtype=np.float64,
+    integer: bool = False,
+):
+    """``value`` as a finite array of ``shape`` (a flat list of the right size is reshaped).
+
+    The one strict number reader of every format: entries must be JSON numbers (nested lists
+    of ints and floats); strings, booleans and ``null`` are refused, never coerced (NumPy
+    would read ``"1234"`` as ``[1, 2, 3, 4]`` and ``true`` as 1). With ``integer=True`` every
+    entry must be integral and the array is int64.
+    """
+    bad = _bad_leaf(value)
+    if bad is not None:
+        at = f" at {bad[0]}" if bad[0] else ""
+        raise ValueError(f"{path}: {name} must be numbers with shape {shape}; found {bad[1]!r}{at}")
     try:
-        a = np.asarray(value, dtype=dtype)
-    except (TypeError, ValueError):
+        a = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError, OverflowError):
         raise ValueError(f"{path}: {name} must be numeric with shape {shape}") from None
     if a.shape != shape:
         if a.size == int(np.prod(shape)) and a.ndim == 1:
             a = a.reshape(shape)
         else:
             raise ValueError(f"{path}: {name} must have shape {shape}, got {a.shape}")
-    if np.issubdtype(a.dtype, np.floating) and not np.all(np.isfinite(a)):
-        raise ValueError(f"{path}: {name} has non-finite values")
-    return a
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{path}: {name} has non-finite values: {a.tolist()}")
+    if integer:
+        if not np.all(a == np.round(a)) or not np.all(np.abs(a) < 2**63):
+            raise ValueError(f"{path}: {name} must be integers, got {a.tolist()}")
+        return a.astype(np.int64)
+    return a.astype(dtype)
+
+
+def as_number(
+    value: Any,
+    path: Path,
+    name: str,
+    lo: float | None = None,
+    hi: float | None = None,
+    lo_open: bool = False,
+) -> float:
+    """A finite JSON number (not a string or boolean) within ``[lo, hi]`` (``(lo, hi]`` with
+    ``lo_open``); ``ValueError`` naming ``path`` and ``name`` otherwise."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ValueError(f"{path}: {name} must be a number, got {value!r}")
+    try:
+        v = float(value)
+    except OverflowError:
+        raise ValueError(f"{path}: {name} is too large: {value!r}") from None
+    below = lo is not None and (v <= lo if lo_open else v < lo)
+    if not np.isfinite(v) or below or (hi is not None and v > hi):
+        lo_s = "-inf" if lo is None else f"{lo:g}"
+        hi_s = "inf" if hi is None else f"{hi:g}"
+        interval = f"{'(' if lo_open or lo is None else '['}{lo_s}, {hi_s}]"
+        raise ValueError(f"{path}: {name} must be a finite number in {interval}, got {value!r}")
+    return v
+
+
+def as_int(value: Any, path: Path, name: str, key: bool = False, lo: int | None = None) -> int:
+    """An integer: a JSON integer (or an integral float such as ``3.0``), at least ``lo``.
+
+    Strings are accepted only for ``key=True``: JSON object keys are strings, and BOP keys its
+    tables by image id (``"0"``, ``"12"``). ``true``, ``1.7`` and ``"3"`` as a value are refused.
+    """
+    out = None
+    if isinstance(value, bool):
+        pass
+    elif isinstance(value, int):
+        out = value
+    elif isinstance(value, float) and value.is_integer():
+        out = int(value)
+    elif key and isinstance(value, str) and value.strip().lstrip("-").isdigit():
+        out = int(value)
+    if out is None:
+        raise ValueError(f"{path}: {name} must be an integer, got {value!r}")
+    if lo is not None and out < lo:
+        raise ValueError(f"{path}: {name} must be an integer >= {lo}, got {value!r}")
+    return out
+
+
+def intrinsics(K: np.ndarray, path: Path, name: str) -> np.ndarray:
+    """``K`` if it is ``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]`` with fx, fy > 0 (what
+    `CalibratedImage` requires), checked when the file is read rather than when it is used."""
+    if not (K[0, 0] > 0 and K[1, 1] > 0 and np.allclose(K[2], [0, 0, 1]) and K[1, 0] == 0):
+        raise ValueError(
+            f"{path}: {name} must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0, "
+            f"got {K.tolist()}"
+        )
+    return K
 
 
 class AnnotationNoiseWarning(UserWarning):
@@ -127,22 +223,6 @@ def as_rotation(
         )
     u, _, vt = np.linalg.svd(R)
     return u @ vt, err
-
-
-def as_int(value: Any, path: Path, name: str) -> int:
-    """An integer (a JSON int, or a string of digits as in BOP's dict keys)."""
-    if isinstance(value, bool):
-        raise ValueError(f"{path}: {name} must be an integer, got {value!r}")
-    if isinstance(value, int):
-        return value
-    if isinstance(value, float) and value.is_integer():
-        return int(value)
-    if isinstance(value, str):
-        try:
-            return int(value)
-        except ValueError:
-            pass
-    raise ValueError(f"{path}: {name} must be an integer, got {value!r}")
 
 
 def read_image(path: str | os.PathLike, flags: int | None = None) -> np.ndarray:

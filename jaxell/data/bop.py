@@ -38,8 +38,10 @@ from jaxell.data._files import (
     AnnotationNoiseWarning,
     as_array,
     as_int,
+    as_number,
     as_rotation,
     get,
+    intrinsics,
     key_path,
     read_image,
     read_json,
@@ -47,7 +49,7 @@ from jaxell.data._files import (
     require_file,
 )
 from jaxell.data.ply import PlyData, read_ply, write_ply
-from jaxell.data.types import CalibratedImage
+from jaxell.data.types import BoxAnnotation, CalibratedImage
 from jaxell.io import write_json_atomic
 
 __all__ = [
@@ -107,10 +109,13 @@ def models_info(root: str | os.PathLike, models_dir: str = "models") -> dict[int
         raise ValueError(f"{path}: must be an object keyed by obj_id")
     out = {}
     for key, info in obj.items():
-        oid = as_int(key, path, f"key {key!r}")
-        d = float(get(info, "diameter", path, key, (int, float)))
-        mins = [float(get(info, f"min_{a}", path, key, (int, float))) for a in "xyz"]
-        sizes = [float(get(info, f"size_{a}", path, key, (int, float))) for a in "xyz"]
+        oid = as_int(key, path, f"key {key!r}", key=True)
+        num = lambda f, info=info, key=key, **kw: as_number(
+            get(info, f, path, key), path, f"{key}.{f}", **kw
+        )
+        d = num("diameter", lo=0.0, lo_open=True)
+        mins = [num(f"min_{a}") for a in "xyz"]
+        sizes = [num(f"size_{a}", lo=0.0) for a in "xyz"]
         for sym in ("symmetries_discrete", "symmetries_continuous"):
             if not isinstance(info.get(sym, []), list):
                 raise ValueError(f"{path}: {key}.{sym} must be a list")
@@ -225,7 +230,13 @@ class BopFrame:
         (or the single annotated object's).
         """
         if world_obj is not None:
-            o = self.object(world_obj)
+            try:
+                o = self.object(world_obj)
+            except KeyError:
+                raise ValueError(
+                    f"scene {self.scene_id} image {self.im_id}: world_obj {world_obj!r} is not "
+                    f"annotated (objects: {[o.obj_id for o in self.objects]})"
+                ) from None
             R, t = o.R, o.t
         elif self.R_w2c is not None:
             R, t = self.R_w2c, self.t_w2c
@@ -258,8 +269,8 @@ def _camera_size(root: Path) -> tuple[int, int] | None:
         path = cands[0]
     cam = read_json(path, "camera.json")
     return (
-        as_int(get(cam, "width", path, ""), path, "width"),
-        as_int(get(cam, "height", path, ""), path, "height"),
+        as_int(get(cam, "width", path, ""), path, "width", lo=1),
+        as_int(get(cam, "height", path, ""), path, "height", lo=1),
     )
 
 
@@ -284,15 +295,16 @@ def _read_scene(scene_dir: Path, size, known_ids, errors: list[float]) -> list[B
     images = _list_images(scene_dir / "rgb") or _list_images(scene_dir / "gray")
     depths = _list_images(scene_dir / "depth")
     frames = []
-    for key in sorted(cams, key=lambda k: as_int(k, cam_path, f"key {k!r}")):
-        im_id = as_int(key, cam_path, f"key {key!r}")
+    for key in sorted(cams, key=lambda k: as_int(k, cam_path, f"key {k!r}", key=True)):
+        im_id = as_int(key, cam_path, f"key {key!r}", key=True)
         cam = cams[key]
         K = as_array(get(cam, "cam_K", cam_path, key), (3, 3), cam_path, f"{key}.cam_K")
+        intrinsics(K, cam_path, f"{key}.cam_K (image {im_id})")
         depth_scale = 1.0
         if "depth_scale" in cam:
-            depth_scale = float(get(cam, "depth_scale", cam_path, key, (int, float)))
-        if not depth_scale > 0:
-            raise ValueError(f"{cam_path}: {key}.depth_scale must be positive")
+            depth_scale = as_number(
+                cam["depth_scale"], cam_path, f"{key}.depth_scale", lo=0.0, lo_open=True
+            )
         R_w2c = t_w2c = None
         if "cam_R_w2c" in cam:
             R_w2c = rotation(cam["cam_R_w2c"], cam_path, f"{key}.cam_R_w2c (image {im_id})")
@@ -322,7 +334,7 @@ def _read_scene(scene_dir: Path, size, known_ids, errors: list[float]) -> list[B
         objects = []
         for i, g in enumerate(gt_list):
             w_ = key_path(key, i)
-            oid = as_int(get(g, "obj_id", gt_path, w_), gt_path, f"{w_}.obj_id")
+            oid = as_int(get(g, "obj_id", gt_path, w_), gt_path, f"{w_}.obj_id", lo=0)
             if known_ids is not None and oid not in known_ids:
                 raise ValueError(
                     f"{gt_path}: {w_}.obj_id {oid} is not in models_info.json "
@@ -338,18 +350,20 @@ def _read_scene(scene_dir: Path, size, known_ids, errors: list[float]) -> list[B
             if info_list is not None:
                 inf = info_list[i]
                 wi = key_path(key, i)
-                extra["bbox_obj"] = xywh_to_xyxy(
-                    as_array(get(inf, "bbox_obj", info_path, wi), (4,), info_path, f"{wi}.bbox_obj")
+                for f in ("bbox_obj", "bbox_visib"):
+                    b = as_array(get(inf, f, info_path, wi), (4,), info_path, f"{wi}.{f}")
+                    if (b[2:] < 0).any() and not (b == -1).all():
+                        raise ValueError(
+                            f"{info_path}: {wi}.{f} must be x, y, w, h with w, h >= 0 (or "
+                            f"[-1, -1, -1, -1] for an empty mask), got {b.tolist()}"
+                        )
+                    extra[f] = xywh_to_xyxy(b)
+                extra["visib_fract"] = as_number(
+                    get(inf, "visib_fract", info_path, wi), info_path, f"{wi}.visib_fract", 0, 1
                 )
-                extra["bbox_visib"] = xywh_to_xyxy(
-                    as_array(
-                        get(inf, "bbox_visib", info_path, wi), (4,), info_path, f"{wi}.bbox_visib"
-                    )
-                )
-                extra["visib_fract"] = float(get(inf, "visib_fract", info_path, wi, (int, float)))
                 if "px_count_visib" in inf:
                     extra["px_count_visib"] = as_int(
-                        inf["px_count_visib"], info_path, f"{wi}.px_count_visib"
+                        inf["px_count_visib"], info_path, f"{wi}.px_count_visib", lo=0
                     )
             mask = scene_dir / "mask" / f"{im_id:06d}_{i:06d}.png"
             mask_visib = scene_dir / "mask_visib" / f"{im_id:06d}_{i:06d}.png"
@@ -462,8 +476,6 @@ class BopDataset(Sequence[BopFrame]):
         jaxell's synthetic scenes write them), ``category_id`` its ``obj_id``. Instances less
         visible than ``min_visib`` are skipped.
         """
-        from jaxell.data.scene import BoxAnnotation
-
         frames = self.frames if indices is None else [self.frames[i] for i in indices]
         out = []
         for f in frames:

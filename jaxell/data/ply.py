@@ -310,7 +310,30 @@ def read_ply(path: str | os.PathLike) -> PlyData:
         parsed = _read_ascii(path, lines, n_header + 1, elements)
     else:
         parsed = _read_binary(path, data, offset, elements, _FORMATS[fmt])
+    _check_values(path, parsed)
     return PlyData(parsed, fmt, comments)
+
+
+def _check_values(path: Path, parsed: dict) -> None:
+    """Vertex coordinates must be finite and face indices name vertices: a NaN vertex would
+    make every ADD of the model NaN, an index past the end a crash far from the file."""
+    vertex = parsed.get("vertex", {})
+    for name in ("x", "y", "z"):
+        v = vertex.get(name)
+        if v is not None and np.asarray(v).dtype.kind == "f" and not np.all(np.isfinite(v)):
+            i = int(np.flatnonzero(~np.isfinite(v))[0])
+            raise ValueError(f"{path}: vertex {i} has a non-finite {name} ({v[i]!r})")
+    n = len(next(iter(vertex.values()))) if vertex else 0
+    for name in ("vertex_indices", "vertex_index"):
+        f = parsed.get("face", {}).get(name)
+        if f is None:
+            continue
+        flat = np.concatenate([np.ravel(x) for x in f]) if isinstance(f, list) else np.ravel(f)
+        bad = (flat < 0) | (flat >= n)
+        if bad.any():
+            raise ValueError(
+                f"{path}: a face names vertex {int(flat[np.argmax(bad)])}, but there are {n}"
+            )
 
 
 _WRITE_TYPES = {"f4": "float", "f8": "double", "u1": "uchar", "i4": "int", "u4": "uint"}

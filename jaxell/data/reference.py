@@ -44,8 +44,8 @@ from jaxell.data._files import (
     key_path,
     read_json,
 )
-from jaxell.data.scene import BoxAnnotation, EllipseLabel, inside_fraction
-from jaxell.data.types import CalibratedImage
+from jaxell.data.scene import EllipseLabel, inside_fraction
+from jaxell.data.types import BoxAnnotation, CalibratedImage
 from jaxell.geometry import Ellipse, dual_to_ellipse, ellipse_bbox, ellipse_to_dual
 from jaxell.io import write_json_atomic
 

@@ -31,8 +31,9 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxell.data._files import read_image, require_dir, require_file
+from jaxell.data._files import intrinsics, read_image, require_dir, require_file
 from jaxell.data.types import CalibratedImage
+from jaxell.geometry import validation as _checks
 
 __all__ = [
     "SevenScenes",
@@ -177,6 +178,8 @@ class SevenScenes(Sequence[SevenScenesFrame]):
         height: int = 480,
         frame: str = "dataset",
     ):
+        if split not in ("train", "test", "all"):
+            raise ValueError(f"split must be 'train', 'test' or 'all', got {split!r}")
         if frame not in ("dataset", "reference"):
             raise ValueError(f"frame must be 'dataset' or 'reference', got {frame!r}")
         if frame == "reference" and scene not in REFERENCE_FRAMES:
@@ -184,17 +187,21 @@ class SevenScenes(Sequence[SevenScenesFrame]):
                 f"frame='reference': the reference code published a scene frame only for "
                 f"{sorted(REFERENCE_FRAMES)}, not for scene {scene!r}"
             )
+        if K is None:
+            K = REFERENCE_K if frame == "reference" else DEFAULT_K
+        K = _checks.matrix("K", K, (3, 3)).astype(np.float64)
+        if K.shape != (3, 3):
+            raise ValueError(f"SevenScenes: K must be 3x3, got {K.shape}")
+        intrinsics(K, "SevenScenes", "K")
+        for name, v in (("width", width), ("height", height)):
+            if isinstance(v, bool) or not isinstance(v, int) or not 0 < v < 2**31:
+                raise ValueError(f"SevenScenes: {name} must be a positive int, got {v!r}")
         self.dir = require_dir(Path(root) / scene, f"7-Scenes scene {scene!r}")
         self.frame = frame
         if split == "all":
             seqs = sorted({int(p.name[4:]) for p in self.dir.glob("seq-*") if p.name[4:].isdigit()})
-        elif split in ("train", "test"):
-            seqs = read_split(self.dir / f"{split.capitalize()}Split.txt")
         else:
-            raise ValueError(f"split must be 'train', 'test' or 'all', got {split!r}")
-        if K is None:
-            K = REFERENCE_K if frame == "reference" else DEFAULT_K
-        K = np.asarray(K, np.float64)
+            seqs = read_split(self.dir / f"{split.capitalize()}Split.txt")
         self.frames: list[SevenScenesFrame] = []
         for s in seqs:
             folder = require_dir(self.dir / f"seq-{s:02d}", f"sequence {s}")

@@ -7,7 +7,9 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["CalibratedImage"]
+from jaxell.geometry import validation as _checks
+
+__all__ = ["CalibratedImage", "BoxAnnotation"]
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -34,8 +36,14 @@ class CalibratedImage:
     path: Path | None = None
 
     def __post_init__(self):
+        if not isinstance(self.name, str):
+            raise ValueError(f"CalibratedImage.name must be a string, got {self.name!r}")
+
         def arr(field, shape):
-            a = np.asarray(getattr(self, field), dtype=np.float64)
+            raw = np.asarray(getattr(self, field))
+            if raw.dtype.kind not in "iuf":
+                raise ValueError(f"image {self.name!r}: {field} must be numeric, got {raw.dtype}")
+            a = raw.astype(np.float64)
             if a.shape != shape or not np.all(np.isfinite(a)):
                 raise ValueError(
                     f"image {self.name!r}: {field} must be a finite array of shape {shape}, "
@@ -64,8 +72,15 @@ class CalibratedImage:
             )
         for field in ("width", "height"):
             v = getattr(self, field)
-            if isinstance(v, bool) or int(v) != v or int(v) <= 0:
-                raise ValueError(f"image {self.name!r}: {field} must be a positive int, got {v!r}")
+            if (
+                isinstance(v, bool)
+                or not isinstance(v, int | np.integer | float)
+                or int(v) != v
+                or not 0 < int(v) < 2**31
+            ):
+                raise ValueError(
+                    f"image {self.name!r}: {field} must be a positive int (< 2**31), got {v!r}"
+                )
             object.__setattr__(self, field, int(v))
         if self.path is not None:
             object.__setattr__(self, "path", Path(self.path))
@@ -79,3 +94,31 @@ class CalibratedImage:
     def center(self) -> np.ndarray:
         """Camera centre ``−Rᵀ t`` (3,), world frame, metres."""
         return -self.R.T @ self.t
+
+
+@dataclasses.dataclass(frozen=True)
+class BoxAnnotation:
+    """A box around object ``object_id`` (of ``category_id``) in image ``image``, xyxy pixels.
+
+    What a person draws in ≥ 3 images to build a scene model (``jaxell.data.scene``), and
+    what ``BopDataset.box_annotations`` reads from a dataset's ground truth.
+    """
+
+    image: str
+    object_id: int
+    category_id: int
+    bbox: tuple[float, float, float, float]
+
+    def __post_init__(self):
+        if not isinstance(self.image, str):
+            raise ValueError(f"BoxAnnotation.image must be an image name, got {self.image!r}")
+        for name in ("object_id", "category_id"):
+            v = getattr(self, name)
+            ok = isinstance(v, int | np.integer) or (isinstance(v, float) and v.is_integer())
+            if isinstance(v, bool) or not ok:
+                raise ValueError(f"BoxAnnotation.{name} must be an integer, got {v!r}")
+            object.__setattr__(self, name, int(v))
+        b = _checks.boxes_xyxy(f"BoxAnnotation.bbox (object {self.object_id})", self.bbox)
+        if b.shape != (4,):
+            raise ValueError(f"BoxAnnotation.bbox must be 4 numbers, got shape {b.shape}")
+        object.__setattr__(self, "bbox", tuple(float(v) for v in b))
