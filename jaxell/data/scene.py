@@ -37,8 +37,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxell.data._files import as_array, as_int, get, key_path, read_json
-from jaxell.data.types import CalibratedImage
+from jaxell.data._files import as_array, as_int, as_number, get, key_path, read_json
+from jaxell.data.types import BoxAnnotation, CalibratedImage
 from jaxell.geometry import (
     Ellipse,
     Ellipsoid,
@@ -47,6 +47,7 @@ from jaxell.geometry import (
     project_ellipsoid,
     reconstruct_ellipsoid,
 )
+from jaxell.geometry import validation as _checks
 from jaxell.io import write_json_atomic
 
 __all__ = [
@@ -54,6 +55,10 @@ __all__ = [
     "BoxAnnotation",
     "EllipseLabel",
     "build_scene_model",
+    "reconstruction_fit",
+    "ObjectFit",
+    "DEFAULT_MIN_FIT_IOU",
+    "DEFAULT_MIN_SPREAD_DEG",
     "annotate",
     "estimate_up",
     "load_box_annotations",
@@ -70,6 +75,13 @@ DEFAULT_MIN_INSIDE = 0.5
 
 # Tolerance on |RᵀR − I| for rotations read from files written with limited precision.
 _ROTATION_TOL = 1e-3
+
+
+def _label(value, path: Path, key) -> str:
+    if not isinstance(value, str):
+        raise ValueError(f"{path}: category_id_to_label.{key} must be a name (a string), "
+                         f"got {value!r}")  # fmt: skip
+    return value
 
 
 def _nearest_rotation(R: np.ndarray) -> np.ndarray:
@@ -95,9 +107,14 @@ class SceneModel:
     up: np.ndarray | None = None
 
     def __post_init__(self):
-        center = np.asarray(self.ellipsoids.center, dtype=np.float64)
-        axes = np.asarray(self.ellipsoids.axes, dtype=np.float64)
-        rot = np.asarray(self.ellipsoids.rotation, dtype=np.float64)
+        if not isinstance(self.ellipsoids, Ellipsoid):
+            raise ValueError(
+                f"SceneModel.ellipsoids must be an Ellipsoid, got {type(self.ellipsoids).__name__}"
+            )
+        center = _checks.finite("SceneModel.ellipsoids.center", self.ellipsoids.center)
+        axes = _checks.positive("SceneModel.ellipsoids.axes", self.ellipsoids.axes)
+        rot = _checks.finite("SceneModel.ellipsoids.rotation", self.ellipsoids.rotation)
+        center, axes, rot = (np.asarray(x, np.float64) for x in (center, axes, rot))
         if center.ndim != 2 or center.shape[1:] != (3,):
             raise ValueError(f"ellipsoids must have batch shape (N,), got center {center.shape}")
         n = center.shape[0]
@@ -106,9 +123,13 @@ class SceneModel:
                 f"ellipsoid fields disagree: center {center.shape}, axes {axes.shape}, "
                 f"rotation {rot.shape}"
             )
+        if n:
+            _checks.rotation("SceneModel.ellipsoids.rotation", rot)
         self.ellipsoids = Ellipsoid(center, axes, rot)
-        self.category_ids = np.asarray(self.category_ids, dtype=np.int64).reshape(-1)
-        self.object_ids = np.asarray(self.object_ids, dtype=np.int64).reshape(-1)
+        self.category_ids = _checks.integers("SceneModel.category_ids", self.category_ids)
+        self.object_ids = _checks.integers("SceneModel.object_ids", self.object_ids)
+        self.category_ids = self.category_ids.reshape(-1)
+        self.object_ids = self.object_ids.reshape(-1)
         if self.category_ids.shape != (n,) or self.object_ids.shape != (n,):
             raise ValueError(
                 f"category_ids {self.category_ids.shape} and object_ids "
@@ -117,9 +138,20 @@ class SceneModel:
         ids, counts = np.unique(self.object_ids, return_counts=True)
         if (counts > 1).any():
             raise ValueError(f"object ids must be unique, repeated: {ids[counts > 1].tolist()}")
-        self.category_id_to_label = {int(k): str(v) for k, v in self.category_id_to_label.items()}
+        labels = {}
+        for k, v in dict(self.category_id_to_label).items():
+            ok_key = isinstance(k, int | np.integer) and not isinstance(k, bool)
+            if not ok_key or not isinstance(v, str):
+                raise ValueError(
+                    f"category_id_to_label must map integer ids to names, got {k!r}: {v!r}"
+                )
+            labels[int(k)] = v
+        missing = sorted(set(self.category_ids.tolist()) - set(labels))
+        if missing:
+            raise ValueError(f"category ids {missing} have no entry in category_id_to_label")
+        self.category_id_to_label = labels
         if self.up is not None:
-            up = np.asarray(self.up, dtype=np.float64).reshape(-1)
+            up = np.asarray(_checks.finite("up", self.up), dtype=np.float64).reshape(-1)
             norm = np.linalg.norm(up) if up.shape == (3,) else 0.0
             if not norm > 0 or not np.isfinite(norm):
                 raise ValueError(f"up must be a non-zero finite 3-vector, got {self.up!r}")
@@ -168,7 +200,7 @@ class SceneModel:
         path = Path(path)
         labels_raw = get(obj, "category_id_to_label", path, "", dict)
         labels = {
-            as_int(k, path, key_path("category_id_to_label", str(k))): str(v)
+            as_int(k, path, key_path("category_id_to_label", str(k)), key=True): _label(v, path, k)
             for k, v in labels_raw.items()
         }
         objects = get(obj, "objects", path, "", list)
@@ -205,17 +237,20 @@ class SceneModel:
         ids, counts = np.unique(oid_arr, return_counts=True)
         if (counts > 1).any():
             raise ValueError(f"{path}: repeated object_id {ids[counts > 1].tolist()}")
-        return cls(
-            Ellipsoid(
-                np.asarray(centers, np.float64).reshape(-1, 3),
-                np.asarray(axes, np.float64).reshape(-1, 3),
-                np.asarray(rots, np.float64).reshape(-1, 3, 3),
-            ),
-            np.asarray(cats, np.int64),
-            oid_arr,
-            labels,
-            up,
-        )
+        try:
+            return cls(
+                Ellipsoid(
+                    np.asarray(centers, np.float64).reshape(-1, 3),
+                    np.asarray(axes, np.float64).reshape(-1, 3),
+                    np.asarray(rots, np.float64).reshape(-1, 3, 3),
+                ),
+                np.asarray(cats, np.int64),
+                oid_arr,
+                labels,
+                up,
+            )
+        except ValueError as e:
+            raise ValueError(f"{path}: {e}") from None
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> SceneModel:
@@ -228,16 +263,6 @@ class SceneModel:
 
 
 # ---------------------------------------------------------------------- box annotations
-
-
-@dataclasses.dataclass(frozen=True)
-class BoxAnnotation:
-    """A box around object ``object_id`` (of ``category_id``) in image ``image``, xyxy pixels."""
-
-    image: str
-    object_id: int
-    category_id: int
-    bbox: tuple[float, float, float, float]
 
 
 def load_box_annotations(path: str | os.PathLike):
@@ -253,7 +278,10 @@ def load_box_annotations(path: str | os.PathLike):
         if raw is not None:
             if not isinstance(raw, dict):
                 raise ValueError(f"{path}: category_id_to_label must be an object")
-            labels = {as_int(k, path, f"category_id_to_label.{k}"): str(v) for k, v in raw.items()}
+            labels = {
+                as_int(k, path, f"category_id_to_label.{k}", key=True): _label(v, path, k)
+                for k, v in raw.items()
+            }
         items = get(obj, "boxes", path, "", list)
         prefix = "boxes"
     elif isinstance(obj, list):
@@ -261,6 +289,7 @@ def load_box_annotations(path: str | os.PathLike):
     else:
         raise ValueError(f"{path}: box annotations must be a list or an object with 'boxes'")
     boxes = []
+    seen: dict[tuple[str, int], str] = {}
     for i, b in enumerate(items):
         where = key_path(prefix, i) if prefix else f"[{i}]"
         image = get(b, "image", path, where, str)
@@ -269,6 +298,12 @@ def load_box_annotations(path: str | os.PathLike):
         box = as_array(get(b, "bbox", path, where), (4,), path, f"{where}.bbox")
         if not (box[2] > box[0] and box[3] > box[1]):
             raise ValueError(f"{path}: {where}.bbox must be xyxy with x1 > x0, y1 > y0: {box}")
+        if (image, oid) in seen:
+            raise ValueError(
+                f"{path}: {where} is a second box of object {oid} in image {image!r} "
+                f"(first at {seen[image, oid]})"
+            )
+        seen[image, oid] = where
         boxes.append(BoxAnnotation(image, oid, cid, tuple(float(v) for v in box)))
     return boxes, labels
 
@@ -288,9 +323,12 @@ def save_box_annotations(path, boxes: Iterable[BoxAnnotation], category_id_to_la
 def _as_box(b) -> BoxAnnotation:
     if isinstance(b, BoxAnnotation):
         return b
-    return BoxAnnotation(
-        str(b["image"]), int(b["object_id"]), int(b["category_id"]), tuple(b["bbox"])
-    )
+    if not isinstance(b, Mapping):
+        raise ValueError(f"a box annotation must be a BoxAnnotation or a dict, got {b!r}")
+    try:
+        return BoxAnnotation(b["image"], b["object_id"], b["category_id"], b["bbox"])
+    except KeyError as e:
+        raise ValueError(f"box annotation {b!r} has no key {e}") from None
 
 
 def _by_name(calibrated_images) -> dict[str, CalibratedImage]:
@@ -317,11 +355,100 @@ def estimate_up(calibrated_images: Iterable[CalibratedImage]) -> np.ndarray:
     return m / np.linalg.norm(m)
 
 
+#: `build_scene_model` refuses an ellipsoid whose projections overlap its own boxes by less than
+#: this mean box IoU: the boxes do not describe one object seen from several views (the same box
+#: in five views gave IoU 0.00–0.03; 0.5 px box noise gives 0.93 or more).
+DEFAULT_MIN_FIT_IOU = 0.5
+#: ... or whose views' rays through their boxes are less spread than this (degrees):
+#: cameras on one ray determine no depth (three such cameras gave a 1.37 m axis to a 0.30 m
+#: object, with projections that fit every box).
+DEFAULT_MIN_SPREAD_DEG = 5.0
+
+
+@dataclasses.dataclass(frozen=True)
+class ObjectFit:
+    """How well one reconstructed ellipsoid explains the boxes it was made from.
+
+    **Fields:** `object_id`; `images` (the views, as annotated); `box_iou (V,)`: IoU of each
+    annotated box with the tight box of the ellipsoid's projection into that view (0 where it
+    does not project to an ellipse); `spread_deg`: the largest angle between two views' rays
+    through their boxes' centres (in the world frame): near 0 when the views lie on one line of
+    sight, which leaves the depth undetermined.
+    """
+
+    object_id: int
+    images: tuple[str, ...]
+    box_iou: np.ndarray
+    spread_deg: float
+
+    @property
+    def mean_iou(self) -> float:
+        return float(np.mean(self.box_iou))
+
+    def supported(self, min_iou: float, min_spread_deg: float) -> bool:
+        return self.mean_iou >= min_iou and self.spread_deg >= min_spread_deg
+
+
+def _box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    inter = np.prod(np.clip(np.minimum(a[..., 2:], b[..., 2:]) - np.maximum(a[..., :2], b[..., :2]),
+                            0, None), axis=-1)  # fmt: skip
+    area = lambda x: np.prod(x[..., 2:] - x[..., :2], axis=-1)
+    return inter / (area(a) + area(b) - inter)
+
+
+def reconstruction_fit(
+    scene_model: SceneModel,
+    calibrated_images: Sequence[CalibratedImage] | Mapping[str, CalibratedImage],
+    box_annotations: Iterable[BoxAnnotation | dict],
+) -> dict[int, ObjectFit]:
+    """The fit of every ellipsoid of ``scene_model`` to its boxes (`ObjectFit`, by object id).
+
+    Objects without boxes are left out. Computed in float64.
+    """
+    images = _by_name(calibrated_images)
+    per_object: dict[int, list[BoxAnnotation]] = {}
+    for b in map(_as_box, box_annotations):
+        per_object.setdefault(b.object_id, []).append(b)
+    out = {}
+    for oid, views in per_object.items():
+        i = scene_model.index_of(oid)
+        P = np.stack([images[b.image].P for b in views])
+        n = len(views)
+        with jax.enable_x64(True):
+            q = jax.tree.map(
+                lambda x, i=i, n=n: jnp.broadcast_to(
+                    jnp.asarray(np.asarray(x)[i]), (n,) + x.shape[1:]
+                ),
+                scene_model.ellipsoids,
+            )
+            e, ok = _project_traced(q, jnp.asarray(P))
+            box = np.asarray(_bbox_traced(e))
+        ok = np.asarray(ok)
+        ann = np.array([b.bbox for b in views])
+        iou = np.where(ok, _box_iou(np.where(ok[:, None], box, ann), ann), 0.0)
+        # Each view's ray through its box's centre, in the world: independent of the fit.
+        mid = np.stack([[0.5 * (b.bbox[0] + b.bbox[2]), 0.5 * (b.bbox[1] + b.bbox[3]), 1.0]
+                        for b in views])  # fmt: skip
+        rays = np.stack(
+            [
+                images[b.image].R.T @ np.linalg.solve(images[b.image].K, m)
+                for b, m in zip(views, mid, strict=True)
+            ]
+        )
+        rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+        cos = np.clip(rays @ rays.T, -1.0, 1.0)
+        spread = float(np.degrees(np.arccos(cos.min())))
+        out[oid] = ObjectFit(oid, tuple(b.image for b in views), iou, spread)
+    return out
+
+
 def build_scene_model(
     calibrated_images: Sequence[CalibratedImage] | Mapping[str, CalibratedImage],
     box_annotations: Iterable[BoxAnnotation | dict],
     category_id_to_label: Mapping[int, str] | None = None,
     up: np.ndarray | None = None,
+    min_iou: float | None = DEFAULT_MIN_FIT_IOU,
+    min_spread_deg: float | None = DEFAULT_MIN_SPREAD_DEG,
 ) -> SceneModel:
     """One ellipsoid per annotated object, from the ellipses inscribed in its boxes.
 
@@ -330,11 +457,21 @@ def build_scene_model(
     - `box_annotations`: `BoxAnnotation`s (or dicts with the same keys), xyxy pixels.
     - `category_id_to_label`: names for the categories (default: the id as a string).
     - `up`: the world's up direction, stored in the model.
+    - `min_iou`, `min_spread_deg`: an ellipsoid is refused unless its projections overlap its
+      boxes by at least `min_iou` (mean box IoU, `reconstruction_fit`) and its views are
+      spread by at least `min_spread_deg` (`DEFAULT_MIN_FIT_IOU`, `DEFAULT_MIN_SPREAD_DEG`;
+      ``None`` skips the test).
 
-    Every object needs boxes in ≥ 3 images (a ``ValueError`` names each object with fewer, and
-    each whose views do not determine an ellipsoid). Objects are sorted by ``object_id``.
-    Computed in float64 whatever the JAX configuration.
+    Every object needs boxes in ≥ 3 images (a ``ValueError`` names each object with fewer,
+    each whose views do not determine an ellipsoid, and each that its boxes do not support,
+    with its fit). Objects are sorted by ``object_id``. Computed in float64 whatever the JAX
+    configuration.
     """
+    for name, v, hi in (("min_iou", min_iou, 1.0), ("min_spread_deg", min_spread_deg, 180.0)):
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int | float) or
+                              not 0 <= v <= hi):  # fmt: skip
+            raise ValueError(f"{name} must be in [0, {hi:g}] or None, got {v!r}")
+    box_annotations = [_as_box(b) for b in box_annotations]
     images = _by_name(calibrated_images)
     per_object: dict[int, list[BoxAnnotation]] = {}
     category: dict[int, int] = {}
@@ -393,7 +530,23 @@ def build_scene_model(
     labels = dict(category_id_to_label or {})
     for c in cats:
         labels.setdefault(int(c), str(int(c)))
-    return SceneModel(q, cats, np.asarray(oids), labels, up)
+    model = SceneModel(q, cats, np.asarray(oids), labels, up)
+    fit = reconstruction_fit(model, images, box_annotations)
+    iou_min = 0.0 if min_iou is None else min_iou
+    spread_min = 0.0 if min_spread_deg is None else min_spread_deg
+    bad = [f for f in fit.values() if not f.supported(iou_min, spread_min)]
+    if bad:
+        listing = "; ".join(
+            f"object {f.object_id}: mean box IoU {f.mean_iou:.2f} (views: "
+            + ", ".join(f"{v:.2f}" for v in f.box_iou)
+            + f"), views spread {f.spread_deg:.1f}°"
+            for f in sorted(bad, key=lambda f: f.object_id)
+        )
+        raise ValueError(
+            f"build_scene_model: the boxes do not support the ellipsoid of {len(bad)} object(s) "
+            f"(needed: mean box IoU >= {iou_min:g}, views spread >= {spread_min:g}°): {listing}"
+        )
+    return model
 
 
 # jit-traced call: reconstruct_ellipsoid reports failures in ``valid`` instead of raising on the
@@ -520,6 +673,7 @@ def load_labels(path) -> list[EllipseLabel]:
     path = Path(path)
     obj = read_json(path, "labels")
     out = []
+    seen: dict[tuple[str, int], int] = {}
     for i, lab in enumerate(get(obj, "labels", path, "", list)):
         w = key_path("labels", i)
         e = get(lab, "ellipse", path, w, dict)
@@ -539,9 +693,16 @@ def load_labels(path) -> list[EllipseLabel]:
                 as_int(get(lab, "category_id", path, w), path, f"{w}.category_id"),
                 ellipse,
                 as_array(get(lab, "bbox", path, w), (4,), path, f"{w}.bbox"),
-                float(get(lab, "inside_fraction", path, w, (int, float))),
+                as_number(get(lab, "inside_fraction", path, w), path, f"{w}.inside_fraction", 0, 1),
             )
         )
+        key = (out[-1].image, out[-1].object_id)
+        if key in seen:
+            raise ValueError(
+                f"{path}: {w} repeats the label of object {key[1]} in image {key[0]!r} "
+                f"(first at labels[{seen[key]}])"
+            )
+        seen[key] = i
     return out
 
 
@@ -567,7 +728,9 @@ def load_calibrated_images(path: str | os.PathLike, world_obj: int | None = None
     )
 
 
-def _parse_up(text: str, images) -> np.ndarray | None:
+def parse_up(text: str, images) -> np.ndarray | None:
+    """The world's up direction as typed on a command line: ``"auto"`` (``estimate_up`` of
+    ``images``), ``"none"`` or ``"x,y,z"``; ``ValueError`` naming ``--up`` otherwise."""
     if text == "none":
         return None
     if text == "auto":
@@ -577,7 +740,21 @@ def _parse_up(text: str, images) -> np.ndarray | None:
     except ValueError:
         v = np.zeros(0)
     if v.shape != (3,):
-        raise SystemExit(f"--up must be 'auto', 'none' or x,y,z; got {text!r}")
+        raise ValueError(f"--up must be 'auto', 'none' or x,y,z; got {text!r}")
+    return v
+
+
+def _fraction(text: str) -> float:
+    v = float(text)
+    if not 0.0 <= v <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {text}")
+    return v
+
+
+def _angle(text: str) -> float:
+    v = float(text)
+    if not 0.0 <= v <= 180.0:
+        raise argparse.ArgumentTypeError(f"must be in [0, 180] degrees, got {text}")
     return v
 
 
@@ -592,25 +769,41 @@ def main(argv=None) -> int:
     b.add_argument("--out", required=True, help="scene model JSON to write")
     b.add_argument("--up", default="auto", help="'auto' (from the cameras), 'none' or x,y,z")
     b.add_argument("--world-obj", type=int, help="BOP: the obj_id whose frame is the world")
+    b.add_argument("--min-iou", type=_fraction, default=DEFAULT_MIN_FIT_IOU,
+                   help="refuse an ellipsoid whose projections overlap its boxes less (mean box "
+                   f"IoU, default {DEFAULT_MIN_FIT_IOU})")  # fmt: skip
+    b.add_argument("--min-spread", type=_angle, default=DEFAULT_MIN_SPREAD_DEG,
+                   help="refuse an ellipsoid whose views are less spread (degrees, default "
+                   f"{DEFAULT_MIN_SPREAD_DEG:g})")  # fmt: skip
     a = sub.add_parser("annotate", help="project the scene model into every image")
     a.add_argument("--scene", required=True, help="scene model JSON")
     a.add_argument("--cameras", required=True, help="COLMAP model folder or BOP scene folder")
     a.add_argument("--out", required=True, help="labels JSON to write")
-    a.add_argument("--min-inside", type=float, default=DEFAULT_MIN_INSIDE)
+    a.add_argument("--min-inside", type=_fraction, default=DEFAULT_MIN_INSIDE)
     a.add_argument("--world-obj", type=int, help="BOP: the obj_id whose frame is the world")
     args = p.parse_args(argv)
 
-    images = load_calibrated_images(args.cameras, args.world_obj)
-    if args.command == "build":
-        boxes, labels = load_box_annotations(args.boxes)
-        model = build_scene_model(images, boxes, labels, _parse_up(args.up, images))
-        model.save(args.out)
-        print(f"wrote {args.out}: {len(model)} objects from {len(boxes)} boxes")
-    else:
-        model = SceneModel.load(args.scene)
-        labels = annotate(model, images, args.min_inside)
-        save_labels(args.out, labels, args.min_inside)
-        print(f"wrote {args.out}: {len(labels)} labels in {len(images)} images")
+    try:
+        images = load_calibrated_images(args.cameras, args.world_obj)
+        if args.command == "build":
+            boxes, labels = load_box_annotations(args.boxes)
+            up = parse_up(args.up, images)
+            model = build_scene_model(images, boxes, labels, up, args.min_iou, args.min_spread)
+            for f in reconstruction_fit(model, images, boxes).values():
+                print(
+                    f"object {f.object_id}: {len(f.images)} views, box IoU mean "
+                    f"{f.mean_iou:.3f} (worst {f.box_iou.min():.3f}), views spread "
+                    f"{f.spread_deg:.1f}°"
+                )
+            model.save(args.out)
+            print(f"wrote {args.out}: {len(model)} objects from {len(boxes)} boxes")
+        else:
+            model = SceneModel.load(args.scene)
+            labels = annotate(model, images, args.min_inside)
+            save_labels(args.out, labels, args.min_inside)
+            print(f"wrote {args.out}: {len(labels)} labels in {len(images)} images")
+    except (FileNotFoundError, ValueError) as e:
+        p.exit(2, f"{p.prog} {args.command}: error: {e}\n")
     return 0
 
 

@@ -342,7 +342,7 @@ def test_cli_build_and_annotate_from_a_colmap_model(tmp_path, capsys):
     assert "labels in 5 images" in capsys.readouterr().out
 
 
-def test_cli_on_a_bop_scene(tmp_path):
+def test_cli_on_a_bop_scene(tmp_path, capsys):
     from jaxell.data.bop import BopSceneWriter, write_camera
 
     root = tmp_path / "bop"
@@ -374,5 +374,7 @@ def test_cli_on_a_bop_scene(tmp_path):
         ["annotate", "--scene", str(out), "--cameras", scene_dir, "--out", str(tmp_path / "l.json")]
     )
     assert len(load_labels(tmp_path / "l.json")) == 4
-    with pytest.raises(ValueError, match="neither a COLMAP model"):
+    with pytest.raises(SystemExit) as e:
         main(["annotate", "--scene", str(out), "--cameras", str(tmp_path), "--out", "x.json"])
+    assert e.value.code == 2
+    assert "annotate: error: " in (err := capsys.readouterr().err) and "neither a COLMAP" in err
