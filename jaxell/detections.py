@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from jaxell.geometry import Ellipse
+from jaxell.geometry import validation as _checks
 
 __all__ = ["Detections", "SCORE_KEYS", "find_detections", "load_detections"]
 
@@ -48,17 +49,25 @@ class Detections:
     ellipses: Ellipse | None = None
 
     def __post_init__(self):
-        self.boxes = np.asarray(self.boxes, dtype=np.float64).reshape(-1, 4)
+        boxes = _checks.finite("Detections.boxes", self.boxes)
+        if boxes.size == 0:
+            boxes = boxes.reshape(0, 4)
+        if boxes.ndim != 2 or boxes.shape[1] != 4:
+            raise ValueError(f"Detections.boxes must have shape (D, 4), got {boxes.shape}")
+        self.boxes = boxes.astype(np.float64)
         n = len(self.boxes)
-        self.categories = np.asarray(self.categories, dtype=np.int64).reshape(-1)
-        self.scores = np.asarray(self.scores, dtype=np.float64).reshape(-1)
-        if self.categories.shape != (n,) or self.scores.shape != (n,):
+        self.categories = _checks.integers("Detections.categories", self.categories).reshape(-1)
+        scores = _checks.finite("Detections.scores", self.scores).astype(np.float64).reshape(-1)
+        if self.categories.shape != (n,) or scores.shape != (n,):
             raise ValueError(
                 f"Detections: boxes {self.boxes.shape}, categories {self.categories.shape} and "
-                f"scores {self.scores.shape} must have the same length"
+                f"scores {scores.shape} must have the same length"
             )
-        if not np.all(np.isfinite(self.boxes)):
-            raise ValueError(f"Detections.boxes has non-finite values: {self.boxes.tolist()}")
+        bad = ~((scores >= 0) & (scores <= 1))
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise ValueError(f"Detections.scores must be in [0, 1]; score {i} is {scores[i]!r}")
+        self.scores = scores
         bad = (self.boxes[:, 2] <= self.boxes[:, 0]) | (self.boxes[:, 3] <= self.boxes[:, 1])
         if bad.any():
             i = int(np.argmax(bad))
@@ -67,9 +76,17 @@ class Detections:
                 f"{self.boxes[i].tolist()}"
             )
         if self.ellipses is not None:
+            if not isinstance(self.ellipses, Ellipse):
+                raise ValueError(
+                    f"Detections.ellipses must be an Ellipse or None, got "
+                    f"{type(self.ellipses).__name__}"
+                )
             shape = tuple(self.ellipses.shape)
             if len(shape) != 2 or shape[0] != n:
                 raise ValueError(f"Detections.ellipses must have batch shape ({n}, H), got {shape}")
+            # A NaN or a zero axis from a network would make every hypothesis through this
+            # detection fail, and the frame with it, for a reason that names none of this.
+            _checks.ellipse("Detections.ellipses", self.ellipses)
 
     def __len__(self) -> int:
         return len(self.boxes)
@@ -92,7 +109,7 @@ def _image_names(image_names, path: Path) -> dict[int, str]:
                 raise ValueError(
                     f"image_names must map integer image ids to file names, got {k!r}: {v!r}"
                 )
-            out[as_int(k, path, f"image_names key {k!r}")] = v
+            out[as_int(k, path, f"image_names key {k!r}", key=True)] = v
         return out
     coco = Path(image_names)
     obj = read_json(coco, "COCO annotation file (image_names)")
