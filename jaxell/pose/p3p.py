@@ -38,7 +38,10 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Bool, Float
+
+from jaxell.geometry import validation as _checks
 
 __all__ = ["p3p"]
 
@@ -358,6 +361,25 @@ def _p3p_scalar(y, x, n_cubic, n_refine):
     return _poses(y, x, lams, oks)
 
 
+def _check_p3p(bearings, points, *args, **kwargs):
+    y = _checks.matrix("bearings", bearings, (3, 3))
+    x = _checks.matrix("points", points, (3, 3))
+    try:
+        np.broadcast_shapes(y.shape[:-2], x.shape[:-2])
+    except ValueError:
+        raise ValueError(
+            f"bearings {y.shape} and points {x.shape} have incompatible batch shapes"
+        ) from None
+    zero = ~(np.linalg.norm(y, axis=-1) > 0)
+    if zero.any():
+        i = tuple(int(j) for j in np.argwhere(zero)[0])
+        raise ValueError(f"bearings must be non-zero rays; the ray at index {i} is zero")
+    for name in ("n_cubic", "n_refine"):
+        v = kwargs.get(name)
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 0):
+            raise ValueError(f"{name} must be an integer >= 0, got {v!r}")
+
+
 def p3p(
     bearings: Float[Array, "*batch 3 3"],
     points: Float[Array, "*batch 3 3"],
@@ -374,8 +396,12 @@ def p3p(
       depths (defaults: 5 and 2 in float64, 4 and 2 in float32).
 
     **Returns:** `R (..., 4, 3, 3)`, `t (..., 4, 3)` (world→camera, ``x_cam = R X + t``) and
-    `valid (..., 4)`. Invalid slots hold the identity and zero.
+    `valid (..., 4)`. Invalid slots hold the identity and zero. Called with concrete arrays,
+    the inputs are validated first (``ValueError`` naming the argument: non-finite values,
+    wrong shapes, a zero ray); traced (under ``jit``/``vmap``) they are not.
     """
+    if not _checks.is_traced(bearings, points):
+        _check_p3p(bearings, points, n_cubic=n_cubic, n_refine=n_refine)
     dtype = jnp.result_type(bearings, points)
     if n_cubic is None:
         n_cubic = 5 if dtype == jnp.float64 else 4

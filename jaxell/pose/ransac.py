@@ -45,6 +45,7 @@ from jaxell.geometry import (
     project_ellipsoid,
     shape_matrix,
 )
+from jaxell.geometry import validation as _checks
 from jaxell.pose.p1e import position_from_ellipse
 from jaxell.pose.p2e import p2e
 from jaxell.pose.p3p import p3p
@@ -79,6 +80,25 @@ class LocalizeConfig:
     inlier_iou: float = 0.5
     seed: int = 0
     dtype: str = "float32"
+
+    def __post_init__(self):
+        for name in ("budget", "top_k"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 1:
+                raise ValueError(f"LocalizeConfig.{name} must be an integer >= 1, got {v!r}")
+        for name in ("prescore", "refine"):
+            if not isinstance(getattr(self, name), bool | np.bool_):
+                raise ValueError(
+                    f"LocalizeConfig.{name} must be True or False, got {getattr(self, name)!r}"
+                )
+        v = self.inlier_iou
+        if isinstance(v, bool) or not isinstance(v, int | float) or not 0 <= v <= 1:
+            raise ValueError(f"LocalizeConfig.inlier_iou must be in [0, 1], got {v!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int | np.integer):
+            raise ValueError(f"LocalizeConfig.seed must be an integer, got {self.seed!r}")
+        if self.dtype not in ("float32", "float64"):
+            raise ValueError(f"LocalizeConfig.dtype must be 'float32' or 'float64', got "
+                             f"{self.dtype!r}")  # fmt: skip
 
 
 @dataclasses.dataclass
@@ -490,6 +510,104 @@ def _failure(detections, solver, reason):
     )
 
 
+# ----------------------------------------------------------------------------- public entries
+
+
+def _check_K(K) -> np.ndarray:
+    a = np.asarray(K)
+    if a.dtype.kind not in "iuf" or a.shape != (3, 3) or not np.all(np.isfinite(a)):
+        raise ValueError(
+            f"K must be a finite 3x3 matrix, got {a.dtype} {a.shape}"
+            + (f": {a.tolist()}" if a.size <= 16 else "")
+        )
+    a = a.astype(np.float64)
+    if not (a[0, 0] > 0 and a[1, 1] > 0 and np.allclose(a[2], [0, 0, 1]) and a[1, 0] == 0):
+        raise ValueError(
+            f"K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0, got {a.tolist()}"
+        )
+    return a
+
+
+def _check_scene(scene, config: LocalizeConfig):
+    """``scene`` as a validated, non-empty ``SceneModel`` (an object with its fields is
+    converted, its categories named by their ids); ``ValueError`` otherwise, or unless
+    ``config`` is a `LocalizeConfig`."""
+    from jaxell.data.scene import SceneModel
+
+    if not isinstance(config, LocalizeConfig):
+        raise ValueError(f"config must be a LocalizeConfig, got {type(config).__name__}")
+    if not isinstance(scene, SceneModel):
+        try:
+            fields = (scene.ellipsoids, scene.category_ids, scene.object_ids)
+        except AttributeError:
+            raise ValueError(
+                f"scene must be a jaxell SceneModel, got {type(scene).__name__}"
+            ) from None
+        labels = dict(getattr(scene, "category_id_to_label", None) or {})
+        for c in np.unique(_checks.integers("scene.category_ids", fields[1])).tolist():
+            labels.setdefault(c, str(c))
+        scene = SceneModel(*fields, labels, getattr(scene, "up", None))
+    if len(scene) == 0:
+        raise ValueError("scene has no objects: nothing to localise against")
+    return scene
+
+
+def _check_detections(detections, scene, name: str = "detections") -> None:
+    if not isinstance(detections, Detections):
+        raise ValueError(f"{name} must be jaxell Detections, got {type(detections).__name__}")
+    if detections.ellipses is None or len(detections) == 0:
+        return
+    # ellipses[d, h] is instance h of the detection's category: every instance needs one,
+    # or the missing hypotheses would be padding taken for predictions.
+    H = detections.ellipses.shape[1]
+    cats, counts = np.unique(np.asarray(scene.category_ids), return_counts=True)
+    need = dict(zip(cats.tolist(), counts.tolist(), strict=True))
+    for d, c in enumerate(detections.categories.tolist()):
+        if need.get(c, 0) > H:
+            raise ValueError(
+                f"{name}.ellipses has {H} hypotheses per detection, but detection {d}'s "
+                f"category {c} has {need[c]} instances in the scene model (one ellipse each)"
+            )
+
+
+def _recentre(scene, dtype):
+    """The scene moved so that its objects' mean centre is the origin, and that origin.
+
+    The kernels run in ``dtype`` (float32 by default): a geo-referenced scene (UTM coordinates,
+    1e5–1e6 m) would lose its centimetres there. Poses are computed in the centred frame and
+    moved back in float64 (``t = t' − R o``). A scene whose extent, once centred, float32 (or
+    float64) still cannot hold to 1 % of its smallest object is refused.
+    """
+    import dataclasses as dc
+
+    q = scene.ellipsoids
+    center = np.asarray(q.center, np.float64)
+    origin = center.mean(axis=0)
+    centred = center - origin
+    extent = float(np.abs(centred).max())
+    smallest = float(np.asarray(q.axes).min())
+    eps = float(np.finfo(dtype).eps)
+    if extent * eps > 0.01 * smallest:
+        raise ValueError(
+            f"the scene spans {extent:.3g} m around its centre with objects as small as "
+            f"{smallest:.3g} m: {np.dtype(dtype).name} cannot hold that to 1 % of an object"
+            + (" (use LocalizeConfig(dtype='float64'))" if dtype == np.float32 else "")
+        )
+    moved = dc.replace(scene, ellipsoids=Ellipsoid(centred, q.axes, q.rotation))
+    return moved, origin
+
+
+def _to_world(res: Localization, origin: np.ndarray) -> Localization:
+    """The pose of the centred frame in the scene's: ``t = t' − R o``, with ``R`` first made
+    orthonormal in float64 (a float32 rotation is orthonormal to ~1e-7 only, which times a
+    geo-referenced ``o`` of 5e6 m would put the camera centre metres off)."""
+    if res.ok:
+        u, _, vt = np.linalg.svd(res.R)
+        R = u @ vt
+        res.R, res.t = R, res.t - R @ origin
+    return res
+
+
 def localize(
     detections: Detections,
     scene: Any,
@@ -507,12 +625,24 @@ def localize(
     - `orientation (3, 3)`: the world→camera rotation, if known (enables P1E for one
       detection).
 
-    Never raises for a frame without a valid pose: ``ok = False`` with a ``reason``.
+    Invalid input raises ``ValueError`` naming the argument (before any work); a frame without
+    a valid pose does not raise: ``ok = False`` with a ``reason``. The scene is re-centred on
+    its objects before the kernels (float32 by default), so that geo-referenced coordinates
+    give the float64 answer; ``t`` is returned in the scene's own frame.
     """
+    scene = _check_scene(scene, config)
+    _check_detections(detections, scene)
     dtype = np.dtype(config.dtype)
-    K = np.asarray(K, np.float64)
-    if K.shape != (3, 3) or not np.all(np.isfinite(K)):
-        raise ValueError(f"K must be a finite 3x3 matrix, got shape {K.shape}")
+    K = _check_K(K)
+    if orientation is not None:
+        orientation = _checks.rotation("orientation", orientation)
+        if orientation.shape != (3, 3):
+            raise ValueError(f"orientation must be one 3x3 rotation, got {orientation.shape}")
+    scene, origin = _recentre(scene, dtype)
+    return _to_world(_localize(detections, scene, K, orientation, config, dtype), origin)
+
+
+def _localize(detections, scene, K, orientation, config, dtype) -> Localization:
     if len(detections) == 0:
         return _failure(detections, None, "no detections")
     D = len(detections)
@@ -573,12 +703,22 @@ def localize_batch(
     ``jax.sharding.NamedSharding`` over a leading frame axis to spread them over devices
     (the frame count must then divide by the number of devices).
     """
+    scene = _check_scene(scene, config)
+    if isinstance(frames, Detections) or not isinstance(frames, list | tuple) or not frames:
+        raise ValueError("frames must be a non-empty list of Detections")
+    for i, d in enumerate(frames):
+        _check_detections(d, scene, f"frames[{i}]")
     dtype = np.dtype(config.dtype)
-    K = np.asarray(K, np.float64)
+    K = _check_K(K)
+    scene, origin = _recentre(scene, dtype)
     Dp = _pad_to(max(len(d) for d in frames), 3)
     prepared = [prepare_frame(d, scene, dtype, Dp) for d in frames]
-    if any(p[1].sum() < 3 for p in prepared):
-        raise ValueError("localize_batch: every frame needs >= 3 usable detections (use localize)")
+    few = [i for i, p in enumerate(prepared) if p[1].sum() < 3]
+    if few:
+        raise ValueError(
+            f"localize_batch: every frame needs >= 3 usable detections (use localize); frames "
+            f"{few[:5]} have fewer"
+        )
     stack = lambda i: jnp.asarray(np.stack([p[i] for p in prepared]))
     E = Ellipse(
         *(
@@ -603,7 +743,6 @@ def localize_batch(
     for i, det in enumerate(frames):
         out_i = tuple(o[i] for o in outs)
         p = prepared[i]
-        results.append(
-            _finish(out_i, det, scene, "p3p", K, config, p[0], p[2], p[3], p[1], q, dtype)
-        )
+        res = _finish(out_i, det, scene, "p3p", K, config, p[0], p[2], p[3], p[1], q, dtype)
+        results.append(_to_world(res, origin))
     return results
