@@ -8,7 +8,6 @@ so every candidate object's network is run on every box (paper, "Data associatio
 from __future__ import annotations
 
 import functools
-import json
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -65,18 +64,37 @@ class Network:
 
 
 def load_network(path: str | Path) -> Network:
-    """A network from a checkpoint folder written by ``jaxell.nn.train`` (``best`` or ``last``)."""
+    """A network from a checkpoint folder written by ``jaxell.nn.train`` (``best`` or ``last``).
+
+    If a save of that checkpoint was interrupted, the newest complete one it left
+    (``path.tmp`` or ``path.old``) is read, without moving anything (training may be running).
+    ``FileNotFoundError`` if there is none; ``ValueError`` naming the folder if its
+    ``train.json`` or its arrays cannot be read.
+    """
     import orbax.checkpoint as ocp
 
-    from jaxell.nn.train import TrainConfig, abstract_state
+    from jaxell.nn.train import TrainConfig, abstract_state, newest_checkpoint
 
     path = Path(path).absolute()
-    if not (path / "train.json").is_file():
-        raise ValueError(f"no jaxell checkpoint at {str(path)!r} (train.json missing)")
-    cfg = TrainConfig.from_json(json.loads((path / "train.json").read_text())["config"])
+    hit = newest_checkpoint(path)
+    if hit is None:
+        if path.is_dir():
+            raise ValueError(f"no jaxell checkpoint at {str(path)!r} (train.json missing)")
+        raise FileNotFoundError(f"{path}: checkpoint folder not found")
+    folder, info = hit
+    try:
+        cfg = TrainConfig.from_json(info["config"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise ValueError(
+            f"{folder / 'train.json'}: not a jaxell training configuration ({e!r})"
+        ) from None
     ckpt = ocp.StandardCheckpointer()
-    state = ckpt.restore(path, abstract_state(cfg))
-    ckpt.close()
+    try:
+        state = ckpt.restore(folder, abstract_state(cfg))
+    except Exception as e:  # orbax's errors name shapes, not the folder
+        raise ValueError(f"{folder}: cannot restore the checkpoint: {e}") from None
+    finally:
+        ckpt.close()
     return Network(cfg.model, state["params"], state["stats"])
 
 

@@ -15,7 +15,10 @@ call (one call per object: networks are per object instance, as in the paper). I
 - evaluates the validation mean IoU and the fraction of IoU > 0.8 every ``eval_every`` epochs
   (exact ``ellipse_iou``), keeps the best and the last checkpoint (orbax), and appends one JSON
   line of metrics per epoch to ``metrics.jsonl``;
-- resumes from ``last`` when ``out_dir`` holds one, truncating the metrics to that epoch.
+- resumes from the newest complete checkpoint (``last`` or ``best``; a save interrupted at
+  any point is finished or undone first, `recover_checkpoint`), keeping the metrics lines up to
+  that epoch (a line cut by a crash is skipped); a checkpoint of another configuration (model
+  shape, input size, schedule) is refused, not resumed.
 """
 
 from __future__ import annotations
@@ -23,10 +26,12 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import os
 import queue
 import shutil
 import threading
 import time
+import warnings
 from pathlib import Path
 
 import jax
@@ -37,7 +42,7 @@ from flax import nnx
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxell.geometry import Ellipse, ellipse_iou
-from jaxell.io import write_json_atomic
+from jaxell.io import write_json_atomic, write_text_atomic
 from jaxell.nn.augment import (
     MASKINGS,
     NO_AUGMENT,
@@ -57,6 +62,9 @@ __all__ = [
     "train",
     "evaluate",
     "Interrupted",
+    "recover_checkpoint",
+    "newest_checkpoint",
+    "check_compatible",
 ]
 
 
@@ -97,6 +105,12 @@ class TrainConfig:
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
                 raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"seed must be an integer >= 0, got {self.seed!r}")
+        if isinstance(self.lr, bool) or not (
+            isinstance(self.lr, int | float) and 0 < self.lr < 1e300
+        ):
+            raise ValueError(f"lr must be a positive number, got {self.lr!r}")
 
     def to_json(self) -> dict:
         return dataclasses.asdict(self)
@@ -317,33 +331,168 @@ class Trainer:
     # -- checkpoints ----------------------------------------------------------------------
 
     def save(self, path: Path, extra: dict) -> None:
+        """Write the state to the checkpoint folder ``path``, replacing it crash-safely.
+
+        The new checkpoint is written beside it (``path.tmp``; complete once its
+        ``train.json`` exists, written last and atomically) and swapped in by two renames,
+        the previous one kept as ``path.old`` until the swap is done. A process killed at any
+        point leaves at least one complete checkpoint among the three names, which
+        `recover_checkpoint` (called by `train` on resume) puts back as ``path``.
+        """
         import orbax.checkpoint as ocp
 
         path = Path(path).absolute()
-        tmp = path.with_name(path.name + ".tmp")
-        if tmp.exists():
-            shutil.rmtree(tmp)
+        tmp, old = _siblings(path)
+        _discard(tmp)
         ckpt = ocp.StandardCheckpointer()
         ckpt.save(tmp, self.state)
         ckpt.wait_until_finished()
         ckpt.close()
         write_json_atomic(tmp / "train.json", {"config": self.cfg.to_json(), **extra})
-        old = path.with_name(path.name + ".old")
         if path.exists():
+            _discard(old)
             path.rename(old)
         tmp.rename(path)
-        if old.exists():
-            shutil.rmtree(old)
+        _discard(old)
 
     def restore(self, path: Path) -> dict:
+        """Load the checkpoint folder ``path`` (`save`'s); ``ValueError`` naming it if its
+        configuration or its arrays do not match this trainer's."""
         import orbax.checkpoint as ocp
 
         path = Path(path).absolute()
+        info = _checkpoint_info(path)
+        if info is None:
+            raise ValueError(f"{path}: not a complete jaxell checkpoint (no valid train.json)")
+        check_compatible(info.get("config"), self.cfg, path)
         target = abstract_state(self.cfg, self.replicated)
         ckpt = ocp.StandardCheckpointer()
-        self.state = ckpt.restore(path, target)
-        ckpt.close()
-        return json.loads((path / "train.json").read_text())
+        try:
+            self.state = ckpt.restore(path, target)
+        except Exception as e:  # orbax raises assorted errors with shapes, not the folder
+            raise ValueError(f"{path}: cannot restore the checkpoint: {e}") from None
+        finally:
+            ckpt.close()
+        return info
+
+
+# ----------------------------------------------------------------------------- checkpoint files
+
+#: Configuration fields a resumed run may change: they do not change what has been computed.
+RESUMABLE_CHANGES = ("epochs", "eval_every", "checkpoint_every")
+
+
+def _siblings(path: Path) -> tuple[Path, Path]:
+    return path.with_name(path.name + ".tmp"), path.with_name(path.name + ".old")
+
+
+def _discard(path: Path) -> None:
+    """Remove a folder in one atomic step (renamed away, then deleted), so that a crash never
+    leaves a half-deleted folder under a checkpoint's name."""
+    for leftover in path.parent.glob(f"{path.name}.orbax-checkpoint-tmp*"):
+        shutil.rmtree(leftover, ignore_errors=True)  # orbax's own unfinished write
+    if path.exists():
+        trash = path.with_name(f".{path.name}.trash.{os.getpid()}.{time.time_ns()}")
+        path.rename(trash)
+        shutil.rmtree(trash, ignore_errors=True)
+
+
+def _checkpoint_info(path: Path) -> dict | None:
+    """``train.json`` of a complete checkpoint folder, else None."""
+    try:
+        info = json.loads((path / "train.json").read_text())
+    except (OSError, ValueError):
+        return None
+    epoch = info.get("epoch") if isinstance(info, dict) else None
+    if isinstance(epoch, bool) or not isinstance(epoch, int):
+        return None
+    return info
+
+
+def newest_checkpoint(path: str | Path) -> tuple[Path, dict] | None:
+    """The newest complete checkpoint among ``path`` and the ``.tmp``/``.old`` folders an
+    interrupted `Trainer.save` leaves, and its ``train.json``; None if there is none. Reads
+    only (a save may be running)."""
+    path = Path(path).absolute()
+    found = []
+    for rank, p in enumerate((path, *_siblings(path))):
+        info = _checkpoint_info(p)
+        if info is not None:
+            found.append((info["epoch"], -rank, p, info))
+    if not found:
+        return None
+    _, _, p, info = max(found, key=lambda f: f[:2])
+    return p, info
+
+
+def recover_checkpoint(path: str | Path) -> dict | None:
+    """Finish or undo an interrupted `Trainer.save` of ``path``: the newest complete
+    checkpoint among ``path``, ``path.tmp`` and ``path.old`` becomes ``path`` and the others
+    are removed. Returns its ``train.json`` (None if no complete checkpoint exists)."""
+    path = Path(path).absolute()
+    hit = newest_checkpoint(path)
+    tmp, old = _siblings(path)
+    if hit is not None and hit[0] != path:
+        _discard(path)
+        hit[0].rename(path)
+    for p in (tmp, old):
+        _discard(p)
+    for trash in path.parent.glob(f".{path.name}*.trash.*"):  # removals a crash cut short
+        shutil.rmtree(trash, ignore_errors=True)
+    return None if hit is None else hit[1]
+
+
+def _flat(d, prefix=""):
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def check_compatible(saved, cfg: TrainConfig, path: Path) -> None:
+    """``ValueError`` naming the checkpoint and the fields unless the checkpoint's saved
+    configuration is ``cfg``'s, up to `RESUMABLE_CHANGES`: a network of another shape (width,
+    depth, input size …) or another schedule cannot continue it."""
+    if not isinstance(saved, dict):
+        raise ValueError(f"{path}: train.json holds no training configuration")
+    norm = lambda d: _flat(json.loads(json.dumps(d)))
+    a, b = norm(saved), norm(cfg.to_json())
+    diff = [
+        f"{k}: {a.get(k, '(absent)')!r} in the checkpoint, {b.get(k, '(absent)')!r} now"
+        for k in sorted(set(a) | set(b))
+        if a.get(k) != b.get(k) and k not in RESUMABLE_CHANGES
+    ]
+    if diff:
+        raise ValueError(
+            f"{path}: the checkpoint was trained with another configuration ("
+            + "; ".join(diff)
+            + "); resume with the same one, or start over (resume=False, --no-resume)"
+        )
+
+
+def _read_metrics(path: Path, upto: int) -> list[dict]:
+    """The metrics lines of epochs ``<= upto``. A line cut by a crash (or otherwise not
+    JSON) is skipped with a warning; every complete line is kept."""
+    if not path.is_file():
+        return []
+    out = []
+    lines = path.read_bytes().decode("utf-8", errors="replace").splitlines()
+    for n, line in enumerate(lines, start=1):
+        if not line.strip():
+            continue
+        try:
+            m = json.loads(line)
+            epoch = m["epoch"]
+        except (ValueError, KeyError, TypeError):
+            warnings.warn(f"{path}: line {n} is not a metrics record (cut by a crash?): skipped",
+                          stacklevel=3)  # fmt: skip
+            continue
+        if isinstance(epoch, int) and epoch <= upto:
+            out.append(m)
+    return out
 
 
 def evaluate(trainer: Trainer, crops: np.ndarray, labels: Ellipse) -> dict:
@@ -443,6 +592,17 @@ def train(
     """
     from tqdm import tqdm
 
+    from jaxell.geometry import validation as _checks
+
+    if not isinstance(config, TrainConfig):
+        raise ValueError(f"config must be a TrainConfig, got {type(config).__name__}")
+    for name, data in (("train_data", train_data), ("val_data", val_data)):
+        if data is None and name == "val_data":
+            continue
+        if not isinstance(data, EllipseData):
+            raise ValueError(f"{name} must be an EllipseData, got {type(data).__name__}")
+        if len(data):
+            _checks.ellipse(f"{name}.ellipses", data.ellipses)
     cfg = config
     n = len(train_data)
     steps = n // cfg.batch_size
@@ -455,13 +615,26 @@ def train(
     start, best = 0, -1.0
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
-        if resume and (out / "last").exists():
-            info = trainer.restore(out / "last")
-            start, best = info["epoch"] + 1, info["best_iou"]
-            lines = (out / "metrics.jsonl").read_text().splitlines()
-            metrics = [json.loads(s) for s in lines if s.strip()]
-            metrics = [m for m in metrics if m["epoch"] <= info["epoch"]]
-        (out / "metrics.jsonl").write_text("".join(json.dumps(m) + "\n" for m in metrics))
+        if resume:
+            # A save interrupted at any point leaves a complete checkpoint under one of three
+            # names: put each back, then continue from the newer of last and best.
+            found = [(name, recover_checkpoint(out / name)) for name in ("last", "best")]
+            found = [(n, i) for n, i in found if i is not None]
+            if found:
+                name, info = max(found, key=lambda f: f[1]["epoch"])
+                info = trainer.restore(out / name)
+                start, best = info["epoch"] + 1, info["best_iou"]
+                metrics = _read_metrics(out / "metrics.jsonl", info["epoch"])
+                if not any(m["epoch"] == info["epoch"] for m in metrics):
+                    # The checkpoint holds its epoch's metrics line (lost from the file).
+                    rec = {k: v for k, v in info.items() if k not in ("config", "best_iou")}
+                    metrics.append(rec)
+                metrics.sort(key=lambda m: m["epoch"])
+        else:
+            for name in ("last", "best"):  # another run's state must not be resumed later
+                for p in (out / name, *_siblings((out / name).absolute())):
+                    _discard(p.absolute())
+        write_text_atomic(out / "metrics.jsonl", "".join(json.dumps(m) + "\n" for m in metrics))
 
     val = None
     if val_data is not None and len(val_data):
@@ -499,7 +672,7 @@ def train(
     )
     last_iou = float("nan")
     t_run = time.perf_counter()
-    elapsed0 = metrics[-1]["elapsed_s"] if metrics else 0.0
+    elapsed0 = metrics[-1].get("elapsed_s", 0.0) if metrics else 0.0
     try:
         for epoch in range(start, cfg.epochs):
             t0 = time.perf_counter()
@@ -601,10 +774,40 @@ def _parser():
     return p
 
 
+def _check_args(args, p) -> None:
+    import math
+
+    for name in ("epochs", "batch_size", "eval_every", "toy", "input_size"):
+        v = getattr(args, name)
+        if v is not None and v < 1:
+            p.error(f"--{name.replace('_', '-')} must be >= 1, got {v}")
+    for name in ("lr", "width"):
+        v = getattr(args, name)
+        if v is not None and not (math.isfinite(v) and v > 0):
+            p.error(f"--{name.replace('_', '-')} must be a positive number, got {v}")
+    if args.lr_halve_at is not None and min(args.lr_halve_at) < 1:
+        p.error(f"--lr-halve-at epochs must be >= 1, got {args.lr_halve_at}")
+    for name in ("data", "val", "init_weights"):
+        v = getattr(args, name)
+        if v is not None and not Path(v).is_file():
+            p.error(f"--{name.replace('_', '-')}: file not found: {v}")
+    if args.backgrounds is not None and not Path(args.backgrounds).is_dir():
+        p.error(f"--backgrounds: folder not found: {args.backgrounds}")
+
+
+def _load_data(path: str, flag: str, p) -> EllipseData:
+    try:
+        return EllipseData.load(path)
+    except Exception as e:  # np.load's zip, pickle and key errors name neither file nor flag
+        p.error(f"{flag} {path}: not a training data file (EllipseData.save): {e!r}")
+
+
 def main(argv=None) -> TrainResult:
     from jaxell.nn.toy import toy_object_data
 
-    args = _parser().parse_args(argv)
+    p = _parser()
+    args = p.parse_args(argv)
+    _check_args(args, p)
     cfg = TRAIN_PRESETS[args.preset]
     over = {
         k: getattr(args, k)
@@ -629,29 +832,35 @@ def main(argv=None) -> TrainResult:
         for k in ("head", "width", "depth", "input_size", "dtype")
         if getattr(args, k) is not None
     }
-    if model_over:
-        over["model"] = dataclasses.replace(cfg.model, **model_over)
-    cfg = dataclasses.replace(cfg, **over)
+    try:
+        if model_over:
+            over["model"] = dataclasses.replace(cfg.model, **model_over)
+        cfg = dataclasses.replace(cfg, **over)
+    except ValueError as e:
+        p.error(str(e))
     if args.toy:
         train_data = toy_object_data(np.random.default_rng(cfg.seed), args.toy)
         val_data = toy_object_data(np.random.default_rng(cfg.seed + 1000), 60)
     else:
-        train_data = EllipseData.load(args.data)
+        train_data = _load_data(args.data, "--data", p)
         val_data = None
     if args.val:
-        val_data = EllipseData.load(args.val)
+        val_data = _load_data(args.val, "--val", p)
     if args.no_resume and Path(args.out).exists():
         shutil.rmtree(args.out)
     t0 = time.perf_counter()
-    res = train(
-        train_data,
-        val_data,
-        cfg,
-        args.out,
-        init_weights=args.init_weights,
-        backgrounds=Backgrounds(args.backgrounds) if args.backgrounds else None,
-        progress=not args.no_progress,
-    )
+    try:
+        res = train(
+            train_data,
+            val_data,
+            cfg,
+            args.out,
+            init_weights=args.init_weights,
+            backgrounds=Backgrounds(args.backgrounds) if args.backgrounds else None,
+            progress=not args.no_progress,
+        )
+    except ValueError as e:  # bad data, or a checkpoint of another configuration in --out
+        p.exit(2, f"{p.prog}: error: {e}\n")
     total = time.perf_counter() - t0
     best = max(
         (m for m in res.metrics if "val_mean_iou" in m),
