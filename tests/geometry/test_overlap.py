@@ -44,13 +44,26 @@ def test_iou_matches_polygon_oracle(oracle_cases, dtype, kind):
 
 
 def test_iou_properties(rng, dtype):
+    """Bounds, symmetry, identity and similarity invariance, on pairs that all overlap: the
+    centre of ``e2`` lies inside ``e1`` (at up to 0.9 of its radius in a random direction), so
+    the intersection holds a disc around it and a zero IoU would be a bug."""
     e1 = random_ellipse(rng, (200,), dtype, hi=60)
-    c = np.asarray(e1.center) + rng.normal(0, 30, (200, 2))
+    u = rng.normal(size=(200, 2))
+    u *= rng.uniform(0.0, 0.9, (200, 1)) / np.linalg.norm(u, axis=1, keepdims=True)
+    th1 = np.asarray(e1.angle, np.float64)
+    rot1 = np.stack([np.cos(th1), -np.sin(th1), np.sin(th1), np.cos(th1)], -1).reshape(-1, 2, 2)
+    c = np.asarray(e1.center, np.float64) + np.einsum(
+        "nij,nj->ni", rot1, np.asarray(e1.axes, np.float64) * u
+    )
     e2 = Ellipse.create(
         c, random_ellipse(rng, (200,), dtype, hi=60).axes, rng.uniform(-3, 3, 200), dtype=dtype
     )
+    as_np = lambda e: tuple(np.asarray(x, np.float64) for x in (e.center, e.axes, e.angle))
+    ref = polygon_iou(as_np(e1), as_np(e2), vertices=2000)
+    assert ref.min() > 0  # the construction: every pair overlaps
     iou = np.asarray(_iou(e1, e2))
-    assert np.all((iou >= 0) & (iou <= 1))
+    assert np.all((iou > 0) & (iou <= 1))
+    np.testing.assert_allclose(iou, ref, atol=1e-3)
     np.testing.assert_allclose(_iou(e2, e1), iou, atol=1e-4 if dtype == np.float32 else 1e-12)
     np.testing.assert_allclose(_iou(e1, e1), 1.0, atol=1e-6)
     # Invariance under a common similarity (rotation, scale, translation, reflection-free).

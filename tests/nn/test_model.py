@@ -112,6 +112,71 @@ def test_init_weights_from_a_torchvision_state_dict(tmp_path, rng):
         load_torchvision_vgg(model, tmp_path / "missing.pth")
 
 
+def _numpy_vgg_features(sd, channels, x_nchw):
+    """torchvision's VGG ``features`` written out in NumPy (NCHW, OIHW kernels, cross-correlation,
+    ReLU, floor 2×2 max-pool): the oracle of the weight layout without torch."""
+    i = 0
+    for c in channels:
+        if c == "M":
+            B, C, H, W = x_nchw.shape
+            h, w = H // 2, W // 2
+            x_nchw = x_nchw[:, :, : 2 * h, : 2 * w].reshape(B, C, h, 2, w, 2).max(axis=(3, 5))
+            i += 1
+            continue
+        k, b = sd[f"features.{i}.weight"], sd[f"features.{i}.bias"]
+        H, W = x_nchw.shape[2:]
+        xp = np.pad(x_nchw, ((0, 0), (0, 0), (1, 1), (1, 1)))
+        y = sum(
+            np.einsum("bihw,oi->bohw", xp[:, :, dy : dy + H, dx : dx + W], k[:, :, dy, dx])
+            for dy in range(3)
+            for dx in range(3)
+        )
+        x_nchw = np.maximum(y + b[None, :, None, None], 0.0)
+        i += 2  # Conv2d, ReLU
+    return x_nchw
+
+
+def test_init_weights_from_an_npz_state_dict(tmp_path, rng):
+    """The ``.npz`` branch of ``load_torchvision_vgg`` (no torch needed): torchvision's key
+    names and OIHW layout, checked against the NumPy oracle above."""
+    cfg = ModelConfig(**TINY)
+    sd, i, cin = {}, 0, 3
+    for c in cfg.channels:
+        if c == "M":
+            i += 1
+            continue
+        sd[f"features.{i}.weight"] = rng.normal(0, np.sqrt(2 / (9 * cin)), (c, cin, 3, 3))
+        sd[f"features.{i}.bias"] = rng.normal(0, 0.1, c)
+        cin, i = c, i + 2
+    sd["classifier.0.weight"] = np.zeros((3, 3))  # ignored, as torchvision's classifier
+    np.savez(tmp_path / "vgg.npz", **{k: v.astype(np.float32) for k, v in sd.items()})
+    model = EllipseRegressor(cfg, seed=5)
+    assert load_torchvision_vgg(model, tmp_path / "vgg.npz") == 8
+    x = rng.uniform(0, 1, (2, 32, 32, 3))
+    ref = _numpy_vgg_features(sd, cfg.channels, x.transpose(0, 3, 1, 2))
+    got = np.asarray(features(model, jnp.asarray(x, jnp.float32)))
+    np.testing.assert_allclose(got, ref.transpose(0, 2, 3, 1), rtol=1e-4, atol=1e-4)
+    bad = dict(sd, **{"features.0.weight": sd["features.0.weight"][:, :2]})
+    np.savez(tmp_path / "bad.npz", **bad)
+    with pytest.raises(ValueError, match=r"features\.0\.weight has shape"):
+        load_torchvision_vgg(EllipseRegressor(cfg, seed=0), tmp_path / "bad.npz")
+
+
+@pytest.mark.parametrize("h", [1, 2, 3, 5, 8])
+def test_adaptive_pool_known_bins(h, rng):
+    """torch's documented bins (start ⌊i·n/2⌋, end ⌈(i+1)·n/2⌉), written out: no torch needed."""
+    x = rng.normal(size=(2, h, h + 1, 3))
+    bins = lambda n: [(0, -(-n // 2)), (n // 2, n)]
+    ref = np.stack(
+        [
+            np.stack([x[:, a:b, c:d].mean(axis=(1, 2)) for c, d in bins(h + 1)], 1)
+            for a, b in bins(h)
+        ],
+        1,
+    )
+    np.testing.assert_allclose(np.asarray(_adaptive_avg_pool(jnp.asarray(x), 2)), ref, atol=1e-12)
+
+
 def test_bfloat16_features_stay_close(rng):
     cfg = ModelConfig(**TINY)
     m32 = EllipseRegressor(cfg, seed=0)

@@ -1,5 +1,6 @@
 """Localisation: each solver path on noise-free frames, robustness, degenerate frames."""
 
+import dataclasses
 import os
 import subprocess
 import sys
@@ -155,25 +156,58 @@ def test_degenerate_frames_report_reasons(world):
     unknown = Detections([[10, 10, 50, 50]] * 3, [99, 99, 99], [1, 1, 1])
     r = localize(unknown, scene, K, config=CFG)
     assert not r.ok and "same-category" in r.reason
-    # A scene entirely behind the camera: every hypothesis is rejected inside the jitted kernel.
-    f = frames[0]
-    flipped = SceneModel(
-        Ellipsoid(
-            2 * (-np.asarray(f["R"]).T @ np.asarray(f["t"])) - np.asarray(scene.ellipsoids.center),
-            scene.ellipsoids.axes,
-            scene.ellipsoids.rotation,
-        ),
-        scene.category_ids,
-        scene.object_ids,
-        scene.category_id_to_label,
-        scene.up,
-    )
-    r = localize(f["detections"], flipped, K, config=CFG)
-    assert isinstance(r.ok, bool)
-    if not r.ok:
-        assert r.reason
     with pytest.raises(ValueError, match="K must be"):
-        localize(f["detections"], scene, np.eye(2), config=CFG)
+        localize(frames[0]["detections"], scene, np.eye(2), config=CFG)
+
+
+def _giant_scene(semi_axis_m):
+    """Three objects of three categories, 1.2–1.9 m apart, spheres of radius ``semi_axis_m``."""
+    centers = np.array([[0.0, 0, 0], [1.5, 0, 0], [0, 1.2, 0.5]])
+    q = Ellipsoid(centers, np.full((3, 3), semi_axis_m), np.broadcast_to(np.eye(3), (3, 3, 3)))
+    return SceneModel(q, np.arange(3), np.arange(3) + 10, {0: "a", 1: "b", 2: "c"}, None)
+
+
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+def test_objects_that_cannot_be_in_front_are_rejected(dtype):
+    """Every pose of the only minimal set puts the camera inside all three ellipsoids (P3P puts
+    it within 5 m of their centres, checked with PoseLib; their radius is 50 m), so no object
+    lies in front of the camera and the kernel must reject every hypothesis. The same frame
+    with 30 cm objects is localised (the control)."""
+    import poselib
+
+    centers = np.array([[220.0, 200], [420, 230], [300, 330]])
+    ell = Ellipse.create(centers[:, None], np.full((3, 1, 2), 40.0), np.zeros((3, 1)))
+    det = Detections(np.asarray(ellipse_bbox(ell))[:, 0], [0, 1, 2], [1, 1, 1], ell)
+    rays = np.concatenate([centers, np.ones((3, 1))], 1) @ np.linalg.inv(K).T
+    X = np.asarray(_giant_scene(1.0).ellipsoids.center)
+    poses = poselib.p3p(rays / np.linalg.norm(rays, axis=1, keepdims=True), X)
+    assert poses
+    for p in poses:
+        assert np.linalg.norm(-p.R.T @ p.t - X, axis=1).max() < 5.0
+    cfg = LocalizeConfig(dtype=dtype)
+    r = localize(det, _giant_scene(50.0), K, config=cfg)
+    assert not r.ok and "in front of the camera" in r.reason
+    assert r.n_hypotheses == 1 and (r.inliers == -1).all()
+    control = localize(det, _giant_scene(0.3), K, config=cfg)
+    assert control.ok and control.n_hypotheses == 1
+
+
+def test_prescore_ranks_like_exhaustive_scoring():
+    """The Bhattacharyya pre-score only chooses which poses get the exact IoU; on frames with
+    1–2 px noise (no false positives) the association it leads to is the one exhaustive exact
+    scoring (``prescore=False``) finds, and so is the pose."""
+    arrays, frames = localization_frames(
+        np.random.default_rng(23), 6, 3, noise_px=(1.0, 2.0), false_positives=(0, 0)
+    )
+    scene = scene_model(arrays)
+    for f in frames:
+        fast = localize(f["detections"], scene, K, config=CFG)
+        full = localize(f["detections"], scene, K, config=dataclasses.replace(CFG, prescore=False))
+        assert fast.ok and full.ok
+        np.testing.assert_array_equal(fast.inliers, full.inliers)
+        np.testing.assert_array_equal(fast.inliers, scene.object_ids[f["truth"]])
+        assert float(rotation_error_deg(fast.R, full.R)) < 1e-6
+        assert fast.score == pytest.approx(full.score, abs=1e-9)
 
 
 def test_batch_equals_frame_by_frame(world):

@@ -35,6 +35,20 @@ def test_refinement_reduces_median_errors(frames):
     )
 
 
+def test_noisy_optimum_is_the_noise_floor(frames):
+    """Refining from the true pose and from the perturbed start (5°, 10 cm) reaches the same
+    pose on every frame: the remaining error is that of the cost's minimum under 2 px ellipse
+    noise, not a convergence failure (the claim of docs/benchmarks.md, "Pose refinement")."""
+    ell, q, R, t, R0, t0 = frames
+    Kb = jnp.broadcast_to(jnp.asarray(CAMERA_K), (len(R), 3, 3))
+    f = jax.jit(refine_pose)
+    Rs, ts, _, _ = f(R0, t0, ell, q, Kb)
+    Rt, tt, _, _ = f(R, t, ell, q, Kb)
+    assert np.median(rotation_error_deg(Rt, R)) > 0.5  # the noise floor is not zero
+    assert np.max(rotation_error_deg(Rt, Rs)) < 1e-4
+    assert np.max(position_error(Rt, tt, Rs, ts)) < 1e-6
+
+
 def test_exact_data_converges_to_truth_with_both_residuals(frames):
     ell, q, R, t, R0, t0 = frames
     # Exact detections: project again without noise.
