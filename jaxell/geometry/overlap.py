@@ -40,6 +40,8 @@ __all__ = [
     "ellipse_intersection_area",
     "gaussian_wasserstein",
     "bhattacharyya",
+    "bhattacharyya_coefficient_components",
+    "bhattacharyya_components",
     "bhattacharyya_gaussian",
 ]
 
@@ -325,20 +327,48 @@ def gaussian_wasserstein(e1: Ellipse, e2: Ellipse) -> Float[Array, "*batch"]:
     return jnp.maximum(jnp.sum(d * d, axis=-1) + tr1 + tr2 - 2.0 * cross, 0.0)
 
 
-def bhattacharyya_gaussian(c1, S1, c2, S2):
-    """Bhattacharyya distance of ``N(c1, S1)`` and ``N(c2, S2)`` (centres ``(..., 2)``, shape
-    matrices ``(..., 2, 2)``): the kernel of ``bhattacharyya`` for callers holding Σ already."""
-    S = 0.5 * (S1 + S2)
-    Sinv, detS = _inv2(S)
-    det1 = S1[..., 0, 0] * S1[..., 1, 1] - S1[..., 0, 1] * S1[..., 1, 0]
-    det2 = S2[..., 0, 0] * S2[..., 1, 1] - S2[..., 0, 1] * S2[..., 1, 0]
-    d = c1 - c2
-    maha = jnp.sum(d * _matvec(Sinv, d), axis=-1)
-    tiny = jnp.finfo(S.dtype).tiny
-    logs = jnp.log(jnp.maximum(detS, tiny)) - 0.5 * (
+def bhattacharyya_components(dx, dy, s1, s2):
+    """Bhattacharyya distance of two Gaussians given by components: the offset ``(dx, dy)``
+    of their centres and their shape matrices as ``(xx, xy, yy)`` triples, all broadcasting
+    arrays. The elementwise kernel of ``bhattacharyya_gaussian``, for callers that hold each
+    component as its own array: the RANSAC pre-score (``jaxell.pose.ransac``) scores every
+    pose against every candidate this way, where the stacked ``(..., 2, 2)`` form ran 20×
+    slower under XLA:CPU (tiny minor dimensions, materialised stacks)."""
+    sxx, sxy, syy = (0.5 * (a + b) for a, b in zip(s1, s2, strict=True))
+    det_s = sxx * syy - sxy * sxy
+    det1 = s1[0] * s1[2] - s1[1] * s1[1]
+    det2 = s2[0] * s2[2] - s2[1] * s2[1]
+    maha = (syy * dx * dx - 2.0 * sxy * dx * dy + sxx * dy * dy) / det_s
+    tiny = jnp.finfo(jnp.result_type(det_s)).tiny
+    logs = jnp.log(jnp.maximum(det_s, tiny)) - 0.5 * (
         jnp.log(jnp.maximum(det1, tiny)) + jnp.log(jnp.maximum(det2, tiny))
     )
     return jnp.maximum(0.125 * maha + 0.5 * logs, 0.0)
+
+
+def bhattacharyya_coefficient_components(dx, dy, s1, s2):
+    """The Bhattacharyya coefficient ``exp(−D_B)`` in (0, 1], by components as
+    ``bhattacharyya_components``: ``exp(−⅛ Δᵀ Σ⁻¹ Δ) · (det Σ₁ det Σ₂)^¼ / (det Σ)^½``.
+
+    Square roots where the distance takes logarithms: 1.5× cheaper per pair under XLA:CPU,
+    for the RANSAC pre-score's 10⁵ pairs per frame. Degenerate (zero-area) Gaussians give 0.
+    """
+    sxx, sxy, syy = (0.5 * (a + b) for a, b in zip(s1, s2, strict=True))
+    det_s = sxx * syy - sxy * sxy
+    det1 = s1[0] * s1[2] - s1[1] * s1[1]
+    det2 = s2[0] * s2[2] - s2[1] * s2[1]
+    tiny = jnp.finfo(jnp.result_type(det_s)).tiny
+    det_s = jnp.maximum(det_s, tiny)
+    maha = (syy * dx * dx - 2.0 * sxy * dx * dy + sxx * dy * dy) / det_s
+    return jnp.exp(-0.125 * maha) * jnp.sqrt(jnp.sqrt(jnp.maximum(det1 * det2, 0.0)) / det_s)
+
+
+def bhattacharyya_gaussian(c1, S1, c2, S2):
+    """Bhattacharyya distance of ``N(c1, S1)`` and ``N(c2, S2)`` (centres ``(..., 2)``, shape
+    matrices ``(..., 2, 2)``): the kernel of ``bhattacharyya`` for callers holding Σ already."""
+    d = c1 - c2
+    parts = lambda S: (S[..., 0, 0], 0.5 * (S[..., 0, 1] + S[..., 1, 0]), S[..., 1, 1])
+    return bhattacharyya_components(d[..., 0], d[..., 1], parts(S1), parts(S2))
 
 
 @entry_point(_check_pair)

@@ -1,25 +1,26 @@
 """Object-based localisation: one jitted RANSAC over all association hypotheses.
 
-The paper's pose computation (Sec. 3.4–3.5), with fixed padded shapes so that generating,
-solving and scoring every hypothesis of a frame is one XLA computation (and a batch of frames
-one more ``vmap``):
+The paper's pose computation (Sec. 3.4–3.5), with fixed padded shapes so that solving and
+scoring every hypothesis of a frame is one XLA computation (and a batch of frames one more
+``vmap``):
 
 1. **Candidates.** A detection may be any instance of its category: detection ``d`` has up to
    ``M`` candidate objects ``cand[d, m]`` (the ``m``-th object of its category in scene order)
    and, for each, the ellipse ``E[d, m]`` predicted by that instance's network (or the box's
    inscribed ellipse).
 2. **Hypotheses.** ≥ 3 detections: every detection triplet × every choice of candidates with
-   three distinct objects (``C(D, 3) · M³`` slots, masked), P3P on ellipse centres ↔ ellipsoid
+   three distinct objects, enumerated on the host (NumPy, ``select_hypotheses``); up to
+   ``budget`` of them are kept (all when fewer, else a uniform random subset), padded to a
+   power of 4 so that frames share compiled programs; P3P on ellipse centres ↔ ellipsoid
    centres (4 poses each). Exactly 2: every pair of distinct candidates, P2E (needs the scene's
-   up axis). 1 with a known orientation: every candidate, P1E. Up to ``budget`` minimal sets
-   are kept: all of them when fewer, else a uniform random subset (``top_k`` of random
-   priorities over the valid slots).
+   up axis). 1 with a known orientation: every candidate, P1E.
 3. **Score.** For each pose, every ellipsoid is projected; each detection is matched to a
    same-category projection, greedily (the globally best remaining pair first, each object at
    most once); the cost is ``Σ_d (1 − sim)``, an unmatched detection costing 1; poses whose
    minimal-set objects are not in front of the camera are rejected. ``sim`` is first the
    Bhattacharyya coefficient of the ellipses' Gaussians (closed form, from ``C* = P Q* Pᵀ``
-   without eigen-decompositions), then the exact IoU on the ``top_k`` best poses, which decides.
+   without eigen-decompositions: ``geometry.overlap.bhattacharyya_coefficient_components``),
+   then the exact IoU on the ``top_k`` best poses, which decides.
 4. Optionally the best pose is refined (``refine_pose``) on its inliers.
 """
 
@@ -28,7 +29,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import itertools
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -39,12 +40,14 @@ from jaxell.geometry import (
     Ellipse,
     Ellipsoid,
     det3,
+    ellipse_bbox,
     ellipse_from_box,
     ellipse_iou,
     inv3,
     project_ellipsoid,
     shape_matrix,
 )
+from jaxell.geometry.overlap import bhattacharyya_coefficient_components
 from jaxell.pose.p1e import position_from_ellipse
 from jaxell.pose.p2e import p2e
 from jaxell.pose.p3p import p3p
@@ -58,6 +61,8 @@ __all__ = [
     "prepare_frame",
     "select_hypotheses",
     "count_hypotheses",
+    "Frame",
+    "Hypotheses",
 ]
 
 
@@ -97,22 +102,109 @@ class Localization:
     reason: str = ""
 
 
-# ----------------------------------------------------------------------------- static tables
+# ----------------------------------------------------------------------------- records
+
+
+class Frame(NamedTuple):
+    """The padded inputs of one frame (a pytree): ``E (Dp, M)`` each candidate's ellipse,
+    ``det_ok (Dp,)`` usable detections, ``cand (Dp, M)`` candidate object indices and
+    ``cand_ok (Dp, M)`` (``prepare_frame`` builds it)."""
+
+    E: Ellipse
+    det_ok: Any
+    cand: Any
+    cand_ok: Any
+
+
+class Hypotheses(NamedTuple):
+    """P3P minimal sets (``select_hypotheses``): detections ``dets (B, 3)``, candidate columns
+    ``choices (B, 3)``, objects ``objects (B, 3)``, ``ok (B,)`` (False: padding)."""
+
+    dets: Any
+    choices: Any
+    objects: Any
+    ok: Any
+
+
+class _Poses(NamedTuple):
+    """Poses to score: ``R (P, 3, 3)``, ``t (P, 3)``, ``ok (P,)`` and the ``minimal (P, k)``
+    objects that must project in front of the camera."""
+
+    R: Any
+    t: Any
+    ok: Any
+    minimal: Any
+
+
+# ----------------------------------------------------------------------------- hypotheses
 
 
 @functools.lru_cache(maxsize=64)
-def _p3p_table(D: int, M: int) -> tuple[np.ndarray, np.ndarray]:
-    """Detection triplets × candidate choices: ``(dets (S, 3), choices (S, 3))``."""
-    trip = np.array(list(itertools.combinations(range(D), 3)), np.int32).reshape(-1, 3)
-    ch = np.array(list(itertools.product(range(M), repeat=3)), np.int32).reshape(-1, 3)
-    dets = np.repeat(trip, len(ch), axis=0)
-    choices = np.tile(ch, (len(trip), 1))
-    return dets, choices
+def _triplets(D: int) -> np.ndarray:
+    return np.array(list(itertools.combinations(range(D), 3)), np.int32).reshape(-1, 3)
 
 
 @functools.lru_cache(maxsize=64)
 def _pair_table(M: int) -> np.ndarray:
     return np.array(list(itertools.product(range(M), repeat=2)), np.int32).reshape(-1, 2)
+
+
+def _valid_minimal_sets(det_ok, cand, cand_ok):
+    """Every valid P3P minimal set of a frame (NumPy): ``(dets (N, 3), choices (N, 3),
+    objects (N, 3))``, detection triplets in lexicographic order, then candidate choices.
+
+    Enumerated per triplet over its detections' valid candidates only (``cand_ok[d]`` is a
+    prefix of the row: ``prepare_frame``), not over the ``C(D, 3) · M³`` table: the work is
+    that of the sets that exist."""
+    cand, cand_ok = np.asarray(cand), np.asarray(cand_ok)
+    n_c = np.where(np.asarray(det_ok), cand_ok.sum(1), 0)
+    trip = _triplets(len(cand))
+    n3 = n_c[trip]  # (T, 3)
+    count = n3.prod(1)
+    keep = count > 0
+    trip, n3, count = trip[keep], n3[keep], count[keep]
+    which = np.repeat(np.arange(len(trip)), count)
+    j = np.arange(int(count.sum())) - np.repeat(np.cumsum(count) - count, count)
+    nb, nc = n3[which, 1], n3[which, 2]
+    choices = np.stack([j // (nb * nc), (j // nc) % nb, j % nc], -1).astype(np.int32)
+    dets = trip[which]
+    objs = cand[dets, choices]
+    distinct = (objs[:, 0] != objs[:, 1]) & (objs[:, 0] != objs[:, 2]) & (objs[:, 1] != objs[:, 2])
+    return dets[distinct], choices[distinct], objs[distinct]
+
+
+def _bucket(n: int, budget: int) -> int:
+    """Compiled number of minimal sets: a power of 4 from 16 (few distinct programs), at most
+    ``budget``."""
+    b = 16
+    while b < n:
+        b *= 4
+    return max(1, min(budget, b))
+
+
+def select_hypotheses(det_ok, cand, cand_ok, budget: int, seed: int = 0, size: int | None = None):
+    """The P3P minimal sets of a frame (host-side NumPy) and how many valid ones exist.
+
+    All valid sets when at most ``budget`` exist, else a uniform random subset of ``budget``
+    of them (``numpy.random.default_rng(seed)``: the same frame gets the same subset in
+    ``localize`` and ``localize_batch``), padded to ``size`` rows (default ``_bucket``) with
+    ``ok = False``. Returns ``(Hypotheses, n_valid)``; the benchmarks' peers solve the same
+    sets.
+    """
+    dets, choices, objs = _valid_minimal_sets(det_ok, cand, cand_ok)
+    n_valid = len(dets)
+    if n_valid > budget:
+        pick = np.sort(np.random.default_rng(seed).choice(n_valid, budget, replace=False))
+        dets, choices, objs = dets[pick], choices[pick], objs[pick]
+    size = _bucket(len(dets), budget) if size is None else size
+    pad = lambda x: np.concatenate([x, np.zeros((size - len(x), 3), np.int32)])
+    ok = np.arange(size) < len(dets)
+    return Hypotheses(pad(dets), pad(choices), pad(objs), ok), n_valid
+
+
+def count_hypotheses(det_ok, cand, cand_ok) -> int:
+    """Number of valid P3P minimal sets of a frame (host-side, NumPy)."""
+    return len(_valid_minimal_sets(det_ok, cand, cand_ok)[0])
 
 
 # ----------------------------------------------------------------------------- kernels
@@ -141,27 +233,29 @@ def _greedy(sim, cand, valid):
     return assign, matched
 
 
-def _prescore(R, t, E_c, E_S, cand, q: Ellipsoid, K):
-    """Bhattacharyya coefficients ``(P, D, M)`` of every candidate's projection with its
-    ellipse, and projection validity ``(P, O)``.
+def _projected_gaussians(R, t, q: Ellipsoid, K):
+    """The projection of every ellipsoid under every pose as a Gaussian, one array ``(O, P)``
+    per component: centre ``cx, cy``, shape matrix ``sxx, sxy, syy`` (its level set 1 is the
+    projected ellipse) and ``ok`` (a real ellipse, in front of the camera).
 
-    Written elementwise (tuples of ``(P, O)`` arrays, no batched 3×3 products), which XLA fuses
-    into a few loops: ``S = (K R) R_e diag(axes)``, ``g = (K R) c + K t`` and then the centred
-    dual of ``gaussian_from_factors``, per pose and object.
+    ``gaussian_from_factors`` written elementwise, poses on the minor axis: ``S = (K R) R_e
+    diag(axes)``, ``g = (K R) c + K t``, then the dual conic centred on the image of the centre.
+    XLA fuses it into a few vectorised loops; the batched 3×3 form, and the pose-major layout
+    whose candidate gather reads scattered elements, were slower.
     """
-    KR = K @ R  # (P, 3, 3)
-    Kt = jnp.einsum("ij,pj->pi", K, t)
+    KR = jnp.einsum("ij,pjk->ikp", K, R)  # (3, 3, P)
+    Kt = jnp.einsum("ij,pj->ip", K, t)  # (3, P)
     L = q.rotation * q.axes[:, None, :]  # (O, 3, 3)
-    m = [[KR[:, i, k][:, None] for k in range(3)] for i in range(3)]  # (P, 1)
-    Lx = [[L[None, :, k, j] for j in range(3)] for k in range(3)]  # (1, O)
-    cx = [q.center[None, :, k] for k in range(3)]
+    m = [[KR[i, k][None, :] for k in range(3)] for i in range(3)]  # (1, P)
+    Lx = [[L[:, k, j][:, None] for j in range(3)] for k in range(3)]  # (O, 1)
+    cx = [q.center[:, k][:, None] for k in range(3)]
     S = [
         [m[i][0] * Lx[0][j] + m[i][1] * Lx[1][j] + m[i][2] * Lx[2][j] for j in range(3)]
         for i in range(3)
     ]
-    g = [m[i][0] * cx[0] + m[i][1] * cx[1] + m[i][2] * cx[2] + Kt[:, i][:, None] for i in range(3)]
+    g = [m[i][0] * cx[0] + m[i][1] * cx[1] + m[i][2] * cx[2] + Kt[i][None, :] for i in range(3)]
     gz = g[2]
-    front = gz * jnp.sign(det3(KR))[:, None] > 0
+    front = gz * jnp.sign(det3(jnp.moveaxis(KR, -1, 0)))[None, :] > 0
     gzs = jnp.where(gz != 0, gz, 1.0)
     mx, my = g[0] / gzs, g[1] / gzs
     n0 = [S[0][j] - mx * S[2][j] for j in range(3)]
@@ -176,72 +270,140 @@ def _prescore(R, t, E_c, E_S, cand, q: Ellipsoid, K):
     sxy = dot(n0, n1) * inv_s + ox * oy
     syy = dot(n1, n1) * inv_s + oy * oy
     ok = ok & (sxx * syy - sxy * sxy > 0)
-    # Gather each detection's candidates: (P, O) → (P, D, M).
-    take = lambda x: jnp.take(x, cand, axis=1)
-    px, py, pxx, pxy, pyy, pok = map(take, (mx + ox, my + oy, sxx, sxy, syy, ok))
-    dx, dy = px - E_c[None, ..., 0], py - E_c[None, ..., 1]
-    axx = 0.5 * (pxx + E_S[None, ..., 0, 0])
-    axy = 0.5 * (pxy + E_S[None, ..., 0, 1])
-    ayy = 0.5 * (pyy + E_S[None, ..., 1, 1])
-    det_a = axx * ayy - axy * axy
-    det_p = pxx * pyy - pxy * pxy
-    det_e = E_S[None, ..., 0, 0] * E_S[None, ..., 1, 1] - E_S[None, ..., 0, 1] ** 2
-    tiny = jnp.finfo(det_a.dtype).tiny
-    maha = (ayy * dx * dx - 2.0 * axy * dx * dy + axx * dy * dy) / jnp.maximum(det_a, tiny)
-    # exp(−D_B) = exp(−maha / 8) · (det_p det_e)^¼ / det_a^½
-    bc = jnp.exp(-0.125 * maha) * jnp.sqrt(
-        jnp.sqrt(jnp.maximum(det_p * det_e, 0.0)) / jnp.maximum(det_a, tiny)
+    return mx + ox, my + oy, sxx, sxy, syy, ok
+
+
+def _prescore(poses: _Poses, frame: Frame, q: Ellipsoid, K):
+    """Pre-score cost ``(P,)``: ``Σ_d (1 − max_m BC)`` over usable detections, with ``BC`` the
+    Bhattacharyya coefficient ``exp(−D_B)`` of each candidate's projection and its ellipse
+    (objects may repeat: a ranking only); ``inf`` for invalid poses and poses whose minimal
+    objects do not project in front.
+
+    The max over candidates and the sum over detections are unrolled into elementwise
+    operations on ``(P,)`` rows: XLA:CPU's reductions over the leading axes of the
+    ``(D, M, P)`` array took 2.6 ms per frame of 4096 poses, the unrolled form 0.2 ms.
+    """
+    cx, cy, sxx, sxy, syy, vis = _projected_gaussians(poses.R, poses.t, q, K)
+    take = lambda x: jnp.take(x, frame.cand, axis=0)  # (O, P) → (D, M, P): whole rows
+    px, py, pxx, pxy, pyy, pok = map(take, (cx, cy, sxx, sxy, syy, vis))
+    E_S = shape_matrix(frame.E)
+    col = lambda x: x[..., None]
+    bc = bhattacharyya_coefficient_components(
+        px - col(frame.E.center[..., 0]),
+        py - col(frame.E.center[..., 1]),
+        (pxx, pxy, pyy),
+        (col(E_S[..., 0, 0]), col(E_S[..., 0, 1]), col(E_S[..., 1, 1])),
     )
-    return jnp.where(pok, bc, 0.0), ok
+    bc = jnp.where(col(frame.det_ok[:, None] & frame.cand_ok) & pok, bc, 0.0)
+    D, M = frame.cand.shape
+    total = jnp.zeros(bc.shape[-1], bc.dtype)
+    for d in range(D):
+        best = bc[d, 0]
+        for m in range(1, M):
+            best = jnp.maximum(best, bc[d, m])
+        total = total + best
+    cost = jnp.sum(frame.det_ok).astype(bc.dtype) - total
+    front = poses.ok
+    for k in range(poses.minimal.shape[1]):
+        front = front & jnp.take_along_axis(vis, poses.minimal[None, :, k], axis=0)[0]
+    return jnp.where(front, cost, jnp.inf)
 
 
-def _similarity_iou(R, t, E: Ellipse, cand, q: Ellipsoid, K):
-    """Exact IoU ``(P, D, M)`` of each candidate's projection with its ellipse."""
+#: Poses pre-scored per loop step, as a fraction of all pose slots (see ``_prescore_valid``).
+_PRESCORE_CHUNKS = 4
+
+
+def _prescore_valid(poses: _Poses, frame: Frame, q: Ellipsoid, K):
+    """``_prescore`` of the valid poses only: ``(P,)``, ``inf`` elsewhere.
+
+    P3P fills two of its four solution slots on most minimal sets; the valid poses are
+    gathered to the front (``nonzero``) and scored ``P / 4`` at a time in a loop that stops
+    after the last one, so that the pre-score's cost follows the poses that exist.
+    """
+    P = poses.ok.shape[0]
+    if P < 256 or _PRESCORE_CHUNKS <= 1:
+        return _prescore(poses, frame, q, K)
+    chunk = -(-P // _PRESCORE_CHUNKS)
+    order = jnp.nonzero(poses.ok, size=chunk * _PRESCORE_CHUNKS, fill_value=P)[0]
+    n_valid = jnp.sum(poses.ok, dtype=jnp.int32)
+
+    def body(state):
+        i, cost = state
+        sel = jax.lax.dynamic_slice(order, (i * chunk,), (chunk,))
+        part = jax.tree.map(lambda x: x[jnp.minimum(sel, P - 1)], poses)
+        part = part._replace(ok=part.ok & (sel < P))
+        return i + 1, cost.at[sel].set(_prescore(part, frame, q, K), mode="drop")
+
+    init = (jnp.int32(0), jnp.full(P, jnp.inf, poses.R.dtype))
+    return jax.lax.while_loop(lambda st: st[0] * chunk < n_valid, body, init)[1]
+
+
+def _similarity_iou(R, t, frame: Frame, q: Ellipsoid, K):
+    """Exact IoU ``(P, D, M)`` of each candidate's projection with its ellipse, and the
+    projections' validity ``(P, O)``.
+
+    Only the pairs whose tight bounding boxes overlap can have a nonzero IoU (typically one or
+    two candidates per detection); they are gathered to the front (``nonzero``) and their IoU
+    computed ``P · D`` pairs at a time in a loop that stops after the last one, the others
+    being exactly 0. On the RANSAC's top 16 poses this computes a quarter to a third of the
+    ``P · D · M`` IoUs the full grid did.
+    """
+    P = R.shape[0]
     Pm = K @ jnp.concatenate([R, t[..., None]], -1)
     n_obj = q.center.shape[0]
-    qb = jax.tree.map(lambda x: jnp.broadcast_to(x, (Pm.shape[0],) + x.shape), q)
-    proj, ok = project_ellipsoid.kernel(
-        qb, jnp.broadcast_to(Pm[:, None], (Pm.shape[0], n_obj, 3, 4))
+    qb = jax.tree.map(lambda x: jnp.broadcast_to(x, (P,) + x.shape), q)
+    proj, ok = project_ellipsoid.kernel(qb, jnp.broadcast_to(Pm[:, None], (P, n_obj, 3, 4)))
+    D, M = frame.cand.shape
+    valid = jnp.take(ok, frame.cand, axis=1) & (frame.det_ok[:, None] & frame.cand_ok)[None]
+    box_p = jnp.take(ellipse_bbox.kernel(proj), frame.cand, axis=1)  # (P, D, M, 4)
+    box_e = ellipse_bbox.kernel(frame.E)[None]
+    overlap = (box_p[..., :2] < box_e[..., 2:]) & (box_e[..., :2] < box_p[..., 2:])
+    near = (valid & jnp.all(overlap, -1)).reshape(-1)
+    n_pairs = near.shape[0]
+    chunk = min(n_pairs, max(P * D, 1))
+    n_chunks = -(-n_pairs // chunk)
+    order = jnp.nonzero(near, size=n_chunks * chunk, fill_value=n_pairs)[0]
+    n_near = jnp.sum(near, dtype=jnp.int32)
+    flat_e1 = jax.tree.map(
+        lambda x: jnp.take(x, frame.cand, axis=1).reshape((-1,) + x.shape[2:]), proj
     )
-    pc = jax.tree.map(lambda x: jnp.take(x, cand, axis=1), proj)  # (P, D, M)
-    okc = jnp.take(ok, cand, axis=1)
-    Eb = jax.tree.map(lambda x: jnp.broadcast_to(x[None], (Pm.shape[0],) + x.shape), E)
-    iou = ellipse_iou.kernel(pc, Eb)
-    return jnp.where(okc, iou, 0.0)
+    flat_e2 = jax.tree.map(
+        lambda x: jnp.broadcast_to(x, (P,) + x.shape).reshape((-1,) + x.shape[2:]), frame.E
+    )
+
+    def body(state):
+        i, iou = state
+        sel = jax.lax.dynamic_slice(order, (i * chunk,), (chunk,))
+        safe = jnp.minimum(sel, n_pairs - 1)
+        pick = lambda e: jax.tree.map(lambda x: x[safe], e)
+        value = ellipse_iou.kernel(pick(flat_e1), pick(flat_e2))
+        return i + 1, iou.at[sel].set(value, mode="drop")
+
+    zero = jnp.zeros(n_pairs, R.dtype)
+    _, iou = jax.lax.while_loop(lambda st: st[0] * chunk < n_near, body, (jnp.int32(0), zero))
+    return iou.reshape(P, D, M), ok
 
 
-def _score(R, t, pose_ok, minimal, E, det_ok, cand, cand_ok, q, K, top_k, prescore):
-    """Best pose among ``R (P, 3, 3), t (P, 3)``; ``minimal (P, k)`` objects that must be in
-    front. Returns R, t, cost, assignment (D,), IoU (D,) of the winner."""
-    valid = det_ok[None, :, None] & cand_ok[None]
-    n_det = jnp.sum(det_ok).astype(E.center.dtype)
+def _score(poses: _Poses, frame: Frame, q: Ellipsoid, K, *, top_k: int, prescore: bool):
+    """The best of ``poses``: ``(R, t, cost, assignment (D,), IoU (D,))``.
+
+    With ``prescore``, the ``top_k`` poses of the Bhattacharyya pre-score are re-scored with
+    the exact IoU and the greedy one-to-one matching, which decide; without, every pose is."""
     if prescore:
-        # Ranking only: each detection takes its best candidate (objects may repeat); the
-        # one-to-one greedy matching is applied to the exact IoU of the top_k below.
-        sim, vis = _prescore(R, t, E.center, shape_matrix(E), cand, q, K)
-        sim = jnp.where(valid, sim, 0.0)
-        front = jnp.all(jnp.take_along_axis(vis, minimal, axis=1), axis=1)
-        cost = n_det - jnp.sum(jnp.max(sim, axis=-1), axis=-1)
-        cost = jnp.where(pose_ok & front, cost, jnp.inf)
-        k = min(top_k, R.shape[0])
+        cost = _prescore_valid(poses, frame, q, K)
+        k = min(top_k, cost.shape[0])
         _, idx = jax.lax.top_k(-cost.astype(jnp.float32), k)
-        R, t, pose_ok, minimal = (
-            R[idx],
-            t[idx],
-            pose_ok[idx] & jnp.isfinite(cost[idx]),
-            minimal[idx],
-        )
-    iou = _similarity_iou(R, t, E, cand, q, K)
-    assign, matched = _greedy(iou, cand, valid)
-    Pm = K @ jnp.concatenate([R, t[..., None]], -1)
-    qmin = jax.tree.map(lambda x: jnp.take(x, minimal, axis=0), q)
-    _, vis_min = project_ellipsoid.kernel(
-        qmin, jnp.broadcast_to(Pm[:, None], minimal.shape + (3, 4))
-    )
+        poses = jax.tree.map(lambda x: x[idx], poses)
+        poses = poses._replace(ok=poses.ok & jnp.isfinite(cost[idx]))
+    iou, vis = _similarity_iou(poses.R, poses.t, frame, q, K)
+    valid = frame.det_ok[None, :, None] & frame.cand_ok[None]
+    assign, matched = _greedy(iou, frame.cand, valid)
+    n_det = jnp.sum(frame.det_ok).astype(matched.dtype)
     cost = n_det - jnp.sum(matched, axis=-1)
-    cost = jnp.where(pose_ok & jnp.all(vis_min, -1), cost, jnp.inf)
+    front = jnp.all(jnp.take_along_axis(vis, poses.minimal, axis=1), axis=1)
+    cost = jnp.where(poses.ok & front, cost, jnp.inf)
     best = jnp.argmin(cost)
-    return R[best], t[best], cost[best], assign[best], matched[best]
+    return poses.R[best], poses.t[best], cost[best], assign[best], matched[best]
 
 
 def _bearings(centers, K):
@@ -251,57 +413,21 @@ def _bearings(centers, K):
     return v / jnp.linalg.norm(v, axis=-1, keepdims=True)
 
 
-def select_hypotheses(det_ok, cand, cand_ok, key, budget: int):
-    """The P3P minimal sets of a frame: ``(dets (B, 3), choices (B, 3), objects (B, 3),
-    ok (B,), n_valid)`` with ``B = min(budget, C(D, 3) M³)``; all valid ones when they fit,
-    else a uniform random subset of them (jit-able; the loop benchmark uses the same sets)."""
-    D, M = cand.shape
-    dets_np, ch_np = _p3p_table(D, M)
-    dets, ch = jnp.asarray(dets_np), jnp.asarray(ch_np)
-    objs = cand[dets, ch]  # (S, 3)
-    ok = jnp.all(det_ok[dets], -1) & jnp.all(cand_ok[dets, ch], -1)
-    ok = ok & (objs[:, 0] != objs[:, 1]) & (objs[:, 0] != objs[:, 2]) & (objs[:, 1] != objs[:, 2])
-    b = min(budget, len(dets_np))
-    prio = jnp.where(ok, 1.0 + jax.random.uniform(key, ok.shape, jnp.float32), 0.0)
-    _, sel = jax.lax.top_k(prio, b)
-    return dets[sel], ch[sel], objs[sel], ok[sel], jnp.sum(ok)
-
-
-def count_hypotheses(det_ok, cand, cand_ok) -> int:
-    """Number of valid P3P minimal sets of a frame (host-side, NumPy)."""
-    dets, ch = _p3p_table(*cand.shape)
-    objs = cand[dets, ch]
-    ok = det_ok[dets].all(-1) & cand_ok[dets, ch].all(-1)
-    ok &= (objs[:, 0] != objs[:, 1]) & (objs[:, 0] != objs[:, 2]) & (objs[:, 1] != objs[:, 2])
-    return int(ok.sum())
-
-
-def _kernel_p3p(E, det_ok, cand, cand_ok, q, K, key, *, budget, top_k, prescore):
-    d3, c3, o3, sel_ok, n_valid = select_hypotheses(det_ok, cand, cand_ok, key, budget)
-    centers = E.center[d3, c3]  # (B, 3, 2)
-    Rs, ts, v = p3p(_bearings(centers, K), q.center[o3])
-    pose_ok = (v & sel_ok[:, None]).reshape(-1)
-    minimal = jnp.repeat(o3, 4, axis=0)
-    out = _score(
+def _kernel_p3p(frame: Frame, hyp: Hypotheses, q, K, *, top_k, prescore):
+    centers = frame.E.center[hyp.dets, hyp.choices]  # (B, 3, 2)
+    Rs, ts, v = p3p(_bearings(centers, K), q.center[hyp.objects])
+    poses = _Poses(
         Rs.reshape(-1, 3, 3),
         ts.reshape(-1, 3),
-        pose_ok,
-        minimal,
-        E,
-        det_ok,
-        cand,
-        cand_ok,
-        q,
-        K,
-        top_k,
-        prescore,
+        (v & hyp.ok[:, None]).reshape(-1),
+        jnp.repeat(hyp.objects, 4, axis=0),
     )
-    return out + (jnp.minimum(n_valid, d3.shape[0]),)
+    return _score(poses, frame, q, K, top_k=top_k, prescore=prescore)
 
 
-def _kernel_p2e(E, det_ok, cand, cand_ok, q, K, up, *, top_k, prescore):
-    D, M = cand.shape
-    pairs = jnp.asarray(_pair_table(M))  # (S, 2) choices for detections 0 and 1
+def _kernel_p2e(frame: Frame, q, K, up, *, top_k, prescore):
+    E, cand, cand_ok = frame.E, frame.cand, frame.cand_ok
+    pairs = jnp.asarray(_pair_table(cand.shape[1]))  # (S, 2) choices for detections 0 and 1
     o2 = jnp.stack([cand[0, pairs[:, 0]], cand[1, pairs[:, 1]]], -1)
     ok = cand_ok[0, pairs[:, 0]] & cand_ok[1, pairs[:, 1]] & (o2[:, 0] != o2[:, 1])
     ells = Ellipse(
@@ -313,51 +439,49 @@ def _kernel_p2e(E, det_ok, cand, cand_ok, q, K, up, *, top_k, prescore):
     S = pairs.shape[0]
     Rs, ts, v = p2e(ells, qs, jnp.broadcast_to(K, (S, 3, 3)), jnp.broadcast_to(up, (S, 3)))
     H = v.shape[-1]
-    pose_ok = (v & ok[:, None]).reshape(-1)
-    minimal = jnp.repeat(o2, H, axis=0)
-    out = _score(
+    poses = _Poses(
         Rs.reshape(-1, 3, 3),
         ts.reshape(-1, 3),
-        pose_ok,
-        minimal,
-        E,
-        det_ok,
-        cand,
-        cand_ok,
-        q,
-        K,
-        top_k,
-        prescore,
+        (v & ok[:, None]).reshape(-1),
+        jnp.repeat(o2, H, axis=0),
     )
-    return out + (jnp.sum(ok),)
+    return _score(poses, frame, q, K, top_k=top_k, prescore=prescore)
 
 
-def _kernel_p1e(E, det_ok, cand, cand_ok, q, K, R_known, *, top_k, prescore):
-    D, M = cand.shape
-    objs = cand[0]
+def _kernel_p1e(frame: Frame, q, K, R_known, *, top_k, prescore):
+    objs = frame.cand[0]
+    M = objs.shape[0]
     qs = jax.tree.map(lambda x: x[objs], q)
-    e = E[0]
     C, ok = position_from_ellipse.kernel(
-        e, qs, jnp.broadcast_to(K, (M, 3, 3)), jnp.broadcast_to(R_known, (M, 3, 3))
+        frame.E[0], qs, jnp.broadcast_to(K, (M, 3, 3)), jnp.broadcast_to(R_known, (M, 3, 3))
     )
     Rs = jnp.broadcast_to(R_known, (M, 3, 3))
     ts = -jnp.einsum("mij,mj->mi", Rs, C)
-    pose_ok = ok & cand_ok[0]
-    out = _score(Rs, ts, pose_ok, objs[:, None], E, det_ok, cand, cand_ok, q, K, top_k, prescore)
-    return out + (jnp.sum(cand_ok[0]),)
+    poses = _Poses(Rs, ts, ok & frame.cand_ok[0], objs[:, None])
+    return _score(poses, frame, q, K, top_k=top_k, prescore=prescore)
 
 
 @functools.lru_cache(maxsize=64)
-def _compiled(solver: str, budget: int, top_k: int, prescore: bool, batched: bool):
-    if solver == "p3p":
-        f = functools.partial(_kernel_p3p, budget=budget, top_k=top_k, prescore=prescore)
-    elif solver == "p2e":
-        f = functools.partial(_kernel_p2e, top_k=top_k, prescore=prescore)
-    else:
-        f = functools.partial(_kernel_p1e, top_k=top_k, prescore=prescore)
+def _compiled(solver: str, top_k: int, prescore: bool, batched: bool, sharding=None):
+    kernel = {"p3p": _kernel_p3p, "p2e": _kernel_p2e, "p1e": _kernel_p1e}[solver]
+    f = functools.partial(kernel, top_k=top_k, prescore=prescore)
     if batched:
-        # Frames are batched; the scene model, K and the extra argument are shared.
-        f = jax.vmap(f, in_axes=(0, 0, 0, 0, None, None, 0))
+        # Frames and their minimal sets are batched; the scene model and K are shared. A loop
+        # over frames (``lax.map``), not ``vmap``: batched gathers and the pre-score's and
+        # IoU's loops run for the slowest frame of a batch and made a frame 2-4× slower.
+        one = f
+        f = lambda frames, hyps, q, K: jax.lax.map(lambda fh: one(*fh, q, K), (frames, hyps))
+        if sharding is not None:
+            # Each device maps over its own frames; nothing is communicated, so the
+            # replication checks (which reject the loops' per-device carries) are off.
+            spec, rep = sharding.spec, jax.sharding.PartitionSpec()
+            f = jax.shard_map(
+                f,
+                mesh=sharding.mesh,
+                in_specs=(spec, spec, rep, rep),
+                out_specs=spec,
+                check_vma=False,
+            )
     # The legacy XLA:CPU emitter is several times faster on this scalar-heavy code.
     return jax.jit(f, compiler_options={"xla_cpu_use_fusion_emitters": False})
 
@@ -370,9 +494,9 @@ def _pad_to(n: int, minimum: int) -> int:
     return max(minimum, -(-n // 4) * 4)
 
 
-def prepare_frame(detections: Detections, scene: Any, dtype, n_det: int | None = None):
-    """Padded kernel inputs of one frame: ``(E (Dp, M), det_ok (Dp,), cand (Dp, M),
-    cand_ok (Dp, M))`` with NumPy arrays. ``scene``: a ``SceneModel``."""
+def prepare_frame(detections: Detections, scene: Any, dtype, n_det: int | None = None) -> Frame:
+    """Padded kernel inputs of one frame, a ``Frame`` of NumPy arrays ``(E (Dp, M),
+    det_ok (Dp,), cand (Dp, M), cand_ok (Dp, M))``. ``scene``: a ``SceneModel``."""
     cats = np.asarray(scene.category_ids)
     per_cat = {int(c): np.flatnonzero(cats == c) for c in np.unique(cats)}
     M = max(len(v) for v in per_cat.values())
@@ -390,7 +514,7 @@ def prepare_frame(detections: Detections, scene: Any, dtype, n_det: int | None =
     axes = np.ones((Dp, M, 2))
     angle = np.zeros((Dp, M))
     if detections.ellipses is None:
-        ins = ellipse_from_box.kernel(jnp.asarray(detections.boxes))
+        ins = _inscribed(detections.boxes)
         center[:D] = np.asarray(ins.center)[:, None]
         axes[:D] = np.asarray(ins.axes)[:, None]
         angle[:D] = np.asarray(ins.angle)[:, None]
@@ -400,12 +524,17 @@ def prepare_frame(detections: Detections, scene: Any, dtype, n_det: int | None =
         axes[:D, :H] = np.asarray(detections.ellipses.axes)[:, :H]
         angle[:D, :H] = np.asarray(detections.ellipses.angle)[:, :H]
     E = Ellipse(center.astype(dtype), axes.astype(dtype), angle.astype(dtype))
-    return E, det_ok, cand, cand_ok
+    return Frame(E, det_ok, cand, cand_ok)
 
 
-def _scene_arrays(scene, dtype):
+_inscribed = jax.jit(ellipse_from_box.kernel)
+
+
+def _scene_arrays(scene, dtype) -> Ellipsoid:
+    """The scene's ellipsoids as NumPy arrays of ``dtype`` (jitted calls take NumPy inputs
+    directly: converting each with ``jnp.asarray`` first cost more than the call)."""
     q = scene.ellipsoids
-    return Ellipsoid(*(jnp.asarray(np.asarray(x), dtype) for x in (q.center, q.axes, q.rotation)))
+    return Ellipsoid(*(np.asarray(x, dtype) for x in (q.center, q.axes, q.rotation)))
 
 
 def _solver_for(n_usable: int, orientation, scene) -> tuple[str | None, str]:
@@ -422,38 +551,32 @@ def _solver_for(n_usable: int, orientation, scene) -> tuple[str | None, str]:
     return None, "no detection has a same-category object in the scene model"
 
 
-def _finish(out, detections, scene, solver, K, config, E, cand, cand_ok, det_ok, q, dtype):
-    R, t, cost, assign, iou, n_hyp = (np.asarray(x) for x in out)
+def _finish(
+    out, *, detections, scene, frame: Frame, q, K, config, solver: str, n_hypotheses: int
+) -> Localization:
+    """The ``Localization`` of a kernel's output ``(R, t, cost, assign, iou)`` for the frame
+    (``frame``: NumPy, in detection order), refined on its inliers if ``config.refine``."""
+    R, t, cost, assign, iou = (np.asarray(x) for x in out)
     D = len(detections)
     ok = bool(np.isfinite(cost))
     if ok and config.refine:
         inl = (assign[:D] >= 0) & (iou[:D] >= config.inlier_iou)
         if inl.sum() >= 3:
+            dets = np.flatnonzero(inl)
             objs = assign[:D][inl]
             pick = np.asarray(
-                [
-                    np.flatnonzero(cand[d] == o)[0]
-                    for d, o in zip(np.flatnonzero(inl), objs, strict=True)
-                ]
+                [np.flatnonzero(frame.cand[d] == o)[0] for d, o in zip(dets, objs, strict=True)]
             )
-            e = jax.tree.map(lambda x: jnp.asarray(np.asarray(x)[np.flatnonzero(inl), pick]), E)
-            qs = jax.tree.map(lambda x: x[jnp.asarray(objs)], q)
-            Rr, tr, _, _ = _refine_jit(jnp.asarray(R), jnp.asarray(t), e, qs, jnp.asarray(K, dtype))
+            e = jax.tree.map(lambda x: jnp.asarray(np.asarray(x)[dets, pick]), frame.E)
+            qs = jax.tree.map(lambda x: x[objs], q)
+            Kj = np.asarray(K, q.center.dtype)
+            Rr, tr, _, _ = _refine_jit(jnp.asarray(R), jnp.asarray(t), e, qs, Kj)
             R, t = np.asarray(Rr), np.asarray(tr)
-            out2 = _score(
-                jnp.asarray(R)[None],
-                jnp.asarray(t)[None],
-                jnp.ones(1, bool),
+            poses = _Poses(
+                jnp.asarray(R)[None], jnp.asarray(t)[None], jnp.ones(1, bool),
                 jnp.asarray(objs[:1])[None],
-                E,
-                jnp.asarray(det_ok),
-                jnp.asarray(cand),
-                jnp.asarray(cand_ok),
-                q,
-                jnp.asarray(K, dtype),
-                1,
-                False,
-            )
+            )  # fmt: skip
+            out2 = _rescore_jit(poses, frame, q, Kj)
             cost, assign, iou = (np.asarray(x) for x in out2[2:])
     R, t = np.asarray(R, np.float64), np.asarray(t, np.float64)
     ids = np.asarray(scene.object_ids)
@@ -466,13 +589,15 @@ def _finish(out, detections, scene, solver, K, config, E, cand, cand_ok, det_ok,
         inliers=inliers,
         iou=iou[:D],
         solver=solver,
-        n_hypotheses=int(n_hyp),
+        n_hypotheses=int(n_hypotheses),
         ok=ok,
         reason=reason,
     )
 
 
 _refine_jit = jax.jit(refine_pose)
+#: The refined pose, scored exactly (one pose: no pre-score).
+_rescore_jit = jax.jit(functools.partial(_score, top_k=1, prescore=False))
 
 
 def _failure(detections, solver, reason):
@@ -488,6 +613,12 @@ def _failure(detections, solver, reason):
         ok=False,
         reason=reason,
     )
+
+
+def _count_p2e(frame: Frame) -> int:
+    objs = frame.cand[:2]
+    ok = frame.cand_ok[0][:, None] & frame.cand_ok[1][None, :]
+    return int(np.sum(ok & (objs[0][:, None] != objs[1][None, :])))
 
 
 def localize(
@@ -515,48 +646,36 @@ def localize(
         raise ValueError(f"K must be a finite 3x3 matrix, got shape {K.shape}")
     if len(detections) == 0:
         return _failure(detections, None, "no detections")
-    D = len(detections)
-    Dp = _pad_to(D, 3)
-    E, det_ok, cand, cand_ok = prepare_frame(detections, scene, dtype, Dp)
-    solver, reason = _solver_for(int(det_ok.sum()), orientation, scene)
+    frame = prepare_frame(detections, scene, dtype, _pad_to(len(detections), 3))
+    solver, reason = _solver_for(int(frame.det_ok.sum()), orientation, scene)
     if solver is None:
         return _failure(detections, None, reason)
-    if solver != "p3p":
-        # P2E and P1E read detections 0 (and 1): move the usable ones first.
-        order = np.concatenate([np.flatnonzero(det_ok), np.flatnonzero(~det_ok)])
-        E = jax.tree.map(lambda x: np.asarray(x)[order], E)
-        det_ok, cand, cand_ok = det_ok[order], cand[order], cand_ok[order]
-        inv = np.argsort(order)
     q = _scene_arrays(scene, dtype)
-    Kj = jnp.asarray(K, dtype)
-    budget = config.budget
+    Kj = K.astype(dtype)
+    f = _compiled(solver, config.top_k, config.prescore, False)
     if solver == "p3p":
-        # Compile for the hypotheses there are (a power of two), up to the budget.
-        n = count_hypotheses(det_ok, cand, cand_ok)
-        budget = min(config.budget, 1 << max(n - 1, 1).bit_length())
-    f = _compiled(solver, budget, config.top_k, config.prescore, False)
-    args = (
-        jax.tree.map(jnp.asarray, E),
-        jnp.asarray(det_ok),
-        jnp.asarray(cand),
-        jnp.asarray(cand_ok),
-        q,
-        Kj,
-    )
-    if solver == "p3p":
-        extra = jax.random.key(config.seed)
-    elif solver == "p2e":
-        extra = jnp.asarray(scene.up, dtype)
+        hyp, n_hyp = select_hypotheses(
+            frame.det_ok, frame.cand, frame.cand_ok, config.budget, config.seed
+        )
+        out = f(frame, hyp, q, Kj)
+        return _finish(
+            out, detections=detections, scene=scene, frame=frame, q=q, K=K, config=config,
+            solver=solver, n_hypotheses=min(n_hyp, config.budget),
+        )  # fmt: skip
+    # P2E and P1E read detections 0 (and 1): move the usable ones first, and back after.
+    order = np.concatenate([np.flatnonzero(frame.det_ok), np.flatnonzero(~frame.det_ok)])
+    inv = np.argsort(order)
+    moved = jax.tree.map(lambda x: np.asarray(x)[order], frame)
+    if solver == "p2e":
+        extra, n_hyp = np.asarray(scene.up, dtype), _count_p2e(moved)
     else:
-        extra = jnp.asarray(orientation, dtype)
-    out = f(*args, extra)
-    if solver != "p3p":
-        out = list(out)
-        out[3] = jnp.asarray(np.asarray(out[3])[inv])
-        out[4] = jnp.asarray(np.asarray(out[4])[inv])
-        E = jax.tree.map(lambda x: np.asarray(x)[inv], E)
-        det_ok, cand, cand_ok = det_ok[inv], cand[inv], cand_ok[inv]
-    return _finish(out, detections, scene, solver, K, config, E, cand, cand_ok, det_ok, q, dtype)
+        extra, n_hyp = np.asarray(orientation, dtype), int(moved.cand_ok[0].sum())
+    R, t, cost, assign, iou = f(moved, q, Kj, extra)
+    out = (R, t, cost, np.asarray(assign)[inv], np.asarray(iou)[inv])
+    return _finish(
+        out, detections=detections, scene=scene, frame=frame, q=q, K=K, config=config,
+        solver=solver, n_hypotheses=n_hyp,
+    )  # fmt: skip
 
 
 def localize_batch(
@@ -569,41 +688,40 @@ def localize_batch(
 ) -> list[Localization]:
     """``localize`` for many frames with ≥ 3 usable detections each, in one batched call.
 
-    Frames are padded to the largest detection count and ``vmap``-ed; pass a
-    ``jax.sharding.NamedSharding`` over a leading frame axis to spread them over devices
-    (the frame count must then divide by the number of devices).
+    Frames are padded to the largest detection count and the largest number of minimal sets,
+    and ``vmap``-ed; pass a ``jax.sharding.NamedSharding`` over a leading frame axis to spread
+    them over devices (the frame count must then divide by the number of devices).
     """
     dtype = np.dtype(config.dtype)
     K = np.asarray(K, np.float64)
     Dp = _pad_to(max(len(d) for d in frames), 3)
     prepared = [prepare_frame(d, scene, dtype, Dp) for d in frames]
-    if any(p[1].sum() < 3 for p in prepared):
+    if any(p.det_ok.sum() < 3 for p in prepared):
         raise ValueError("localize_batch: every frame needs >= 3 usable detections (use localize)")
-    stack = lambda i: jnp.asarray(np.stack([p[i] for p in prepared]))
-    E = Ellipse(
-        *(
-            jnp.asarray(np.stack([getattr(p[0], f) for p in prepared]))
-            for f in ("center", "axes", "angle")
-        )
-    )
-    det_ok, cand, cand_ok = stack(1), stack(2), stack(3)
-    # The same key as ``localize`` for every frame: batched and frame-by-frame results agree.
-    keys = jnp.stack([jax.random.key(config.seed)] * len(frames))
-    args = (E, det_ok, cand, cand_ok)
+    counts = [count_hypotheses(p.det_ok, p.cand, p.cand_ok) for p in prepared]
+    size = _bucket(max(counts), config.budget)
+    hyps = [
+        select_hypotheses(p.det_ok, p.cand, p.cand_ok, config.budget, config.seed, size)[0]
+        for p in prepared
+    ]
+    stack = lambda items: jax.tree.map(lambda *xs: np.stack(xs), *items)
+    args = (stack(prepared), stack(hyps))
     if sharding is not None:
         args = jax.device_put(args, sharding)
-        keys = jax.device_put(keys, sharding)
     q = _scene_arrays(scene, dtype)
-    n = max(count_hypotheses(p[1], p[2], p[3]) for p in prepared)
-    budget = min(config.budget, 1 << max(n - 1, 1).bit_length())
-    f = _compiled("p3p", budget, config.top_k, config.prescore, True)
-    outs = f(*args, q, jnp.asarray(K, dtype), keys)
-    outs = [np.asarray(o) for o in outs]
-    results = []
-    for i, det in enumerate(frames):
-        out_i = tuple(o[i] for o in outs)
-        p = prepared[i]
-        results.append(
-            _finish(out_i, det, scene, "p3p", K, config, p[0], p[2], p[3], p[1], q, dtype)
-        )
-    return results
+    f = _compiled("p3p", config.top_k, config.prescore, True, sharding)
+    outs = [np.asarray(o) for o in f(*args, q, K.astype(dtype))]
+    return [
+        _finish(
+            tuple(o[i] for o in outs),
+            detections=det,
+            scene=scene,
+            frame=prepared[i],
+            q=q,
+            K=K,
+            config=config,
+            solver="p3p",
+            n_hypotheses=min(counts[i], config.budget),
+        )  # fmt: skip
+        for i, det in enumerate(frames)
+    ]

@@ -11,6 +11,11 @@ from jaxell.geometry import (
     ellipse_intersection_area,
     ellipse_iou,
     gaussian_wasserstein,
+    shape_matrix,
+)
+from jaxell.geometry.overlap import (
+    bhattacharyya_coefficient_components,
+    bhattacharyya_components,
 )
 from jaxell.testing import PAIR_KINDS, ellipse_pairs, polygon_iou
 from tests.geometry._helpers import random_ellipse
@@ -140,6 +145,15 @@ def test_surrogates_against_their_textbook_formulas(rng, dtype):
         np.testing.assert_allclose(bh[i], db, rtol=rtol)
     np.testing.assert_allclose(gaussian_wasserstein(e1, e1), 0.0, atol=1e-3)
     np.testing.assert_allclose(bhattacharyya(e1, e1), 0.0, atol=1e-5)
+    # The component forms (the RANSAC pre-score's): the same distance, and its coefficient.
+    S1, S2 = np.asarray(shape_matrix(e1)), np.asarray(shape_matrix(e2))
+    d = np.asarray(e1.center) - np.asarray(e2.center)
+    parts = lambda S: (S[:, 0, 0], S[:, 0, 1], S[:, 1, 1])
+    rtol = 1e-9 if dtype == np.float64 else 1e-3
+    comp = bhattacharyya_components(d[:, 0], d[:, 1], parts(S1), parts(S2))
+    np.testing.assert_allclose(comp, bh, rtol=rtol)
+    coef = bhattacharyya_coefficient_components(d[:, 0], d[:, 1], parts(S1), parts(S2))
+    np.testing.assert_allclose(coef, np.exp(-bh), rtol=rtol, atol=1e-30)
 
 
 def test_validation():

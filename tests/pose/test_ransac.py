@@ -122,15 +122,19 @@ def test_kernels_make_no_lapack_call(world):
     dt = np.float64
     q, Kj = ransac._scene_arrays(scene, dt), jnp.asarray(K, dt)
     extra = {
-        "p3p": jax.random.key(0),
+        "p3p": None,
         "p2e": jnp.asarray(scene.up, dt),
         "p1e": jnp.asarray(f["R"], dt),
     }
     for solver, extra_arg in extra.items():
-        frame = ransac.prepare_frame(f["detections"], scene, dt, 4)
-        kernel = ransac._compiled(solver, CFG.budget, CFG.top_k, CFG.prescore, False)
-        text = kernel.lower(*jax.tree.map(jnp.asarray, frame), q, Kj, extra_arg).as_text()
-        assert "lapack" not in text, solver
+        frame = jax.tree.map(jnp.asarray, ransac.prepare_frame(f["detections"], scene, dt, 4))
+        kernel = ransac._compiled(solver, CFG.top_k, CFG.prescore, False)
+        if solver == "p3p":
+            hyp, _ = ransac.select_hypotheses(frame.det_ok, frame.cand, frame.cand_ok, CFG.budget)
+            args = (frame, jax.tree.map(jnp.asarray, hyp), q, Kj)
+        else:
+            args = (frame, q, Kj, extra_arg)
+        assert "lapack" not in kernel.lower(*args).as_text(), solver
 
 
 def test_robust_to_false_positives_and_repeated_categories():
