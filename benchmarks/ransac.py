@@ -1,6 +1,7 @@
-"""The JAX-batched RANSAC benchmark: ``jaxell.pose.localize`` against a loop implementation.
+"""The JAX-batched RANSAC benchmark: ``jaxell.pose.localize`` against the same algorithm in
+NumPy + PoseLib + shapely (the fair peer), and against a loop of the reference design.
 
-    python -m benchmarks.ransac [--frames 40] [--loop-frames 8] [--json PATH]
+    python -m benchmarks.ransac [--frames 40] [--loop-frames 4] [--json PATH]
 
 Frames come from ``jaxell.testing.localization_frames``: room scenes of 5, 10 and 20 ellipsoids
 (repeated categories), cameras 5–8 m away, detections = projected ellipses with 1–3 px noise,
@@ -11,24 +12,32 @@ Compared on the same frames and the same minimal sets (``select_hypotheses``):
 
 (a) jaxell ``localize``: one jitted call per frame (frame by frame), and ``localize_batch``
     (all frames of a scene in one call); compile time listed separately.
-(b) a straightforward loop implementation of the same algorithm, the reference code's design:
-    Python loops over hypotheses, ``cv2.solveP3P`` per minimal set, the projection of every
-    ellipsoid in NumPy, IoU per same-category pair with shapely polygons (64 vertices), greedy
-    matching; run on the first ``--loop-frames`` frames (it takes seconds per frame).
+(b) **the fair peer** (the headline ratio): jaxell's algorithm written as a user of the
+    native tools would: PoseLib's C++ P3P (``poselib.p3p``, one call per minimal set), the
+    Bhattacharyya pre-score of every pose and object in vectorised NumPy (the same closed form,
+    the same dtype), the ``top_k`` best poses re-scored by IoU of 64-vertex shapely polygons
+    (vectorised shapely over every candidate pair whose bounding boxes overlap) and the same
+    greedy matching, vectorised over poses. Run on every frame.
+(c) the reference design as a Python loop: every minimal set solved by ``cv2.solveP3P``, every
+    pose scored by shapely 64-gon IoU on every detection–candidate pair (no pre-score), greedy
+    matching; a transcription of the paper's procedure, not the authors' C++ code. Run on the
+    first ``--loop-frames`` frames (seconds per frame).
 
-Reported per scene: hypotheses per frame, ms per frame, hypotheses/s, speedup of (a) over (b),
-the fraction of frames where both pick the same association (detection → object), and the
-median rotation and position errors of both.
+jaxell and the fair peer are timed alternately, ``--repeats`` times over all frames, the best
+pass of each reported. Reported per scene: hypotheses per frame, ms per frame, the speedups,
+the fraction of frames where each peer picks jaxell's association (detection → object), and
+the median rotation and position errors.
 """
 
 from __future__ import annotations
 
+import os
 import time
 
 import cv2
 import jax
-import jax.numpy as jnp
 import numpy as np
+import poselib
 import shapely
 
 from benchmarks._common import machine, parser, table, write_json
@@ -56,7 +65,162 @@ class _Scene:
         self.up = np.array([0.0, 0.0, 1.0])
 
 
-# ----------------------------------------------------------------------------- the loop
+# ----------------------------------------------------------------------------- the fair peer (b)
+
+
+def _np_gaussians(R, t, centers, axes, rots, K):
+    """Projected Gaussians of every ellipsoid under every pose, NumPy: mean ``(P, O, 2)``,
+    shape matrix ``(P, O, 2, 2)`` (the projected ellipse is its level set 1) and validity
+    ``(P, O)`` (in front, a real ellipse). The closed form of jaxell's prescore, vectorised."""
+    KR = K @ R  # (P, 3, 3)
+    Kt = t @ K.T  # (P, 3)
+    L = rots * axes[:, None, :]  # (O, 3, 3)
+    S = KR[:, None] @ L[None]  # (P, O, 3, 3)
+    g = centers @ KR.transpose(0, 2, 1) + Kt[:, None]  # (P, O, 3)
+    gz = g[..., 2]
+    front = gz * np.sign(np.linalg.det(KR))[:, None] > 0
+    m = g[..., :2] / np.where(gz != 0, gz, 1.0)[..., None]
+    n01 = S[..., :2, :] - m[..., None] * S[..., 2:3, :]  # (P, O, 2, 3)
+    n2 = S[..., 2, :]
+    s = gz * gz - np.sum(n2 * n2, -1)
+    ok = front & (s > 0)
+    inv_s = 1.0 / np.where(ok, s, 1.0)
+    o = -np.sum(n01 * n2[..., None, :], -1) * inv_s[..., None]  # (P, O, 2)
+    sig = (n01 @ n01.transpose(0, 1, 3, 2)) * inv_s[..., None, None] + o[..., :, None] * o[
+        ..., None, :
+    ]
+    ok &= sig[..., 0, 0] * sig[..., 1, 1] - sig[..., 0, 1] ** 2 > 0
+    return m + o, sig, ok
+
+
+def _np_bhattacharyya_coefficient(c1, S1, c2, S2):
+    """``exp(−D_B)`` of two Gaussians (centres ``(..., 2)``, shape matrices ``(..., 2, 2)``)."""
+    a = 0.5 * (S1 + S2)
+    det_a = a[..., 0, 0] * a[..., 1, 1] - a[..., 0, 1] ** 2
+    det1 = S1[..., 0, 0] * S1[..., 1, 1] - S1[..., 0, 1] ** 2
+    det2 = S2[..., 0, 0] * S2[..., 1, 1] - S2[..., 0, 1] ** 2
+    d = c1 - c2
+    tiny = np.finfo(a.dtype).tiny
+    maha = (
+        a[..., 1, 1] * d[..., 0] ** 2 - 2 * a[..., 0, 1] * d[..., 0] * d[..., 1]
+        + a[..., 0, 0] * d[..., 1] ** 2
+    ) / np.maximum(det_a, tiny)  # fmt: skip
+    return np.exp(-0.125 * maha) * np.sqrt(
+        np.sqrt(np.maximum(det1 * det2, 0.0)) / np.maximum(det_a, tiny)
+    )
+
+
+def _np_greedy(sim, cand):
+    """jaxell's greedy one-to-one matching, vectorised over poses: ``sim (P, D, M)`` ≥ 0."""
+    P, D, M = sim.shape
+    sim = sim.copy()
+    assign = np.full((P, D), -1)
+    matched = np.zeros((P, D), sim.dtype)
+    flat_cand = cand.reshape(-1)
+    rows = np.arange(P)
+    for _ in range(D):
+        k = np.argmax(sim.reshape(P, D * M), axis=-1)
+        val = sim.reshape(P, D * M)[rows, k]
+        take = val > 0
+        if not take.any():
+            break
+        d, o = k // M, flat_cand[k]
+        assign[rows[take], d[take]] = o[take]
+        matched[rows[take], d[take]] = val[take]
+        sim[rows[take], d[take]] = 0.0
+        sim[(cand[None] == o[:, None, None]) & take[:, None, None]] = 0.0
+    return assign, matched
+
+
+def _polygons(center, S, n):
+    """shapely polygons (``n`` vertices) of the ellipses ``{x : (x−c)ᵀ S⁻¹ (x−c) = 1}``."""
+    # Any square root A of S maps the unit circle onto the ellipse: closed-form Cholesky.
+    a = np.sqrt(S[:, 0, 0])
+    b = S[:, 0, 1] / a
+    c = np.sqrt(np.maximum(S[:, 1, 1] - b * b, 0.0))
+    u = np.linspace(0.0, 2 * np.pi, n, endpoint=False)
+    cu, su = np.cos(u), np.sin(u)
+    x = center[:, 0, None] + a[:, None] * cu
+    y = center[:, 1, None] + b[:, None] * cu + c[:, None] * su
+    return shapely.polygons(np.stack([x, y], -1))
+
+
+def fair_localize(E, det_ok, cand, cand_ok, scene_np, K, hypotheses, top_k, dtype, vertices=64):
+    """jaxell's algorithm with NumPy, PoseLib's C++ P3P and vectorised shapely.
+
+    The same minimal sets (``hypotheses``: ``(dets (B, 3), choices (B, 3), objects (B, 3))``,
+    the valid ones of ``select_hypotheses``), P3P on ellipse centres ↔ ellipsoid centres
+    (``poselib.p3p``, one call per minimal set), the Bhattacharyya pre-score of every pose
+    (vectorised NumPy in ``dtype``), the ``top_k`` best poses re-scored by shapely polygon IoU
+    (vectorised over all pairs, a bounding-box test first) and the same greedy matching.
+    Returns ``(cost, R, t, assign (D,))``.
+    """
+    centers, axes, rots = scene_np
+    d3, c3, o3 = hypotheses
+    D, M = cand.shape
+    # P3P, one native call per minimal set.
+    img = E.center[d3, c3]  # (B, 3, 2)
+    v = np.concatenate([img, np.ones(img.shape[:-1] + (1,))], -1) @ np.linalg.inv(K).T
+    v /= np.linalg.norm(v, axis=-1, keepdims=True)
+    Rt, minimal = [], []
+    for i in range(len(d3)):
+        for pose in poselib.p3p(v[i], centers[o3[i]]):
+            Rt.append(pose.Rt)
+            minimal.append(o3[i])
+    if not Rt:
+        return np.inf, None, None, None
+    Rt = np.asarray(Rt, dtype)
+    R, t, minimal = Rt[:, :, :3], Rt[:, :, 3], np.asarray(minimal)
+    K_, cen, ax, rot = (np.asarray(x, dtype) for x in (K, centers, axes, rots))
+    # Pre-score: each detection's best candidate by Bhattacharyya coefficient.
+    mean, sig, vis = _np_gaussians(R, t, cen, ax, rot, K_)
+    valid = det_ok[:, None] & cand_ok  # (D, M)
+    e_c = E.center.astype(dtype)
+    cth, sth = np.cos(E.angle).astype(dtype), np.sin(E.angle).astype(dtype)
+    a2, b2 = (E.axes.astype(dtype) ** 2).transpose(2, 0, 1)
+    e_s = np.stack(
+        [
+            np.stack([a2 * cth**2 + b2 * sth**2, (a2 - b2) * cth * sth], -1),
+            np.stack([(a2 - b2) * cth * sth, a2 * sth**2 + b2 * cth**2], -1),
+        ],
+        -2,
+    )  # (D, M, 2, 2)
+    bc = _np_bhattacharyya_coefficient(mean[:, cand], sig[:, cand], e_c, e_s)
+    bc = np.where(valid & vis[:, cand], bc, 0.0)
+    n_det = det_ok.sum()
+    cost = n_det - bc.max(-1).sum(-1)
+    cost = np.where(np.take_along_axis(vis, minimal, 1).all(1), cost, np.inf)
+    k = min(top_k, len(cost))
+    top = np.argpartition(cost, k - 1)[:k]
+    top = top[np.isfinite(cost[top])]
+    if len(top) == 0:
+        return np.inf, None, None, None
+    # IoU of 64-gons for the top poses, on the pairs whose bounding boxes overlap; each
+    # detection polygon and each (pose, object) projection polygon built once.
+    mean, sig, vis = mean[top], sig[top], vis[top]
+    pi, di, mi = np.nonzero(valid[None] & vis[:, cand])
+    oi = cand[di, mi]
+    half = lambda S: np.sqrt(np.stack([S[..., 0, 0], S[..., 1, 1]], -1))
+    near = np.all(np.abs(mean[pi, oi] - e_c[di, mi]) < half(sig[pi, oi]) + half(e_s[di, mi]), -1)
+    pi, di, mi, oi = pi[near], di[near], mi[near], oi[near]
+    iou = np.zeros((len(top), D, M), dtype)
+    if len(pi):
+        det_poly = np.empty((D, M), object)
+        det_poly[valid] = _polygons(e_c[valid], e_s[valid], vertices)
+        O = len(centers)
+        used, inv = np.unique(pi * O + oi, return_inverse=True)
+        proj_poly = _polygons(mean[used // O, used % O], sig[used // O, used % O], vertices)
+        p1, p2 = proj_poly[inv], det_poly[di, mi]
+        inter = shapely.area(shapely.intersection(p1, p2))
+        union = shapely.area(p1) + shapely.area(p2) - inter
+        iou[pi, di, mi] = inter / union
+    assign, matched = _np_greedy(iou, cand)
+    cost = n_det - matched.sum(-1)
+    best = int(np.argmin(cost))
+    return float(cost[best]), R[top[best]], t[top[best]], assign[best]
+
+
+# ----------------------------------------------------------------------------- the loop (c)
 
 
 def _np_dual_to_ellipse(C):
@@ -86,7 +250,8 @@ def _iou(p1, p2):
 
 
 def loop_localize(E, det_ok, cand, cand_ok, duals, centers, K, hypotheses):
-    """The reference design: loops over hypotheses, cv2.solveP3P, shapely IoU, greedy."""
+    """The reference design as a Python loop: cv2.solveP3P per minimal set, shapely IoU of
+    every pose on every pair, greedy matching (no pre-score)."""
     D, M = cand.shape
     det_polys = {
         (d, m): _polygon((E[0][d, m, 0], E[0][d, m, 1], E[1][d, m, 0], E[1][d, m, 1], E[2][d, m]))
@@ -134,13 +299,38 @@ def loop_localize(E, det_ok, cand, cand_ok, duals, centers, K, hypotheses):
 # ----------------------------------------------------------------------------- main
 
 
+def _peer_inputs(det, scene, config):
+    """A frame's inputs for the peers (float64 NumPy) and jaxell's minimal sets for it."""
+    E, det_ok, cand, cand_ok = prepare_frame(det, scene, np.float64, _pad_to(len(det), 3))
+    hyp, _ = select_hypotheses(det_ok, cand, cand_ok, config.budget, config.seed)
+    hyps = (hyp.dets[hyp.ok], hyp.choices[hyp.ok], hyp.objects[hyp.ok])
+    return E, det_ok, cand, cand_ok, hyps
+
+
+def _ids(assign, n):
+    return None if assign is None else np.where(assign[:n] >= 0, assign[:n], -1)
+
+
+def _errors(poses, frames):
+    """Median rotation (°) and position (m) errors of ``poses`` against the first frames."""
+    pairs = [
+        (R, t, f) for (R, t), f in zip(poses, frames[: len(poses)], strict=True) if R is not None
+    ]
+    if not pairs:
+        return None, None
+    rot = [float(rotation_error_deg(R, f["R"])) for R, _, f in pairs]
+    pos = [float(position_error(R, t, f["R"], f["t"])) for R, t, f in pairs]
+    return float(np.median(rot)), float(np.median(pos))
+
+
 def main(argv=None) -> dict:
     p = parser(__doc__.split("\n\n")[0])
     p.add_argument("--frames", type=int, default=40)
-    p.add_argument("--loop-frames", type=int, default=8)
+    p.add_argument("--loop-frames", type=int, default=4)
     p.add_argument("--sizes", type=int, nargs="+", default=[5, 10, 20])
     p.add_argument("--budget", type=int, default=1024)
     p.add_argument("--dtype", default="float32", choices=["float32", "float64"])
+    p.set_defaults(repeats=3)
     args = p.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
     config = LocalizeConfig(budget=args.budget, dtype=args.dtype, seed=args.seed)
@@ -150,66 +340,57 @@ def main(argv=None) -> dict:
         rng = np.random.default_rng(args.seed + n_obj)
         arrays, frames = localization_frames(rng, n_obj, args.frames)
         scene = _Scene(*arrays)
+        scene_np = tuple(np.asarray(a, np.float64) for a in arrays[:3])
         dets = [f["detections"] for f in frames]
-        # Warm up every padded size the frames use, then time frame by frame.
+        # Compile (the first frame) and warm up every padded size the frames use.
         t0 = time.perf_counter()
-        first = localize(dets[0], scene, K, config=config)
+        localize(dets[0], scene, K, config=config)
         compile_s = time.perf_counter() - t0
-        for d in dets:
-            localize(d, scene, K, config=config)
-        t0 = time.perf_counter()
         res = [localize(d, scene, K, config=config) for d in dets]
-        jax_ms = (time.perf_counter() - t0) / len(dets) * 1e3
+        peer_in = [_peer_inputs(d, scene, config) for d in dets]
+        fair = lambda peer_in=peer_in, scene_np=scene_np: [
+            fair_localize(*x[:4], scene_np, K, x[4], config.top_k, np.dtype(args.dtype))
+            for x in peer_in
+        ]
+        fair_out = fair()  # warm-up (shapely, NumPy)
+        jax_s, fair_s = np.inf, np.inf
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            res = [localize(d, scene, K, config=config) for d in dets]
+            jax_s = min(jax_s, time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            fair_out = fair()
+            fair_s = min(fair_s, time.perf_counter() - t0)
+        jax_ms, fair_ms = jax_s / len(dets) * 1e3, fair_s / len(dets) * 1e3
         localize_batch(dets, scene, K, config=config)  # compile
         t0 = time.perf_counter()
         res_b = localize_batch(dets, scene, K, config=config)
         batch_ms = (time.perf_counter() - t0) / len(dets) * 1e3
         assert all(a.ok == b.ok for a, b in zip(res, res_b, strict=True))
         hyp = np.mean([r.n_hypotheses for r in res])
-        rot = [float(rotation_error_deg(r.R, f["R"])) for r, f in zip(res, frames, strict=True)]
-        pos = [
-            float(position_error(r.R, r.t, f["R"], f["t"]))
-            for r, f in zip(res, frames, strict=True)
+        same_fair = [
+            _ids(o[3], len(d)) is not None and np.array_equal(_ids(o[3], len(d)), r.inliers)
+            for o, d, r in zip(fair_out, dets, res, strict=True)
         ]
 
-        # The loop implementation on the same minimal sets.
-        duals = np.asarray(ellipsoid_to_dual(Ellipsoid(*(np.asarray(a) for a in arrays[:3]))))
-        loop_ms, same, lrot, lpos = [], [], [], []
-        for f, r in list(zip(frames, res, strict=True))[: args.loop_frames]:
-            det = f["detections"]
-            Dp = _pad_to(len(det), 3)
-            E, det_ok, cand, cand_ok = prepare_frame(det, scene, np.float64, Dp)
-            budget = min(config.budget, 1 << max(int(r.n_hypotheses) - 1, 1).bit_length())
-            d3, c3, o3, ok, _ = select_hypotheses(
-                jnp.asarray(det_ok),
-                jnp.asarray(cand),
-                jnp.asarray(cand_ok),
-                jax.random.key(config.seed),
-                budget,
-            )
-            hyps = [
-                h
-                for h, k in zip(
-                    zip(*map(np.asarray, (d3, c3, o3)), strict=True), np.asarray(ok), strict=True
-                )
-                if k
-            ]
-            Enp = (np.asarray(E.center), np.asarray(E.axes), np.asarray(E.angle))
+        # The reference design's loop on the first frames.
+        duals = np.asarray(ellipsoid_to_dual(Ellipsoid(*scene_np)))
+        loop_ms, same, loop_poses = [], [], []
+        for x, d, r in list(zip(peer_in, dets, res, strict=True))[: args.loop_frames]:
+            E, det_ok, cand, cand_ok, hyps = x
+            Enp = (E.center, E.axes, E.angle)
             t0 = time.perf_counter()
             cost, R, t, assign = loop_localize(
-                Enp, det_ok, cand, cand_ok, duals, arrays[0], K, hyps
+                Enp, det_ok, cand, cand_ok, duals, scene_np[0], K, list(zip(*hyps, strict=True))
             )
             loop_ms.append((time.perf_counter() - t0) * 1e3)
-            ids = (
-                np.where(assign[: len(det)] >= 0, assign[: len(det)], -1)
-                if assign is not None
-                else None
-            )
+            ids = _ids(assign, len(d))
             same.append(ids is not None and np.array_equal(ids, r.inliers))
-            if R is not None:
-                lrot.append(float(rotation_error_deg(R, f["R"])))
-                lpos.append(float(position_error(R, t, f["R"], f["t"])))
-        loop = float(np.mean(loop_ms))
+            loop_poses.append((R, t))
+        loop = float(np.mean(loop_ms)) if loop_ms else None
+        rot, pos = _errors([(r.R, r.t) for r in res], frames)
+        frot, fpos = _errors([(o[1], o[2]) for o in fair_out], frames)
+        lrot, lpos = _errors(loop_poses, frames)
         rows.append(
             {
                 "objects": n_obj,
@@ -217,23 +398,30 @@ def main(argv=None) -> dict:
                 "hypotheses_per_frame": float(hyp),
                 "jaxell_ms_per_frame": jax_ms,
                 "jaxell_batch_ms_per_frame": batch_ms,
+                "fair_peer_ms_per_frame": fair_ms,
+                "speedup_vs_fair_peer": fair_ms / jax_ms,
+                "same_association_fair": float(np.mean(same_fair)),
                 "loop_ms_per_frame": loop,
-                "speedup": loop / jax_ms,
+                "speedup": loop / jax_ms if loop else None,
                 "hypotheses_per_s": hyp / jax_ms * 1e3,
-                "same_association": float(np.mean(same)),
-                "jaxell_median_rot_deg": float(np.median(rot)),
-                "jaxell_median_pos_m": float(np.median(pos)),
-                "loop_median_rot_deg": float(np.median(lrot)) if lrot else None,
-                "loop_median_pos_m": float(np.median(lpos)) if lpos else None,
+                "same_association": float(np.mean(same)) if same else None,
+                "jaxell_median_rot_deg": rot,
+                "jaxell_median_pos_m": pos,
+                "fair_median_rot_deg": frot,
+                "fair_median_pos_m": fpos,
+                "loop_median_rot_deg": lrot,
+                "loop_median_pos_m": lpos,
                 "jaxell_ok": float(np.mean([r.ok for r in res])),
                 "compile_s": compile_s,
                 "loop_frames": len(loop_ms),
+                "load1": os.getloadavg()[0],
             }
         )
-        del first
     print(
-        f"localisation, {args.frames} frames per scene ({args.dtype}, budget {args.budget}); "
-        f"loop on {args.loop_frames}; {machine()['processor']}, jax {jax.__version__}"
+        f"localisation, {args.frames} frames per scene ({args.dtype}, budget {args.budget}, "
+        f"top_k {config.top_k}); fair peer on every frame, loop on {args.loop_frames}; "
+        f"{machine()['processor']}, {len(os.sched_getaffinity(0))} cores, jax {jax.__version__}, "
+        f"poselib {poselib.__version__}, shapely {shapely.__version__}"
     )
     print(
         table(
@@ -244,15 +432,29 @@ def main(argv=None) -> dict:
                 ("hypotheses_per_frame", "hypotheses", ".0f"),
                 ("jaxell_ms_per_frame", "jaxell ms/frame", ".1f"),
                 ("jaxell_batch_ms_per_frame", "jaxell batched ms/frame", ".1f"),
-                ("loop_ms_per_frame", "loop ms/frame", ".0f"),
-                ("speedup", "speedup", ".0f"),
-                ("hypotheses_per_s", "hyp/s", ",.0f"),
-                ("same_association", "same assoc.", ".2f"),
+                ("fair_peer_ms_per_frame", "fair peer ms/frame", ".1f"),
+                ("speedup_vs_fair_peer", "× fair peer", ".1f"),
+                ("same_association_fair", "same assoc. (fair)", ".3f"),
+                ("loop_ms_per_frame", "reference-design loop ms/frame", ".0f"),
+                ("speedup", "× loop", ".0f"),
+                ("same_association", "same assoc. (loop)", ".2f"),
+                ("compile_s", "compile s", ".1f"),
+                ("load1", "load avg (1 min)", ".1f"),
+            ],
+        )
+    )
+    print("median errors against the true pose:")
+    print(
+        table(
+            rows,
+            [
+                ("objects", "objects", "d"),
                 ("jaxell_median_rot_deg", "jaxell rot °", ".2f"),
                 ("jaxell_median_pos_m", "jaxell pos m", ".3f"),
+                ("fair_median_rot_deg", "fair peer rot °", ".2f"),
+                ("fair_median_pos_m", "fair peer pos m", ".3f"),
                 ("loop_median_rot_deg", "loop rot °", ".2f"),
                 ("loop_median_pos_m", "loop pos m", ".3f"),
-                ("compile_s", "compile s", ".1f"),
             ],
         )
     )
