@@ -1,6 +1,6 @@
 """Training speed of the ellipse regressor: jaxell (JAX/Flax NNX) against PyTorch, on this CPU.
 
-    python -m benchmarks.train_step [--sizes 64 128 256] [--dtype bfloat16] [--torch-bf16]
+    python -m benchmarks.train_step [--sizes 64 128 256] [--precisions float32 bfloat16]
                                     [--threads 2] [--json PATH]
 
 One training step = forward, sampling loss (25×25 grid), backward and Adam, on the same
@@ -12,10 +12,17 @@ Both use every core of the process's affinity mask (``--threads 1`` pins it to o
 on a shared machine, a one-thread comparison is far less sensitive to other jobs, which hit
 torch's OpenMP barriers much harder than XLA's thread pool).
 
-jaxell runs its convolutions in bfloat16 by default (float32 parameters and accumulation, the
-``im2col`` path of ``jaxell.nn.model``) and torch in float32, as the reference trains;
-``--dtype float32`` and ``--torch-bf16`` (torch under bfloat16 autocast) give the like-for-like
-comparisons.
+The headline is like for like: jaxell float32 against torch float32, and jaxell bfloat16
+(float32 parameters and accumulation, the ``im2col`` path of ``jaxell.nn.model``) against
+torch under ``torch.autocast("cpu", torch.bfloat16)``; torch runs eagerly, as its users run
+it, in the faster of its two memory formats (NCHW and ``channels_last``, both measured). The
+goal is jaxell ≥ 1.0× torch in each precision. jaxell bfloat16 against torch float32 (the
+reference trains in float32) is printed as a labelled extra. The bfloat16 ratios depend on the
+CPU's matrix units (AMX); the header names them.
+
+``--json`` rows: ``ratio_f32``, ``ratio_bf16``, ``ratio_mixed`` (jaxell / torch images per
+second), the images per second of every step and torch's layouts; the keys of earlier versions
+(``jaxell_img_s``, ``torch_img_s``, ``ratio``, ...) now hold the float32 comparison.
 """
 
 from __future__ import annotations
@@ -162,6 +169,60 @@ def jaxell_step(cfg: ModelConfig, seed: int = 0):
     return model, jax.jit(step, donate_argnums=0), (params, stats, tx.init(params))
 
 
+def matrix_features() -> str:
+    """The CPU's matrix and bfloat16 features from ``/proc/cpuinfo`` (AMX or not): the
+    bfloat16 ratios depend on them (one machine without AMX ran jaxell's bfloat16 step at
+    0.57–0.61× torch float32, one with AMX at 1.3×)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            flags = next((ln.split(":", 1)[1].split() for ln in f if ln.startswith("flags")), [])
+    except OSError:
+        return "CPU flags unknown"
+    want = ("amx_bf16", "amx_tile", "amx_int8", "amx_fp16", "avx512_bf16", "avx512_fp16",
+            "avx512f", "avx_vnni")  # fmt: skip
+    have = [f for f in want if f in flags]
+    amx = "AMX" if "amx_bf16" in flags else "no AMX"
+    return f"{amx} ({', '.join(have) or 'none of ' + ', '.join(want)})"
+
+
+def _torch_step(net, opt, x, gt, bf16: bool, channels_last: bool):
+    """One eager torch training step as a user writes it (autocast for bfloat16)."""
+    import contextlib
+
+    import torch
+
+    tc, ta, tt = gt
+    fmt = torch.channels_last if channels_last else torch.contiguous_format
+    net.to(memory_format=fmt)
+    x = x.contiguous(memory_format=fmt)
+
+    def step():
+        opt.zero_grad(set_to_none=True)
+        ctx = torch.autocast("cpu", torch.bfloat16) if bf16 else contextlib.nullcontext()
+        with ctx:
+            out = net(x.float() / 255.0)
+        loss = torch_sampling_loss(out.float(), tc, ta, tt)
+        loss.backward()
+        opt.step()
+        return loss
+
+    return step
+
+
+def _best(fns: dict, repeats: int) -> dict:
+    """Best wall time of each step function over ``repeats`` rounds, alternated within each
+    round (a load change on the shared machine hits them all), after one warm-up each."""
+    for f in fns.values():
+        f()
+    best = dict.fromkeys(fns, float("inf"))
+    for _ in range(repeats):
+        for k, f in fns.items():
+            t0 = time.perf_counter()
+            f()
+            best[k] = min(best[k], time.perf_counter() - t0)
+    return best
+
+
 def measure(
     px: int,
     batch: int,
@@ -169,68 +230,73 @@ def measure(
     width: float,
     repeats: int,
     seed: int,
-    dtype: str = "float32",
+    precisions=("float32", "bfloat16"),
     conv: str = "auto",
-    torch_bf16: bool = False,
 ) -> dict:
-    """Best step time of each framework over ``repeats`` alternated steps (after a warm-up).
+    """Step times of jaxell and torch at one size, for each precision in ``precisions``.
 
-    ``dtype``/``conv``: jaxell's convolution precision and implementation (``ModelConfig``);
-    ``torch_bf16``: the torch step under ``torch.autocast("cpu", torch.bfloat16)``.
+    jaxell: ``ModelConfig(dtype=..., conv=conv)`` (bfloat16: float32 parameters and
+    accumulation). torch: eager, float32, or bfloat16 under ``torch.autocast``, each in both
+    memory formats (NCHW and ``channels_last``), the faster one reported as torch's time (a
+    user picks the faster). Every step function is timed in the same alternated rounds.
     """
-    import contextlib
-
     import torch
 
-    cfg = ModelConfig(depth=depth, width=width, input_size=px, norm="batch", dtype=dtype,
-                      conv=conv)  # fmt: skip
-    model, step, state = jaxell_step(cfg, seed)
-    net = torch_regressor(cfg)
-    copy_weights(model, net)
-    net.train()
-    opt = torch.optim.Adam(net.parameters(), lr=5e-5)
     x, c, a, t = _batch(px, batch, seed)
     jx = jnp.asarray(x)
     gt = Ellipse.create(c, a, t, dtype=jnp.float32)
     tx_ = torch.from_numpy(np.ascontiguousarray(x.transpose(0, 3, 1, 2)))
-    tc, ta, tt = (torch.from_numpy(np.asarray(v, np.float32)) for v in (c, a, t))
+    tgt = tuple(torch.from_numpy(np.asarray(v, np.float32)) for v in (c, a, t))
+    fns, compile_s = {}, {}
+    for prec in precisions:
+        cfg = ModelConfig(depth=depth, width=width, input_size=px, norm="batch", dtype=prec,
+                          conv=conv)  # fmt: skip
+        model, step, state = jaxell_step(cfg, seed)
+        box = {"state": state}
 
-    def torch_step():
-        opt.zero_grad(set_to_none=True)
-        ctx = torch.autocast("cpu", torch.bfloat16) if torch_bf16 else contextlib.nullcontext()
-        with ctx:
-            out = net(tx_.float() / 255.0)
-        loss = torch_sampling_loss(out.float(), tc, ta, tt)
-        loss.backward()
-        opt.step()
-        return loss
+        def jstep(step=step, box=box):
+            box["state"], loss = step(box["state"], jx, gt)
+            return jax.block_until_ready(loss)
 
-    t0 = time.perf_counter()
-    state, loss = step(state, jx, gt)
-    jax.block_until_ready(loss)
-    compile_s = time.perf_counter() - t0
-    torch_step()
-    tj, tt_ = [], []
-    for _ in range(repeats):
+        for layout in ("nchw", "channels_last"):
+            net = torch_regressor(cfg)
+            copy_weights(model, net)  # before jaxell's first step, which donates its state
+            net.train()
+            opt = torch.optim.Adam(net.parameters(), lr=5e-5)
+            bf16, cl = prec == "bfloat16", layout == "channels_last"
+            fns[f"torch {prec} {layout}"] = _torch_step(net, opt, tx_, tgt, bf16, cl)
         t0 = time.perf_counter()
-        state, loss = step(state, jx, gt)
-        jax.block_until_ready(loss)
-        tj.append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
-        torch_step()
-        tt_.append(time.perf_counter() - t0)
-    j, tr = min(tj), min(tt_)
-    return {
-        "load1": os.getloadavg()[0],
-        "px": px,
-        "batch": batch,
-        "jaxell_img_s": batch / j,
-        "torch_img_s": batch / tr,
-        "ratio": tr / j,
-        "jaxell_step_s": j,
-        "torch_step_s": tr,
-        "jaxell_compile_s": compile_s,
-    }
+        jstep()
+        compile_s[prec] = time.perf_counter() - t0
+        fns[f"jaxell {prec}"] = jstep
+    best = _best(fns, repeats)
+    row = {"load1": os.getloadavg()[0], "px": px, "batch": batch}
+    for prec in precisions:
+        short = {"float32": "f32", "bfloat16": "bf16"}[prec]
+        layouts = {k.split()[-1]: v for k, v in best.items() if k.startswith(f"torch {prec} ")}
+        layout = min(layouts, key=layouts.get)
+        j, tr = best[f"jaxell {prec}"], layouts[layout]
+        row.update({
+            f"jaxell_{short}_img_s": batch / j,
+            f"torch_{short}_img_s": batch / tr,
+            f"torch_{short}_layout": layout,
+            f"torch_{short}_nchw_img_s": batch / layouts["nchw"],
+            f"torch_{short}_channels_last_img_s": batch / layouts["channels_last"],
+            f"ratio_{short}": tr / j,
+            f"jaxell_{short}_compile_s": compile_s[prec],
+        })  # fmt: skip
+    if "jaxell_bf16_img_s" in row and "torch_f32_img_s" in row:
+        # The mixed comparison the previous headline made, kept as a labelled extra.
+        row["ratio_mixed"] = row["jaxell_bf16_img_s"] / row["torch_f32_img_s"]
+    # Keys of earlier versions of this benchmark, now the float32 comparison.
+    if "ratio_f32" in row:
+        row.update({
+            "jaxell_img_s": row["jaxell_f32_img_s"], "torch_img_s": row["torch_f32_img_s"],
+            "ratio": row["ratio_f32"], "jaxell_step_s": batch / row["jaxell_f32_img_s"],
+            "torch_step_s": batch / row["torch_f32_img_s"],
+            "jaxell_compile_s": row["jaxell_f32_compile_s"],
+        })  # fmt: skip
+    return row
 
 
 def main(argv=None) -> dict:
@@ -241,11 +307,9 @@ def main(argv=None) -> dict:
     p.add_argument("--batch", type=int, nargs="+", help="batch per size (default 16, 8, 2)")
     p.add_argument("--depth", type=int, default=19)
     p.add_argument("--width", type=float, default=1.0)
-    p.add_argument("--dtype", choices=("float32", "bfloat16"), default="bfloat16",
-                   help="jaxell's convolution precision (bfloat16, float32 accumulation: the "
-                        "fast CPU path)")  # fmt: skip
+    p.add_argument("--precisions", nargs="+", choices=("float32", "bfloat16"),
+                   default=["float32", "bfloat16"])  # fmt: skip
     p.add_argument("--conv", choices=("auto", "im2col", "xla"), default="auto")
-    p.add_argument("--torch-bf16", action="store_true", help="torch under bfloat16 autocast")
     p.add_argument("--chunk-bytes", type=int,
                    help="bytes of one im2col chunk (jaxell.nn.model._CHUNK_BYTES)")  # fmt: skip
     p.add_argument("--threads", type=int, choices=(1, 2), default=2,
@@ -263,46 +327,39 @@ def main(argv=None) -> dict:
     batches = args.batch or [DEFAULT_BATCH.get(s, 4) for s in args.sizes]
     rows = [
         measure(
-            px,
-            b,
-            args.depth,
-            args.width,
-            args.repeats,
-            args.seed,
-            args.dtype,
-            args.conv,
-            args.torch_bf16,
+            px, b, args.depth, args.width, args.repeats, args.seed, args.precisions, args.conv
         )  # fmt: skip
         for px, b in zip(args.sizes, batches, strict=True)
     ]
-    torch_dtype = "bf16 autocast" if args.torch_bf16 else "f32"
     print(
         f"training step (forward, loss, backward, Adam), VGG-{args.depth} ×{args.width}, "
-        f"jaxell {args.dtype} conv={args.conv} chunks={nn_model._CHUNK_BYTES} B, "
-        f"torch {torch_dtype}; "
-        f"{machine()['processor']}, {len(os.sched_getaffinity(0))} cores, "
-        f"jax {jax.__version__}, "
-        f"torch {torch.__version__}, XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}"
+        f"jaxell conv={args.conv} chunks={nn_model._CHUNK_BYTES} B, torch eager (the faster of "
+        f"NCHW and channels_last); {machine()['processor']}, {len(os.sched_getaffinity(0))} "
+        f"cores, {matrix_features()}; jax {jax.__version__}, torch {torch.__version__}, "
+        f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}"
     )
-    print(
-        table(
-            rows,
-            [
-                ("px", "px", "d"),
-                ("batch", "batch", "d"),
-                ("jaxell_img_s", "jaxell img/s", ".2f"),
-                ("torch_img_s", "torch img/s", ".2f"),
-                ("ratio", "jaxell / torch", ".2f"),
-                ("jaxell_compile_s", "jaxell compile s", ".1f"),
-                ("load1", "load avg (1 min)", ".1f"),
-            ],
-        )
-    )
+    cols = [("px", "px", "d"), ("batch", "batch", "d")]
+    for prec, short in (("float32", "f32"), ("bfloat16", "bf16")):
+        if prec in args.precisions:
+            cols += [
+                (f"jaxell_{short}_img_s", f"jaxell {short} img/s", ".2f"),
+                (f"torch_{short}_img_s", f"torch {short} img/s", ".2f"),
+                (f"torch_{short}_layout", f"torch {short} layout", "s"),
+                (f"ratio_{short}", f"jaxell / torch, {short}", ".2f"),
+            ]
+    print("like for like (the headline; goal ≥ 1.0):")
+    print(table(rows, cols + [("load1", "load avg (1 min)", ".1f")]))
+    if "ratio_mixed" in rows[0]:
+        print("extra, mixed precisions (jaxell bfloat16 against torch float32, as the reference "
+              "trains; not a like-for-like comparison):")  # fmt: skip
+        print(table(rows, cols[:2] + [("ratio_mixed", "jaxell bf16 / torch f32", ".2f")]))
+    comp = [(f"jaxell_{s}_compile_s", f"jaxell {s} compile s", ".1f") for p_, s in
+            (("float32", "f32"), ("bfloat16", "bf16")) if p_ in args.precisions]  # fmt: skip
+    print(table(rows, cols[:1] + comp))
     out = {
-        "depth": args.depth, "width": args.width, "jaxell_dtype": args.dtype, "conv": args.conv,
-        "chunk_bytes": nn_model._CHUNK_BYTES, "torch_bf16": args.torch_bf16,
-        "threads": args.threads, "machine": machine(),
-        "sizes": rows,
+        "depth": args.depth, "width": args.width, "precisions": args.precisions,
+        "conv": args.conv, "chunk_bytes": nn_model._CHUNK_BYTES, "threads": args.threads,
+        "matrix_features": matrix_features(), "machine": machine(), "sizes": rows,
     }  # fmt: skip
     write_json(args.json, out)
     return out
