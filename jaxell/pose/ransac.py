@@ -39,7 +39,6 @@ from jaxell.detections import Detections
 from jaxell.geometry import (
     Ellipse,
     Ellipsoid,
-    det3,
     ellipse_bbox,
     ellipse_from_box,
     ellipse_iou,
@@ -149,26 +148,38 @@ def _pair_table(M: int) -> np.ndarray:
     return np.array(list(itertools.product(range(M), repeat=2)), np.int32).reshape(-1, 2)
 
 
-def _valid_minimal_sets(det_ok, cand, cand_ok):
-    """Every valid P3P minimal set of a frame (NumPy): ``(dets (N, 3), choices (N, 3),
-    objects (N, 3))``, detection triplets in lexicographic order, then candidate choices.
+class _SetIndex(NamedTuple):
+    """The candidate minimal sets of a frame, indexed ``0 … total − 1`` without listing them:
+    detection triplets ``trip (T, 3)`` in lexicographic order, the candidate counts ``n3``
+    of their detections, and where each triplet's sets start. Set ``j`` is a choice of one
+    candidate per detection, in product order (it may repeat an object: ``_decode`` drops
+    those)."""
 
-    Enumerated per triplet over its detections' valid candidates only (``cand_ok[d]`` is a
-    prefix of the row: ``prepare_frame``), not over the ``C(D, 3) · M³`` table: the work is
-    that of the sets that exist."""
-    cand, cand_ok = np.asarray(cand), np.asarray(cand_ok)
-    n_c = np.where(np.asarray(det_ok), cand_ok.sum(1), 0)
-    trip = _triplets(len(cand))
-    n3 = n_c[trip]  # (T, 3)
+    trip: np.ndarray
+    n3: np.ndarray
+    start: np.ndarray
+    total: int
+
+
+def _set_index(det_ok, cand_ok) -> _SetIndex:
+    # cand_ok[d] is a prefix of its row (prepare_frame): detection d has n_c[d] candidates.
+    n_c = np.where(np.asarray(det_ok), np.asarray(cand_ok).sum(1), 0)
+    trip = _triplets(len(n_c))
+    n3 = n_c[trip]
     count = n3.prod(1)
     keep = count > 0
     trip, n3, count = trip[keep], n3[keep], count[keep]
-    which = np.repeat(np.arange(len(trip)), count)
-    j = np.arange(int(count.sum())) - np.repeat(np.cumsum(count) - count, count)
-    nb, nc = n3[which, 1], n3[which, 2]
-    choices = np.stack([j // (nb * nc), (j // nc) % nb, j % nc], -1).astype(np.int32)
-    dets = trip[which]
-    objs = cand[dets, choices]
+    return _SetIndex(trip, n3, np.cumsum(count) - count, int(count.sum()))
+
+
+def _decode(index: _SetIndex, j: np.ndarray, cand):
+    """Sets ``j`` of ``index`` with three distinct objects: ``(dets, choices, objects)``."""
+    w = np.searchsorted(index.start, j, side="right") - 1
+    local = j - index.start[w]
+    nb, nc = index.n3[w, 1], index.n3[w, 2]
+    choices = np.stack([local // (nb * nc), (local // nc) % nb, local % nc], -1).astype(np.int32)
+    dets = index.trip[w]
+    objs = np.asarray(cand)[dets, choices]
     distinct = (objs[:, 0] != objs[:, 1]) & (objs[:, 0] != objs[:, 2]) & (objs[:, 1] != objs[:, 2])
     return dets[distinct], choices[distinct], objs[distinct]
 
@@ -185,17 +196,31 @@ def _bucket(n: int, budget: int) -> int:
 def select_hypotheses(det_ok, cand, cand_ok, budget: int, seed: int = 0, size: int | None = None):
     """The P3P minimal sets of a frame (host-side NumPy) and how many valid ones exist.
 
-    All valid sets when at most ``budget`` exist, else a uniform random subset of ``budget``
-    of them (``numpy.random.default_rng(seed)``: the same frame gets the same subset in
+    A set is a detection triplet and one candidate object per detection, three distinct
+    objects. All of them when at most ``budget`` exist, else a uniform random subset of
+    ``budget`` (``numpy.random.default_rng(seed)``: the same frame gets the same subset in
     ``localize`` and ``localize_batch``), padded to ``size`` rows (default ``_bucket``) with
-    ``ok = False``. Returns ``(Hypotheses, n_valid)``; the benchmarks' peers solve the same
-    sets.
+    ``ok = False``. Returns ``(Hypotheses, n_valid)``; ``n_valid`` is exact up to twice the
+    budget and ``≥ budget`` above (the subset is then drawn among the sets' indices and only
+    those are built: enumerating 14,000 sets took longer than solving 1,024). The benchmarks'
+    peers solve the same sets.
     """
-    dets, choices, objs = _valid_minimal_sets(det_ok, cand, cand_ok)
-    n_valid = len(dets)
-    if n_valid > budget:
-        pick = np.sort(np.random.default_rng(seed).choice(n_valid, budget, replace=False))
-        dets, choices, objs = dets[pick], choices[pick], objs[pick]
+    index = _set_index(det_ok, cand_ok)
+    rng = np.random.default_rng(seed)
+    sample = None
+    if index.total > 2 * budget:
+        # Rejection sampling: a uniform sample of all indices, repeats of an object dropped.
+        draw = rng.choice(index.total, min(index.total, budget + budget // 4 + 16), replace=False)
+        sample = _decode(index, draw, cand)
+        if len(sample[0]) >= budget:
+            dets, choices, objs = (x[:budget] for x in sample)
+            n_valid = max(budget, int(len(sample[0]) / len(draw) * index.total))
+    if sample is None or len(sample[0]) < budget:
+        dets, choices, objs = _decode(index, np.arange(index.total), cand)
+        n_valid = len(dets)
+        if n_valid > budget:
+            pick = np.sort(rng.choice(n_valid, budget, replace=False))
+            dets, choices, objs = dets[pick], choices[pick], objs[pick]
     size = _bucket(len(dets), budget) if size is None else size
     pad = lambda x: np.concatenate([x, np.zeros((size - len(x), 3), np.int32)])
     ok = np.arange(size) < len(dets)
@@ -203,8 +228,9 @@ def select_hypotheses(det_ok, cand, cand_ok, budget: int, seed: int = 0, size: i
 
 
 def count_hypotheses(det_ok, cand, cand_ok) -> int:
-    """Number of valid P3P minimal sets of a frame (host-side, NumPy)."""
-    return len(_valid_minimal_sets(det_ok, cand, cand_ok)[0])
+    """Number of valid P3P minimal sets of a frame (host-side, NumPy; every set is built)."""
+    index = _set_index(det_ok, cand_ok)
+    return len(_decode(index, np.arange(index.total), cand)[0])
 
 
 # ----------------------------------------------------------------------------- kernels
@@ -240,22 +266,30 @@ def _projected_gaussians(R, t, q: Ellipsoid, K):
 
     ``gaussian_from_factors`` written elementwise, poses on the minor axis: ``S = (K R) R_e
     diag(axes)``, ``g = (K R) c + K t``, then the dual conic centred on the image of the centre.
-    XLA fuses it into a few vectorised loops; the batched 3×3 form, and the pose-major layout
-    whose candidate gather reads scattered elements, were slower.
+    XLA fuses it into a few vectorised loops; the batched 3×3 form, the pose-major layout
+    (whose candidate gather reads scattered elements) and building ``K R`` with an einsum (a
+    transposing dot) were slower.
     """
-    KR = jnp.einsum("ij,pjk->ikp", K, R)  # (3, 3, P)
-    Kt = jnp.einsum("ij,pj->ip", K, t)  # (3, P)
+    r = [[R[None, :, j, k] for k in range(3)] for j in range(3)]  # (1, P)
+    m = [[K[i, 0] * r[0][k] + K[i, 1] * r[1][k] + K[i, 2] * r[2][k] for k in range(3)]
+         for i in range(3)]  # fmt: skip
+    Kt = [K[i, 0] * t[None, :, 0] + K[i, 1] * t[None, :, 1] + K[i, 2] * t[None, :, 2]
+          for i in range(3)]  # fmt: skip
     L = q.rotation * q.axes[:, None, :]  # (O, 3, 3)
-    m = [[KR[i, k][None, :] for k in range(3)] for i in range(3)]  # (1, P)
     Lx = [[L[:, k, j][:, None] for j in range(3)] for k in range(3)]  # (O, 1)
     cx = [q.center[:, k][:, None] for k in range(3)]
     S = [
         [m[i][0] * Lx[0][j] + m[i][1] * Lx[1][j] + m[i][2] * Lx[2][j] for j in range(3)]
         for i in range(3)
     ]
-    g = [m[i][0] * cx[0] + m[i][1] * cx[1] + m[i][2] * cx[2] + Kt[i][None, :] for i in range(3)]
+    g = [m[i][0] * cx[0] + m[i][1] * cx[1] + m[i][2] * cx[2] + Kt[i] for i in range(3)]
+    det_m = (
+        m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
+        - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+        + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
+    )
     gz = g[2]
-    front = gz * jnp.sign(det3(jnp.moveaxis(KR, -1, 0)))[None, :] > 0
+    front = gz * jnp.sign(det_m) > 0
     gzs = jnp.where(gz != 0, gz, 1.0)
     mx, my = g[0] / gzs, g[1] / gzs
     n0 = [S[0][j] - mx * S[2][j] for j in range(3)]
@@ -698,12 +732,14 @@ def localize_batch(
     prepared = [prepare_frame(d, scene, dtype, Dp) for d in frames]
     if any(p.det_ok.sum() < 3 for p in prepared):
         raise ValueError("localize_batch: every frame needs >= 3 usable detections (use localize)")
-    counts = [count_hypotheses(p.det_ok, p.cand, p.cand_ok) for p in prepared]
-    size = _bucket(max(counts), config.budget)
-    hyps = [
-        select_hypotheses(p.det_ok, p.cand, p.cand_ok, config.budget, config.seed, size)[0]
+    # An upper bound on each frame's sets sizes the batch (the padding is cheap: P3P only).
+    totals = [_set_index(p.det_ok, p.cand_ok).total for p in prepared]
+    size = _bucket(max(totals), config.budget)
+    picked = [
+        select_hypotheses(p.det_ok, p.cand, p.cand_ok, config.budget, config.seed, size)
         for p in prepared
     ]
+    hyps, counts = [h for h, _ in picked], [n for _, n in picked]
     stack = lambda items: jax.tree.map(lambda *xs: np.stack(xs), *items)
     args = (stack(prepared), stack(hyps))
     if sharding is not None:

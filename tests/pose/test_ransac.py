@@ -1,6 +1,7 @@
 """Localisation: each solver path on noise-free frames, robustness, degenerate frames."""
 
 import dataclasses
+import itertools
 import os
 import subprocess
 import sys
@@ -107,6 +108,41 @@ def test_p1e_path_with_known_orientation(world):
     assert res.inliers[0] == scene.object_ids[keep[0]]
     no_orientation = localize(det, scene, K, config=CFG)
     assert not no_orientation.ok and "orientation" in no_orientation.reason
+
+
+def test_minimal_sets_are_the_valid_triplets_and_choices():
+    """``select_hypotheses`` against brute force over every triplet and candidate choice: all
+    sets when they fit the budget, else a seeded subset of distinct valid ones."""
+    from jaxell.pose import ransac
+
+    rng = np.random.default_rng(4)
+    D, M = 9, 3
+    n_c = rng.integers(0, M + 1, D)
+    cand = np.zeros((D, M), np.int32)
+    for d in range(D):  # candidates of repeated categories share objects
+        cand[d] = rng.choice(6, M, replace=False)
+    cand_ok = np.arange(M)[None] < n_c[:, None]
+    det_ok = n_c > 0
+    brute = {
+        (tuple(t), c)
+        for t in itertools.combinations(range(D), 3)
+        for c in itertools.product(range(M), repeat=3)
+        if all(cand_ok[t[i], c[i]] for i in range(3))
+        and len({cand[t[i], c[i]] for i in range(3)}) == 3
+    }
+    hyp, n = ransac.select_hypotheses(det_ok, cand, cand_ok, budget=len(brute) + 5)
+    got = {(tuple(d), tuple(c)) for d, c in zip(hyp.dets[hyp.ok], hyp.choices[hyp.ok], strict=True)}
+    assert n == len(brute) == hyp.ok.sum() and got == brute
+    np.testing.assert_array_equal(hyp.objects[hyp.ok], cand[hyp.dets, hyp.choices][hyp.ok])
+    assert n == ransac.count_hypotheses(det_ok, cand, cand_ok)
+    for budget in (len(brute) // 2, len(brute) // 5):  # enumerated, then sampled by index
+        sub, n_sub = ransac.select_hypotheses(det_ok, cand, cand_ok, budget, seed=3)
+        rows = {
+            (tuple(d), tuple(c)) for d, c in zip(sub.dets[sub.ok], sub.choices[sub.ok], strict=True)
+        }
+        assert sub.ok.sum() == budget == len(rows) and rows <= brute and n_sub >= budget
+        again, _ = ransac.select_hypotheses(det_ok, cand, cand_ok, budget, seed=3)
+        np.testing.assert_array_equal(again.dets, sub.dets)
 
 
 def test_kernels_make_no_lapack_call(world):
