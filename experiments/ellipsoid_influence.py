@@ -309,4 +309,7 @@ def _report(r, args) -> str:
 
 
 if __name__ == "__main__":
+    from jaxell.cache import enable_compilation_cache
+
+    enable_compilation_cache()  # compiled programs reused by the next run (jaxell.cache)
     main()

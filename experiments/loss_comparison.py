@@ -170,4 +170,7 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
+    from jaxell.cache import enable_compilation_cache
+
+    enable_compilation_cache()  # compiled programs reused by the next run (jaxell.cache)
     main()

@@ -657,4 +657,7 @@ def _report(r: dict, args) -> str:
 
 
 if __name__ == "__main__":
+    from jaxell.cache import enable_compilation_cache
+
+    enable_compilation_cache()  # compiled programs reused by the next run (jaxell.cache)
     main()

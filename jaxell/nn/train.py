@@ -667,4 +667,7 @@ def main(argv=None) -> TrainResult:
 
 
 if __name__ == "__main__":
+    from jaxell.cache import enable_compilation_cache
+
+    enable_compilation_cache()  # compiled programs reused by the next run (jaxell.cache)
     main()

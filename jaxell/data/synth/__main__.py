@@ -47,4 +47,7 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
+    from jaxell.cache import enable_compilation_cache
+
+    enable_compilation_cache()  # compiled programs reused by the next run (jaxell.cache)
     raise SystemExit(main())
