@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import time
 from collections.abc import Callable
@@ -49,7 +50,15 @@ def machine() -> dict:
         "processor": platform.processor() or platform.machine(),
         "jax": jax.__version__,
         "devices": [str(d) for d in jax.devices()],
+        "load_average": os.getloadavg(),
     }
+
+
+def load() -> str:
+    """The load average, for a benchmark's header: ratios measured side by side hold under
+    moderate load, absolute times do not."""
+    one, five, _ = os.getloadavg()
+    return f"load average {one:.1f} (1 min), {five:.1f} (5 min)"
 
 
 def table(rows: list[dict], columns: list[tuple[str, str, str]]) -> str:

@@ -3,8 +3,10 @@
     python -m benchmarks.p3p [--problems 100000] [--json PATH]
 
 Reported, in one run on the same ``--problems`` problems (``jaxell.testing.p3p_problems``):
-jaxell's jitted ``p3p`` in float64 and float32 at batch sizes 10³–10⁶ (µs per problem, compile
-time separate; 10⁶ reuses the problems ten times), ``poselib.p3p`` and ``cv2.solveP3P`` called per
+jaxell's jitted ``p3p`` in float64 and float32 at batch sizes 1024 (the most minimal sets
+``jaxell.pose.localize`` solves per frame, its default budget: the batch that matters to the
+RANSAC) and 10⁴–10⁶ (µs per problem, compile time separate; 10⁶ reuses the problems ten
+times), the best batch and batch 1024 side by side, ``poselib.p3p`` and ``cv2.solveP3P`` called per
 problem from Python, and PoseLib's native cost per RANSAC iteration: ``estimate_absolute_pose``
 on 3 points with ``min_iterations = max_iterations`` (P3P plus a 3-point score, all in C++: the
 native floor). Also the fraction of problems whose true pose is among the valid solutions
@@ -26,9 +28,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks._common import best_time, machine, parser, table, write_json
+from benchmarks._common import best_time, load, machine, parser, table, write_json
 from jaxell.pose import p3p
 from jaxell.testing import p3p_problems
+
+#: The most minimal sets one frame's RANSAC solves (``LocalizeConfig.budget``'s default).
+RANSAC_BATCH = 1024
 
 # The solver's module, for its stages (``jaxell.pose.p3p`` is also the function's name).
 _solver = importlib.import_module("jaxell.pose.p3p")
@@ -93,11 +98,11 @@ def main(argv=None) -> dict:
     y, X, R_true, t_true = p3p_problems(rng, args.problems)
 
     rows = []
-    best = {}
+    best, at_ransac = {}, {}
     for dtype in (jnp.float64, jnp.float32):
         name = jnp.dtype(dtype).name
         acc = None
-        for batch in (1_000, 10_000, 100_000, 1_000_000):
+        for batch in (RANSAC_BATCH, 10_000, 100_000, 1_000_000):
             reps = -(-batch // args.problems)
             yb = jnp.asarray(np.tile(y, (reps, 1, 1))[:batch], dtype)
             Xb = jnp.asarray(np.tile(X, (reps, 1, 1))[:batch], dtype)
@@ -119,6 +124,8 @@ def main(argv=None) -> dict:
                 }
             )
             best[name] = min(best.get(name, np.inf), us)
+            if batch == RANSAC_BATCH:
+                at_ransac[name] = us
 
     import cv2
     import poselib
@@ -175,7 +182,10 @@ def main(argv=None) -> dict:
 
     for r in rows:
         r["ratio_native_over_this"] = native / r["us_per_problem"]
-    print(f"P3P on {args.problems} problems; {machine()['processor']}, jax {jax.__version__}")
+    print(
+        f"P3P on {args.problems} problems; {machine()['processor']}, jax {jax.__version__}; "
+        f"{load()}"
+    )
     print(
         table(
             rows,
@@ -192,6 +202,9 @@ def main(argv=None) -> dict:
     out = {
         "jaxell_f64_us": best["float64"],
         "jaxell_f32_us": best["float32"],
+        "jaxell_f64_us_at_1024": at_ransac["float64"],
+        "jaxell_f32_us_at_1024": at_ransac["float32"],
+        "ratio_native_over_jaxell_f64_at_1024": native / at_ransac["float64"],
         "poselib_native_us": native,
         "poselib_python_us": poselib_py,
         "opencv_python_us": opencv_py,
@@ -203,6 +216,12 @@ def main(argv=None) -> dict:
     print(
         f"jaxell float64 best: {best['float64']:.3f} µs/problem; PoseLib native "
         f"{native:.3f} µs/iteration; ratio native/jaxell = {ratio:.2f}"
+    )
+    print(
+        f"at batch {RANSAC_BATCH} (a frame's RANSAC): jaxell float64 "
+        f"{at_ransac['float64']:.3f} µs/problem, float32 {at_ransac['float32']:.3f}; "
+        f"ratio native/jaxell float64 = {native / at_ransac['float64']:.2f}, float32 "
+        f"{native / at_ransac['float32']:.2f}"
     )
     if args.stages:
         stages = stage_costs(y[:10_000], X[:10_000], args.repeats)
