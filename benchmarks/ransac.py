@@ -169,11 +169,15 @@ def fair_localize(E, det_ok, cand, cand_ok, scene_np, K, hypotheses, top_k, dtyp
             minimal.append(o3[i])
     if not Rt:
         return np.inf, None, None, None
-    Rt = np.asarray(Rt, dtype)
-    R, t, minimal = Rt[:, :, :3], Rt[:, :, 3], np.asarray(minimal)
+    Rt, minimal = np.asarray(Rt, dtype), np.asarray(minimal)
+    finite = np.isfinite(Rt).all((1, 2))
+    R, t, minimal = Rt[finite, :, :3], Rt[finite, :, 3], minimal[finite]
+    if not len(R):
+        return np.inf, None, None, None
     K_, cen, ax, rot = (np.asarray(x, dtype) for x in (K, centers, axes, rots))
     # Pre-score: each detection's best candidate by Bhattacharyya coefficient.
-    mean, sig, vis = _np_gaussians(R, t, cen, ax, rot, K_)
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):  # masked below
+        mean, sig, vis = _np_gaussians(R, t, cen, ax, rot, K_)
     valid = det_ok[:, None] & cand_ok  # (D, M)
     e_c = E.center.astype(dtype)
     cth, sth = np.cos(E.angle).astype(dtype), np.sin(E.angle).astype(dtype)
@@ -185,7 +189,8 @@ def fair_localize(E, det_ok, cand, cand_ok, scene_np, K, hypotheses, top_k, dtyp
         ],
         -2,
     )  # (D, M, 2, 2)
-    bc = _np_bhattacharyya_coefficient(mean[:, cand], sig[:, cand], e_c, e_s)
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        bc = _np_bhattacharyya_coefficient(mean[:, cand], sig[:, cand], e_c, e_s)
     bc = np.where(valid & vis[:, cand], bc, 0.0)
     n_det = det_ok.sum()
     cost = n_det - bc.max(-1).sum(-1)
