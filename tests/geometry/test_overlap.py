@@ -11,6 +11,11 @@ from jaxell.geometry import (
     ellipse_intersection_area,
     ellipse_iou,
     gaussian_wasserstein,
+    shape_matrix,
+)
+from jaxell.geometry.overlap import (
+    bhattacharyya_coefficient_components,
+    bhattacharyya_components,
 )
 from jaxell.testing import PAIR_KINDS, ellipse_pairs, polygon_iou
 from tests.geometry._helpers import random_ellipse
@@ -44,13 +49,26 @@ def test_iou_matches_polygon_oracle(oracle_cases, dtype, kind):
 
 
 def test_iou_properties(rng, dtype):
+    """Bounds, symmetry, identity and similarity invariance, on pairs that all overlap: the
+    centre of ``e2`` lies inside ``e1`` (at up to 0.9 of its radius in a random direction), so
+    the intersection holds a disc around it and a zero IoU would be a bug."""
     e1 = random_ellipse(rng, (200,), dtype, hi=60)
-    c = np.asarray(e1.center) + rng.normal(0, 30, (200, 2))
+    u = rng.normal(size=(200, 2))
+    u *= rng.uniform(0.0, 0.9, (200, 1)) / np.linalg.norm(u, axis=1, keepdims=True)
+    th1 = np.asarray(e1.angle, np.float64)
+    rot1 = np.stack([np.cos(th1), -np.sin(th1), np.sin(th1), np.cos(th1)], -1).reshape(-1, 2, 2)
+    c = np.asarray(e1.center, np.float64) + np.einsum(
+        "nij,nj->ni", rot1, np.asarray(e1.axes, np.float64) * u
+    )
     e2 = Ellipse.create(
         c, random_ellipse(rng, (200,), dtype, hi=60).axes, rng.uniform(-3, 3, 200), dtype=dtype
     )
+    as_np = lambda e: tuple(np.asarray(x, np.float64) for x in (e.center, e.axes, e.angle))
+    ref = polygon_iou(as_np(e1), as_np(e2), vertices=2000)
+    assert ref.min() > 0  # the construction: every pair overlaps
     iou = np.asarray(_iou(e1, e2))
-    assert np.all((iou >= 0) & (iou <= 1))
+    assert np.all((iou > 0) & (iou <= 1))
+    np.testing.assert_allclose(iou, ref, atol=1e-3)
     np.testing.assert_allclose(_iou(e2, e1), iou, atol=1e-4 if dtype == np.float32 else 1e-12)
     np.testing.assert_allclose(_iou(e1, e1), 1.0, atol=1e-6)
     # Invariance under a common similarity (rotation, scale, translation, reflection-free).
@@ -127,6 +145,15 @@ def test_surrogates_against_their_textbook_formulas(rng, dtype):
         np.testing.assert_allclose(bh[i], db, rtol=rtol)
     np.testing.assert_allclose(gaussian_wasserstein(e1, e1), 0.0, atol=1e-3)
     np.testing.assert_allclose(bhattacharyya(e1, e1), 0.0, atol=1e-5)
+    # The component forms (the RANSAC pre-score's): the same distance, and its coefficient.
+    S1, S2 = np.asarray(shape_matrix(e1)), np.asarray(shape_matrix(e2))
+    d = np.asarray(e1.center) - np.asarray(e2.center)
+    parts = lambda S: (S[:, 0, 0], S[:, 0, 1], S[:, 1, 1])
+    rtol = 1e-9 if dtype == np.float64 else 1e-3
+    comp = bhattacharyya_components(d[:, 0], d[:, 1], parts(S1), parts(S2))
+    np.testing.assert_allclose(comp, bh, rtol=rtol)
+    coef = bhattacharyya_coefficient_components(d[:, 0], d[:, 1], parts(S1), parts(S2))
+    np.testing.assert_allclose(coef, np.exp(-bh), rtol=rtol, atol=1e-30)
 
 
 def test_validation():

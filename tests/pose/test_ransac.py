@@ -1,5 +1,7 @@
 """Localisation: each solver path on noise-free frames, robustness, degenerate frames."""
 
+import dataclasses
+import itertools
 import os
 import subprocess
 import sys
@@ -108,6 +110,41 @@ def test_p1e_path_with_known_orientation(world):
     assert not no_orientation.ok and "orientation" in no_orientation.reason
 
 
+def test_minimal_sets_are_the_valid_triplets_and_choices():
+    """``select_hypotheses`` against brute force over every triplet and candidate choice: all
+    sets when they fit the budget, else a seeded subset of distinct valid ones."""
+    from jaxell.pose import ransac
+
+    rng = np.random.default_rng(4)
+    D, M = 9, 3
+    n_c = rng.integers(0, M + 1, D)
+    cand = np.zeros((D, M), np.int32)
+    for d in range(D):  # candidates of repeated categories share objects
+        cand[d] = rng.choice(6, M, replace=False)
+    cand_ok = np.arange(M)[None] < n_c[:, None]
+    det_ok = n_c > 0
+    brute = {
+        (tuple(t), c)
+        for t in itertools.combinations(range(D), 3)
+        for c in itertools.product(range(M), repeat=3)
+        if all(cand_ok[t[i], c[i]] for i in range(3))
+        and len({cand[t[i], c[i]] for i in range(3)}) == 3
+    }
+    hyp, n = ransac.select_hypotheses(det_ok, cand, cand_ok, budget=len(brute) + 5)
+    got = {(tuple(d), tuple(c)) for d, c in zip(hyp.dets[hyp.ok], hyp.choices[hyp.ok], strict=True)}
+    assert n == len(brute) == hyp.ok.sum() and got == brute
+    np.testing.assert_array_equal(hyp.objects[hyp.ok], cand[hyp.dets, hyp.choices][hyp.ok])
+    assert n == ransac.count_hypotheses(det_ok, cand, cand_ok)
+    for budget in (len(brute) // 2, len(brute) // 5):  # enumerated, then sampled by index
+        sub, n_sub = ransac.select_hypotheses(det_ok, cand, cand_ok, budget, seed=3)
+        rows = {
+            (tuple(d), tuple(c)) for d, c in zip(sub.dets[sub.ok], sub.choices[sub.ok], strict=True)
+        }
+        assert sub.ok.sum() == budget == len(rows) and rows <= brute and n_sub >= budget
+        again, _ = ransac.select_hypotheses(det_ok, cand, cand_ok, budget, seed=3)
+        np.testing.assert_array_equal(again.dets, sub.dets)
+
+
 def test_kernels_make_no_lapack_call(world):
     """Every solver's RANSAC kernel is free of LAPACK calls (``jaxell.hlo``: several in one
     XLA:CPU program can deadlock it; a jitted P2E had 115 and hung CI). Traced, not run."""
@@ -121,15 +158,19 @@ def test_kernels_make_no_lapack_call(world):
     dt = np.float64
     q, Kj = ransac._scene_arrays(scene, dt), jnp.asarray(K, dt)
     extra = {
-        "p3p": jax.random.key(0),
+        "p3p": None,
         "p2e": jnp.asarray(scene.up, dt),
         "p1e": jnp.asarray(f["R"], dt),
     }
     for solver, extra_arg in extra.items():
-        frame = ransac.prepare_frame(f["detections"], scene, dt, 4)
-        kernel = ransac._compiled(solver, CFG.budget, CFG.top_k, CFG.prescore, False)
-        text = kernel.lower(*jax.tree.map(jnp.asarray, frame), q, Kj, extra_arg).as_text()
-        assert "lapack" not in text, solver
+        frame = jax.tree.map(jnp.asarray, ransac.prepare_frame(f["detections"], scene, dt, 4))
+        kernel = ransac._compiled(solver, CFG.top_k, CFG.prescore, False)
+        if solver == "p3p":
+            hyp, _ = ransac.select_hypotheses(frame.det_ok, frame.cand, frame.cand_ok, CFG.budget)
+            args = (frame, jax.tree.map(jnp.asarray, hyp), q, Kj)
+        else:
+            args = (frame, q, Kj, extra_arg)
+        assert "lapack" not in kernel.lower(*args).as_text(), solver
 
 
 def test_robust_to_false_positives_and_repeated_categories():
@@ -155,25 +196,58 @@ def test_degenerate_frames_report_reasons(world):
     unknown = Detections([[10, 10, 50, 50]] * 3, [99, 99, 99], [1, 1, 1])
     r = localize(unknown, scene, K, config=CFG)
     assert not r.ok and "same-category" in r.reason
-    # A scene entirely behind the camera: every hypothesis is rejected inside the jitted kernel.
-    f = frames[0]
-    flipped = SceneModel(
-        Ellipsoid(
-            2 * (-np.asarray(f["R"]).T @ np.asarray(f["t"])) - np.asarray(scene.ellipsoids.center),
-            scene.ellipsoids.axes,
-            scene.ellipsoids.rotation,
-        ),
-        scene.category_ids,
-        scene.object_ids,
-        scene.category_id_to_label,
-        scene.up,
-    )
-    r = localize(f["detections"], flipped, K, config=CFG)
-    assert isinstance(r.ok, bool)
-    if not r.ok:
-        assert r.reason
     with pytest.raises(ValueError, match="K must be"):
-        localize(f["detections"], scene, np.eye(2), config=CFG)
+        localize(frames[0]["detections"], scene, np.eye(2), config=CFG)
+
+
+def _giant_scene(semi_axis_m):
+    """Three objects of three categories, 1.2–1.9 m apart, spheres of radius ``semi_axis_m``."""
+    centers = np.array([[0.0, 0, 0], [1.5, 0, 0], [0, 1.2, 0.5]])
+    q = Ellipsoid(centers, np.full((3, 3), semi_axis_m), np.broadcast_to(np.eye(3), (3, 3, 3)))
+    return SceneModel(q, np.arange(3), np.arange(3) + 10, {0: "a", 1: "b", 2: "c"}, None)
+
+
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+def test_objects_that_cannot_be_in_front_are_rejected(dtype):
+    """Every pose of the only minimal set puts the camera inside all three ellipsoids (P3P puts
+    it within 5 m of their centres, checked with PoseLib; their radius is 50 m), so no object
+    lies in front of the camera and the kernel must reject every hypothesis. The same frame
+    with 30 cm objects is localised (the control)."""
+    import poselib
+
+    centers = np.array([[220.0, 200], [420, 230], [300, 330]])
+    ell = Ellipse.create(centers[:, None], np.full((3, 1, 2), 40.0), np.zeros((3, 1)))
+    det = Detections(np.asarray(ellipse_bbox(ell))[:, 0], [0, 1, 2], [1, 1, 1], ell)
+    rays = np.concatenate([centers, np.ones((3, 1))], 1) @ np.linalg.inv(K).T
+    X = np.asarray(_giant_scene(1.0).ellipsoids.center)
+    poses = poselib.p3p(rays / np.linalg.norm(rays, axis=1, keepdims=True), X)
+    assert poses
+    for p in poses:
+        assert np.linalg.norm(-p.R.T @ p.t - X, axis=1).max() < 5.0
+    cfg = LocalizeConfig(dtype=dtype)
+    r = localize(det, _giant_scene(50.0), K, config=cfg)
+    assert not r.ok and "in front of the camera" in r.reason
+    assert r.n_hypotheses == 1 and (r.inliers == -1).all()
+    control = localize(det, _giant_scene(0.3), K, config=cfg)
+    assert control.ok and control.n_hypotheses == 1
+
+
+def test_prescore_ranks_like_exhaustive_scoring():
+    """The Bhattacharyya pre-score only chooses which poses get the exact IoU; on frames with
+    1–2 px noise (no false positives) the association it leads to is the one exhaustive exact
+    scoring (``prescore=False``) finds, and so is the pose."""
+    arrays, frames = localization_frames(
+        np.random.default_rng(23), 6, 3, noise_px=(1.0, 2.0), false_positives=(0, 0)
+    )
+    scene = scene_model(arrays)
+    for f in frames:
+        fast = localize(f["detections"], scene, K, config=CFG)
+        full = localize(f["detections"], scene, K, config=dataclasses.replace(CFG, prescore=False))
+        assert fast.ok and full.ok
+        np.testing.assert_array_equal(fast.inliers, full.inliers)
+        np.testing.assert_array_equal(fast.inliers, scene.object_ids[f["truth"]])
+        assert float(rotation_error_deg(fast.R, full.R)) < 1e-6
+        assert fast.score == pytest.approx(full.score, abs=1e-9)
 
 
 def test_batch_equals_frame_by_frame(world):
