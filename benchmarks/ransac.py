@@ -41,28 +41,26 @@ import poselib
 import shapely
 
 from benchmarks._common import machine, parser, table, write_json
+from jaxell.data.scene import SceneModel
 from jaxell.geometry import Ellipsoid, ellipsoid_to_dual
 from jaxell.metrics import position_error, rotation_error_deg
 from jaxell.pose.ransac import (
     LocalizeConfig,
-    _pad_to,
     localize,
     localize_batch,
+    padded_count,
     prepare_frame,
     select_hypotheses,
 )
 from jaxell.testing import CAMERA_K, localization_frames
 
 
-class _Scene:
-    """The fields of ``SceneModel`` that localisation reads."""
-
-    def __init__(self, centers, axes, rots, cats):
-        self.ellipsoids = Ellipsoid(centers, axes, rots)
-        self.category_ids = cats
-        self.object_ids = np.arange(len(cats))
-        self.category_id_to_label = {}
-        self.up = np.array([0.0, 0.0, 1.0])
+def _Scene(centers, axes, rots, cats) -> SceneModel:
+    """A scene model of the generated ellipsoids, object ids 0…n−1, up = +z."""
+    labels = {int(c): str(int(c)) for c in np.unique(cats)}
+    return SceneModel(
+        Ellipsoid(centers, axes, rots), cats, np.arange(len(cats)), labels, np.array([0, 0, 1.0])
+    )
 
 
 # ----------------------------------------------------------------------------- the fair peer (b)
@@ -306,7 +304,7 @@ def loop_localize(E, det_ok, cand, cand_ok, duals, centers, K, hypotheses):
 
 def _peer_inputs(det, scene, config):
     """A frame's inputs for the peers (float64 NumPy) and jaxell's minimal sets for it."""
-    E, det_ok, cand, cand_ok = prepare_frame(det, scene, np.float64, _pad_to(len(det), 3))
+    E, det_ok, cand, cand_ok = prepare_frame(det, scene, np.float64, padded_count(len(det), 3))
     hyp, _ = select_hypotheses(det_ok, cand, cand_ok, config.budget, config.seed)
     hyps = (hyp.dets[hyp.ok], hyp.choices[hyp.ok], hyp.objects[hyp.ok])
     return E, det_ok, cand, cand_ok, hyps

@@ -1,18 +1,17 @@
-"""Shared by the loss experiments (``embedding_ablation``, ``loss_comparison``): one object's
-regressor data, a training run under a given loss and its evaluation on the test crops.
+"""The command line and report shared by the loss experiments (``embedding_ablation``,
+``loss_comparison``): their arguments, one training run under a given loss (a "unit") scored
+on the test crops, and table cells.
 
-Per object, as in ``experiments.linemod_position``: the frames are split ~50/50 into train and
-test (seeded), the ellipsoid is reconstructed from the boxes of 3 well-spread training views,
-every image is labelled by projecting it, a sixth of the training images validates (best
-checkpoint). The test score is the exact IoU between the ellipse the best checkpoint predicts
-from the (unaugmented) test crop and the projected ellipsoid, in crop coordinates: IoU is
-invariant to the crop's similarity transform, so it is the image IoU.
+The data and the scoring are the library's: ``jaxell.pipeline.regressor_data`` (per object, as
+in ``experiments.linemod_position``: a seeded 50/50 split, the ellipsoid from the boxes of 3
+well-spread training views, labels by projection, a sixth of the training images validating)
+and ``jaxell.pipeline.crop_ious`` (the exact IoU of the best checkpoint's ellipse on the
+unaugmented test crop with the projected ellipsoid).
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import time
 from pathlib import Path
@@ -67,110 +66,54 @@ def check_arguments(p: argparse.ArgumentParser, args) -> None:
 
 
 def train_config(args, **over):
-    """The preset with the experiment's epochs (lr halvings scaled) and seed, then ``over``."""
-    from jaxell.nn.train import TRAIN_PRESETS
+    """The preset at the experiment's epochs (default ``DEFAULT_CPU_EPOCHS`` with ``cpu``) and
+    seed, then ``over`` (``model={...}`` replaces network fields)."""
+    from jaxell.nn.train import TRAIN_PRESETS, training_config
 
-    cfg = TRAIN_PRESETS[args.preset]
-    epochs = args.epochs or (DEFAULT_CPU_EPOCHS if args.preset == "cpu" else cfg.epochs)
-    halve = cfg.lr_halve_at
-    if halve is not None and epochs != cfg.epochs:
-        halve = (halve,) if isinstance(halve, int) else halve
-        halve = tuple(sorted({max(1, round(h * epochs / cfg.epochs)) for h in halve}))
-    eval_every = min(cfg.eval_every, epochs)
-    cfg = dataclasses.replace(
-        cfg,
-        epochs=epochs,
-        lr_halve_at=halve,
-        eval_every=eval_every,
-        checkpoint_every=min(cfg.checkpoint_every, epochs),
-        seed=args.seed,
-    )
-    model = over.pop("model", None)
-    if model:
-        cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, **model))
-    return dataclasses.replace(cfg, **over)
+    epochs = args.epochs or (DEFAULT_CPU_EPOCHS if args.preset == "cpu" else None)
+    epochs = epochs or TRAIN_PRESETS[args.preset].epochs
+    return training_config(args.preset, epochs=epochs, seed=args.seed, **over)
 
 
 def dataset_root(args) -> tuple[Path, list[tuple[int, str]]]:
     """The data root (generated when synthetic) and the ``(obj_id, name)`` to run."""
-    from experiments.linemod_position import _resolve_objects
+    from jaxell.pipeline import linemod_dataset
 
-    synthetic = args.data is None
-    root = DEFAULT_DATA if synthetic else args.data
-    requested = args.objects
-    if synthetic:
-        from jaxell.data.synth import generate
-        from jaxell.data.synth import objects as lib
-
-        names = list(DEFAULT_OBJECTS) if requested is None else requested
-        try:
-            names = [lib.by_id(int(n)) if str(n).isdigit() else n for n in names]
-            generate(
-                "linemod",
-                root,
-                objects=names,
-                images=args.images,
-                seed=args.seed,
-                split=args.split,
-                progress=not args.no_progress,
-            )
-        except (KeyError, ValueError) as e:
-            raise SystemExit(f"--objects: {e}") from None
-        requested = list(DEFAULT_OBJECTS) if requested is None else requested
-    return root, _resolve_objects(root, requested, synthetic)
+    try:
+        root, objects, _ = linemod_dataset(
+            args.data, args.objects, synthetic_root=DEFAULT_DATA, default=DEFAULT_OBJECTS,
+            images=args.images, seed=args.seed, split=args.split, progress=not args.no_progress,
+        )  # fmt: skip
+    except ValueError as e:
+        raise SystemExit(f"--objects: {e}") from None
+    return root, objects
 
 
-@dataclasses.dataclass
-class ObjectData:
-    """One object's regressor data: fit / validation / test ``EllipseData``."""
+def object_data(root: Path, split: str, obj_id: int, name: str, seed: int):
+    """``jaxell.pipeline.regressor_data`` (fit / val / test) of one object."""
+    from jaxell.pipeline import regressor_data
 
-    name: str
-    fit: object
-    val: object
-    test: object
-
-
-def object_data(root: Path, split: str, obj_id: int, name: str, seed: int) -> ObjectData:
-    from jaxell.workflow import ellipse_data, labelled, split_object
-
-    obj = split_object(root, split, obj_id, seed, min_frames=20)
-    parts = []
-    for fs in (obj.train, obj.test):
-        fs, labels = labelled(obj.ellipsoid, fs)
-        parts.append(ellipse_data(fs, labels, masks=False))
-    data, test = parts
-    # A sixth of the training images validates (best checkpoint), as the reference does.
-    rng = np.random.default_rng(seed)
-    val_idx = np.sort(rng.permutation(len(data))[: max(4, len(data) // 6)])
-    fit_idx = np.setdiff1d(np.arange(len(data)), val_idx)
-    return ObjectData(name, data.subset(fit_idx), data.subset(val_idx), test)
+    try:
+        return regressor_data(root, split, obj_id, name, seed)
+    except ValueError as e:
+        raise SystemExit(str(e)) from None
 
 
-def run_unit(obj: ObjectData, cfg, run_dir: Path, cache: Path, progress: bool = True) -> dict:
+def run_unit(obj, cfg, run_dir: Path, cache: Path, progress: bool = True) -> dict:
     """Train ``cfg`` on ``obj`` (resumable in ``run_dir``), score the best checkpoint on the
     test crops; cached in ``cache``. Returns the entry (test IoUs, curves, timings)."""
     if cache.is_file():
         return json.loads(cache.read_text())
-    from jaxell.geometry import Ellipse, ellipse_iou
-    from jaxell.nn.augment import NO_AUGMENT, make_batch
     from jaxell.nn.model import decode
     from jaxell.nn.train import train
+    from jaxell.pipeline import crop_ious
 
     t0 = time.perf_counter()
     res = train(obj.fit, obj.val, cfg, run_dir, progress=progress)
     trainer = res.trainer
     info = trainer.restore(run_dir / "best")
-    crops, labels, _, _ = make_batch(
-        obj.test,
-        np.arange(len(obj.test)),
-        cfg.model.input_size,
-        np.random.default_rng(0),
-        NO_AUGMENT,
-    )
-    pred = decode(np.asarray(trainer.predict(crops)), cfg.model)
-    lab = Ellipse.create(labels.center, labels.axes, labels.angle, dtype=np.float32)
-    pred = Ellipse.create(pred.center, pred.axes, pred.angle, dtype=np.float32)
-    iou = np.asarray(ellipse_iou(pred, lab), np.float64)
+    predict = lambda crops: decode(np.asarray(trainer.predict(crops)), cfg.model)
+    iou = crop_ious(predict, obj.test, cfg.model.input_size)
     steps = len(obj.fit) // cfg.batch_size
     entry = {
         "object": obj.name,

@@ -29,7 +29,6 @@ resumable (finished strategies and training runs are reused).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import time
 from pathlib import Path
@@ -76,11 +75,10 @@ def _check(args):
         raise SystemExit(f"--epochs must be >= 1, got {args.epochs}")
 
 
-def _frames(root: Path, obj_id: int, n: int):
-    from jaxell.data import BopDataset
-    from jaxell.workflow import object_frames
+def _views(root: Path, obj_id: int, n: int):
+    from jaxell.data import BopDataset, object_views
 
-    return object_frames(BopDataset(root, "test", scenes=[obj_id]), obj_id)[:n]
+    return object_views(BopDataset(root, "test", scenes=[obj_id]), obj_id)[:n]
 
 
 def _iou_stats(pred, labels) -> dict:
@@ -90,24 +88,20 @@ def _iou_stats(pred, labels) -> dict:
     return {"mean_iou": float(iou.mean()), "iou_gt_0.8": float(np.mean(iou > 0.8)), "n": len(iou)}
 
 
-def run_strategy(masking, train_f, labels_tr, tests, args, out) -> dict:
+def run_strategy(masking, train_v, labels_tr, tests, args, out) -> dict:
     """Train with one masking strategy and test on every background; cached."""
-    from jaxell.nn.train import TRAIN_PRESETS
-    from jaxell.workflow import predict_frames, train_regressor
+    from jaxell.nn.train import training_config
+    from jaxell.pipeline import predict_views, train_object
 
     cache = out / "strategies" / f"{masking}.json"
     if cache.is_file():
         return json.loads(cache.read_text())
     t0 = time.perf_counter()
-    cfg = dataclasses.replace(TRAIN_PRESETS[args.preset], seed=args.seed, masking=masking)
-    if args.epochs:
-        cfg = dataclasses.replace(
-            cfg, epochs=args.epochs, eval_every=min(cfg.eval_every, args.epochs)
-        )
-    net, result = train_regressor(train_f, labels_tr, cfg, out / "runs" / masking, args.seed)
+    cfg = training_config(args.preset, epochs=args.epochs, seed=args.seed, masking=masking)
+    net, result, _ = train_object(train_v, labels_tr, cfg, out / "runs" / masking, seed=args.seed)
     entry = {"masking": masking, "best_val_iou": float(result.best_iou), "backgrounds": {}}
     for bg, (frames, labels) in tests.items():
-        pred = predict_frames(frames, net)
+        pred = predict_views(frames, net)
         entry["backgrounds"][bg] = _iou_stats(pred, labels)
         entry["backgrounds"][bg]["predicted"] = {
             k: np.asarray(getattr(pred, k)).tolist() for k in ("center", "axes", "angle")
@@ -125,7 +119,7 @@ def main(argv=None) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     from jaxell.data.synth import generate, library
     from jaxell.geometry import Ellipse, ellipse_from_box
-    from jaxell.workflow import labelled, reconstruct_from_boxes, split_frames, spread_views
+    from jaxell.pipeline import labelled, reconstruct_from_boxes, split_frames, spread_views
 
     name = args.object
     obj_id = library([name])[name].obj_id
@@ -133,31 +127,31 @@ def main(argv=None) -> dict:
     generate("linemod", args.data, objects=[name], images=args.images, seed=args.seed)
     # Another scene seed: the same object in front of another table, wall, clutter and lights.
     generate("linemod", unseen_root, objects=[name], images=args.test_images, seed=args.seed + 1)
-    frames = _frames(args.data, obj_id, args.images)
-    unseen = _frames(unseen_root, obj_id, args.test_images)
+    frames = _views(args.data, obj_id, args.images)
+    unseen = _views(unseen_root, obj_id, args.test_images)
     if len(frames) < 10 or len(unseen) < 4:
         raise SystemExit(f"{name}: too few usable frames ({len(frames)} / {len(unseen)})")
     tr, te = split_frames(len(frames), args.seed)
-    train_f, test_f = [frames[i] for i in tr], [frames[i] for i in te]
-    q = reconstruct_from_boxes([train_f[i] for i in spread_views(train_f, 3)])
-    tests = {bg: labelled(q, fs) for bg, fs in (("same", test_f), ("unseen", unseen))}
-    train_f, labels_tr = labelled(q, train_f)
+    train_v, test_v = [frames[i] for i in tr], [frames[i] for i in te]
+    q = reconstruct_from_boxes([train_v[i] for i in spread_views(train_v, 3)])
+    tests = {bg: labelled(q, vs) for bg, vs in (("same", test_v), ("unseen", unseen))}
+    train_v, labels_tr = labelled(q, train_v)
 
     from tqdm import tqdm
 
     rows = {}
     for m in tqdm(args.strategies, desc="strategies", unit="run"):
-        rows[m] = run_strategy(m, train_f, labels_tr, tests, args, out)
+        rows[m] = run_strategy(m, train_v, labels_tr, tests, args, out)
     inscribed = {}
     for bg, (fs, lab) in tests.items():
         inscribed[bg] = _iou_stats(ellipse_from_box(np.stack([f.box for f in fs])), lab)
 
-    from jaxell.data._files import read_image
+    from jaxell.data import read_rgb
     from jaxell.viz import GREEN, RED, crop_grid, save_png
 
     for bg, (fs, lab) in tests.items():
         k = min(12, len(fs))
-        images = [read_image(f.image_path)[..., :3] for f in fs[:k]]
+        images = [read_rgb(f.image_path) for f in fs[:k]]
         boxes = np.stack([f.box for f in fs[:k]])
         drawn = [(lab[:k], RED)]
         for m, color in zip(args.strategies, (GREEN, (60, 120, 255), (240, 200, 0)), strict=False):
@@ -170,7 +164,7 @@ def main(argv=None) -> dict:
     results = {
         "object": name,
         "obj_id": obj_id,
-        "train_images": len(train_f),
+        "train_images": len(train_v),
         "test_images": {bg: len(v[0]) for bg, v in tests.items()},
         "unseen_data": str(unseen_root),
         "strategies": {

@@ -29,7 +29,6 @@ Default: objects driller and cat, 160 synthetic images each (measured: ≤ 10 mi
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import time
 from pathlib import Path
@@ -90,61 +89,38 @@ def _check(args, p):
         p.error(f"--data: not a folder: {args.data}")
 
 
-def perturb_boxes(boxes: np.ndarray, unit: np.ndarray, h: float, width: int, height: int):
-    """``boxes (N, 4)`` xyxy with every coordinate moved by ``h · unit`` (``unit`` in [−1, 1]),
-    clipped to the image and kept at least 2 px wide and high."""
-    b = boxes + h * unit
-    b[:, [0, 2]] = np.clip(b[:, [0, 2]], -0.5, width - 0.5)
-    b[:, [1, 3]] = np.clip(b[:, [1, 3]], -0.5, height - 0.5)
-    for lo, hi, limit in ((0, 2, width - 0.5), (1, 3, height - 0.5)):
-        small = b[:, hi] - b[:, lo] < 2
-        mid = np.clip(0.5 * (b[small, lo] + b[small, hi]), 0.5, limit - 1.0)
-        b[small, lo], b[small, hi] = mid - 1, mid + 1
-    return b
-
-
-def _predict(net, images, boxes):
-    """Predicted ellipses (N,) in pixels: one crop per (image, box), one network call."""
-    from jaxell.nn.crops import crop_images, from_crop
-
-    e = net(crop_images(images, boxes, net.config.input_size))
-    return from_crop(e, boxes)
-
-
-def _network(root, split, obj_id, name, args, out, train_f, labels_tr):
+def _network(name, args, out, train_v, labels_tr):
     """The object's network: reused from ``--networks`` when there, else trained (cached)."""
     from jaxell.nn.predict import load_network
-    from jaxell.nn.train import TRAIN_PRESETS
-    from jaxell.workflow import train_regressor
+    from jaxell.nn.train import training_config
+    from jaxell.pipeline import train_object
 
     if args.networks is not None and (args.networks / name / "best" / "train.json").is_file():
         return load_network(args.networks / name / "best"), str(args.networks / name / "best")
     run = out / "runs" / name
-    cfg = dataclasses.replace(TRAIN_PRESETS[args.preset], seed=args.seed)
-    if args.epochs:
-        cfg = dataclasses.replace(cfg, epochs=args.epochs)
-    if args.batch_size:
-        cfg = dataclasses.replace(cfg, batch_size=args.batch_size)
-    if len(train_f) - max(4, len(train_f) // 6) < cfg.batch_size:
-        raise SystemExit(
-            f"object {name}: {len(train_f)} training images too few for the batch size"
-        )
+    cfg = training_config(
+        args.preset, epochs=args.epochs, batch_size=args.batch_size, seed=args.seed
+    )
     # A sixth of the training images validates (best checkpoint), as linemod_position does.
-    train_regressor(train_f, labels_tr, cfg, run, args.seed)
-    return load_network(run / "best"), str(run / "best")
+    try:
+        net, _, _ = train_object(train_v, labels_tr, cfg, run, seed=args.seed)
+    except ValueError as e:
+        raise SystemExit(f"object {name}: {e}") from None
+    return net, str(run / "best")
 
 
 def run_object(root: Path, split: str, obj_id: int, name: str, args, out: Path) -> dict:
     """One object at every noise level; cached in ``out/objects/<name>.json``."""
-    from jaxell.data._files import read_image
+    from jaxell.data import read_rgb
     from jaxell.geometry import ellipse_from_box
-    from jaxell.workflow import (
-        evaluate_positions,
+    from jaxell.pipeline import (
         labelled,
         model_sample,
         noisy_orientations,
+        perturb_boxes,
+        position_tables,
+        predict_boxes,
         split_object,
-        summarise_positions,
     )
 
     cache = out / "objects" / f"{name}.json"
@@ -156,38 +132,43 @@ def run_object(root: Path, split: str, obj_id: int, name: str, args, out: Path) 
     t0 = time.perf_counter()
     # The procedure of experiments.linemod_position, step for step (same split, same
     # ellipsoid), so that its trained networks apply.
-    obj = split_object(root, split, obj_id, args.seed)
+    try:
+        obj = split_object(root, split, obj_id, args.seed)
+    except ValueError as e:
+        raise SystemExit(str(e)) from None
     ellipsoid = obj.ellipsoid
-    train_f, labels_tr = labelled(ellipsoid, obj.train)
-    test_f, labels_te = labelled(ellipsoid, obj.test)
-    net, net_path = _network(root, split, obj_id, name, args, out, train_f, labels_tr)
+    train_v, labels_tr = labelled(ellipsoid, obj.train)
+    test_v, labels_te = labelled(ellipsoid, obj.test)
+    net, net_path = _network(name, args, out, train_v, labels_tr)
     t_net = time.perf_counter() - t0
-    images = [read_image(f.image_path)[..., :3] for f in test_f]
+    images = [read_rgb(v.image_path) for v in test_v]
     h, w = images[0].shape[:2]
-    boxes = np.stack([f.box for f in test_f])
+    boxes = np.stack([v.box for v in test_v])
     rng = np.random.default_rng([args.seed, obj_id, 7])
     unit = rng.uniform(-1.0, 1.0, boxes.shape)
-    R_noisy = noisy_orientations(test_f, [args.seed, obj_id], args.noise_deg)
+    R_noisy = noisy_orientations(test_v, [args.seed, obj_id], args.noise_deg)
     pts, diameter = model_sample(root, obj_id)
     levels = []
     for half in args.noise:
         noisy = perturb_boxes(boxes, unit, half, w, h)
-        ells = {"predicted": _predict(net, images, noisy), "inscribed": ellipse_from_box(noisy)}
+        ells = {
+            "predicted": predict_boxes(net, images, noisy),
+            "inscribed": ellipse_from_box(noisy),
+        }
         row = {"half_range_px": half, "mean_box_shift_px": float(np.abs(noisy - boxes).mean())}
-        for method, ell in ells.items():
-            r = evaluate_positions(ell, ellipsoid, test_f, R_noisy, pts, labels_te)
-            s = summarise_positions(r, diameter)
+        tables, per = position_tables(ells, ellipsoid, test_v, R_noisy, pts, diameter, labels_te)
+        for method, s in tables.items():
             # Strict JSON: a median that is infinite (P1E failed on over half the frames) is null.
             row[method] = {k: (s[k] if np.isfinite(s[k]) else None) for k in METRICS}
-            row[method]["p1e_solved"] = float(np.mean(r.valid))
+            row[method]["p1e_solved"] = float(np.mean(per[method].valid))
         levels.append(row)
     entry = {
         "key": key,
         "obj_id": obj_id,
         "name": name,
-        "test_images": len(test_f),
+        "test_images": len(test_v),
         "diameter_m": diameter,
-        "test_images_files": [f.image_path.name for f in test_f],
+        "test_images_files": [v.image_path.name for v in test_v],
         "ellipsoid": {
             "center": np.asarray(ellipsoid.center).tolist(),
             "axes": np.asarray(ellipsoid.axes).tolist(),
@@ -204,16 +185,9 @@ def run_object(root: Path, split: str, obj_id: int, name: str, args, out: Path) 
 
 def noise_plot(per_obj: dict, path: Path, title: str) -> None:
     """Median position error and ADD-10 % against the noise half-range, per object × method."""
-    import io
+    from jaxell.viz import pyplot, save_figure
 
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from jaxell.io import write_bytes_atomic
-
-    fig, axs = plt.subplots(1, 3, figsize=(11.0, 3.4), dpi=100)
+    fig, axs = pyplot().subplots(1, 3, figsize=(11.0, 3.4), dpi=100)
     styles = {"predicted": "-", "inscribed": "--"}
     for k, (name, e) in enumerate(per_obj.items()):
         x = [lv["half_range_px"] for lv in e["levels"]]
@@ -239,28 +213,7 @@ def noise_plot(per_obj: dict, path: Path, title: str) -> None:
     axs[2].legend(fontsize=7)
     fig.suptitle(title, fontsize=9)
     fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png")
-    plt.close(fig)
-    write_bytes_atomic(path, buf.getvalue())
-
-
-def _resolve(root: Path, requested) -> list[tuple[int, str]]:
-    from jaxell.data.bop import models_info
-    from jaxell.data.synth.objects import LINEMOD_NAMES, library
-
-    known = set(models_info(root))
-    out = []
-    for r in requested:
-        if str(r).isdigit():
-            out.append((int(r), f"obj_{int(r):02d}"))
-        elif r in LINEMOD_NAMES:
-            out.append((library([r])[r].obj_id, r))
-        else:
-            raise SystemExit(f"--objects: unknown object {r!r}; known: {list(LINEMOD_NAMES)}")
-        if out[-1][0] not in known:
-            raise SystemExit(f"--objects: object {r!r} is not in {root}/models")
-    return out
+    save_figure(fig, path)
 
 
 def main(argv=None) -> dict:
@@ -270,20 +223,19 @@ def main(argv=None) -> dict:
     t0 = time.perf_counter()
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
-    names = list(args.objects or DEFAULT_OBJECTS)
-    synthetic = args.data is None
-    root = args.synth if synthetic else args.data
-    if synthetic:
-        from jaxell.data.synth import generate
-
-        generate(
-            "linemod", root, objects=names, images=args.images, seed=args.seed,
-            split=args.split, scale=args.scale,
-        )  # fmt: skip
     from tqdm import tqdm
 
+    from jaxell.pipeline import linemod_dataset
+
+    try:
+        root, objects, synthetic = linemod_dataset(
+            args.data, args.objects, synthetic_root=args.synth, default=DEFAULT_OBJECTS,
+            images=args.images, seed=args.seed, split=args.split, scale=args.scale,
+        )  # fmt: skip
+    except ValueError as e:
+        raise SystemExit(f"--objects: {e}") from None
     per_obj = {}
-    for obj_id, name in tqdm(_resolve(root, names), desc="objects", unit="obj"):
+    for obj_id, name in tqdm(objects, desc="objects", unit="obj"):
         per_obj[name] = run_object(root, args.split, obj_id, name, args, out)
     noise_plot(
         per_obj,

@@ -28,7 +28,6 @@ training runs are reused).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import time
 from pathlib import Path
@@ -36,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from jaxell.io import write_json_atomic, write_text_atomic
+from jaxell.metrics import POSITION_METRICS
 
 DEFAULT_OBJECT = "cat"
 DEFAULT_DATA = Path("data/synth_linemod")
@@ -75,16 +75,9 @@ def _check(args):
         raise SystemExit(f"--images must be >= 20, got {args.images}")
 
 
-def _axis_angle(axis, deg: float) -> np.ndarray:
-    k = np.asarray(axis, float) / np.linalg.norm(axis)
-    a = np.radians(deg)
-    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(a) * Kx + (1 - np.cos(a)) * Kx @ Kx
-
-
 def deformed(q, variant: str, pct: float, deg: float):
     """The ellipsoid ``q`` (unbatched) of a variant: see the module docstring."""
-    from jaxell.geometry import Ellipsoid
+    from jaxell.geometry import Ellipsoid, axis_angle
 
     p = pct / 100
     c, a, R = (np.asarray(x, np.float64) for x in (q.center, q.axes, q.rotation))
@@ -93,33 +86,21 @@ def deformed(q, variant: str, pct: float, deg: float):
     if variant == "scaled":
         return Ellipsoid(c, a * np.array([1 + p, 1 - p, 1.0]), R)
     if variant == "scaled+rotated":
-        turn = _axis_angle(R.sum(axis=1), deg)
+        turn = axis_angle(R.sum(axis=1), np.radians(deg))
         return Ellipsoid(c, a * np.array([1 - p, 1 + p, 1.0]), turn @ R)
     raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
 
 
-def _object_id(root: Path, name: str, synthetic: bool) -> tuple[int, str]:
-    if name.isdigit():
-        return int(name), name
-    if not synthetic:
-        raise SystemExit(f"--object on a real dataset must be an obj_id, got {name!r}")
-    from jaxell.data.synth import LINEMOD_NAMES, library
-
-    if name not in LINEMOD_NAMES:
-        raise SystemExit(f"--object: unknown object {name!r}; known: {list(LINEMOD_NAMES)}")
-    return library([name])[name].obj_id, name
-
-
-def run_variant(variant, q, train_f, test_f, R_noisy, pts, diameter, args, out) -> dict:
+def run_variant(variant, q, train_v, test_v, R_noisy, pts, diameter, args, out) -> dict:
     """Label, train, predict and evaluate one ellipsoid; cached in ``out/variants``."""
     from jaxell.geometry import ellipse_from_box
-    from jaxell.nn.train import TRAIN_PRESETS
-    from jaxell.workflow import (
-        evaluate_positions,
-        predict_frames,
+    from jaxell.nn.train import training_config
+    from jaxell.pipeline import (
+        finite_or_none,
+        position_tables,
+        predict_views,
         project_labels,
-        summarise_positions,
-        train_regressor,
+        train_object,
     )
 
     slug = variant.replace("+", "_")
@@ -127,24 +108,17 @@ def run_variant(variant, q, train_f, test_f, R_noisy, pts, diameter, args, out) 
     if cache.is_file():
         return json.loads(cache.read_text())
     t0 = time.perf_counter()
-    labels_tr, ok_tr = project_labels(q, train_f)
-    labels_te, ok_te = project_labels(q, test_f)
+    labels_tr, ok_tr = project_labels(q, train_v)
+    labels_te, ok_te = project_labels(q, test_v)
     if not (ok_tr.all() and ok_te.all()):
         raise SystemExit(f"{variant}: the ellipsoid is not in front of every camera")
-    cfg = dataclasses.replace(TRAIN_PRESETS[args.preset], seed=args.seed)
-    if args.epochs:
-        cfg = dataclasses.replace(
-            cfg, epochs=args.epochs, eval_every=min(cfg.eval_every, args.epochs)
-        )
-    net, result = train_regressor(train_f, labels_tr, cfg, out / "runs" / slug, args.seed)
-    pred = predict_frames(test_f, net)
-    boxes = np.stack([f.box for f in test_f])
-    ins = ellipse_from_box(boxes)
-    res, errs = {}, {}
-    for method, ell in (("predicted", pred), ("inscribed", ins)):
-        r = evaluate_positions(ell, q, test_f, R_noisy, pts, labels_te)
-        res[method] = summarise_positions(r, diameter)
-        errs[method] = [float(v) if np.isfinite(v) else None for v in r.position_error]
+    cfg = training_config(args.preset, epochs=args.epochs, seed=args.seed)
+    net, result, _ = train_object(train_v, labels_tr, cfg, out / "runs" / slug, seed=args.seed)
+    pred = predict_views(test_v, net)
+    ins = ellipse_from_box(np.stack([v.box for v in test_v]))
+    ells = {"predicted": pred, "inscribed": ins}
+    res, per = position_tables(ells, q, test_v, R_noisy, pts, diameter, labels_te)
+    errs = {m: finite_or_none(r.position_error) for m, r in per.items()}
     entry = {
         "variant": variant,
         "ellipsoid": {
@@ -170,26 +144,20 @@ def main(argv=None) -> dict:
     t0 = time.perf_counter()
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
-    synthetic = args.data is None
-    root = args.synthetic_data if synthetic else args.data
-    obj_id, name = _object_id(root, str(args.object), synthetic)
-    if synthetic:
-        from jaxell.data.synth import generate
+    from jaxell.pipeline import linemod_dataset, model_sample, noisy_orientations, split_object
 
-        generate("linemod", root, objects=[name], images=args.images, seed=args.seed,
-                 split=args.split)  # fmt: skip
-    from jaxell.workflow import (
-        POSITION_METRICS,
-        model_sample,
-        noisy_orientations,
-        split_object,
-    )
-
-    obj = split_object(
-        root, args.split, obj_id, args.seed, limit=args.images if synthetic else None
-    )
-    train_f, test_f, q0 = obj.train, obj.test, obj.ellipsoid
-    R_noisy = noisy_orientations(test_f, [args.seed, obj_id], args.noise_deg)
+    try:
+        root, ((obj_id, name),), synthetic = linemod_dataset(
+            args.data, [str(args.object)], synthetic_root=args.synthetic_data, default=(),
+            images=args.images, seed=args.seed, split=args.split,
+        )  # fmt: skip
+        obj = split_object(
+            root, args.split, obj_id, args.seed, limit=args.images if synthetic else None
+        )
+    except ValueError as e:
+        raise SystemExit(f"--object: {e}") from None
+    train_v, test_v, q0 = obj.train, obj.test, obj.ellipsoid
+    R_noisy = noisy_orientations(test_v, [args.seed, obj_id], args.noise_deg)
     pts, diameter = model_sample(root, obj_id)
 
     from tqdm import tqdm
@@ -197,11 +165,12 @@ def main(argv=None) -> dict:
     rows = {}
     for v in tqdm(VARIANTS, desc="ellipsoids", unit="ellipsoid"):
         q = deformed(q0, v, args.scale_pct, args.rotate_deg)
-        rows[v] = run_variant(v, q, train_f, test_f, R_noisy, pts, diameter, args, out)
+        rows[v] = run_variant(v, q, train_v, test_v, R_noisy, pts, diameter, args, out)
 
+    from jaxell.data import read_rgb
     from jaxell.geometry import Ellipsoid
+    from jaxell.pipeline import project_labels
     from jaxell.viz import BLUE, GREEN, RED, crop_grid, cumulative_plot, save_png
-    from jaxell.workflow import project_labels
 
     curves = {}
     for v, e in rows.items():
@@ -217,17 +186,15 @@ def main(argv=None) -> dict:
         title=f"{name}: P1E, three ellipsoids, one regressor each",
     )
     # Crops: the three ellipsoids' projections (red, green, blue) on the first test images.
-    from jaxell.data._files import read_image
-
-    k = min(12, len(test_f))
-    images = [read_image(f.image_path)[..., :3] for f in test_f[:k]]
-    boxes = np.stack([f.box for f in test_f[:k]])
+    k = min(12, len(test_v))
+    images = [read_rgb(v.image_path) for v in test_v[:k]]
+    boxes = np.stack([v.box for v in test_v[:k]])
     drawn = []
     for v, color in zip(VARIANTS, (RED, GREEN, BLUE), strict=True):
         q = Ellipsoid(
             *(np.asarray(rows[v]["ellipsoid"][f]) for f in ("center", "axes", "rotation"))
         )
-        drawn.append((project_labels(q, test_f[:k])[0], color))
+        drawn.append((project_labels(q, test_v[:k])[0], color))
     save_png(out / "crops.png", crop_grid(images, boxes, drawn, size=112))
 
     seconds = time.perf_counter() - t0
@@ -235,8 +202,8 @@ def main(argv=None) -> dict:
     results = {
         "object": name,
         "obj_id": obj_id,
-        "train_images": len(train_f),
-        "test_images": len(test_f),
+        "train_images": len(train_v),
+        "test_images": len(test_v),
         "scale_pct": args.scale_pct,
         "rotate_deg": args.rotate_deg,
         "variants": {v: {**{k: e[k] for k in ("ellipsoid", "best_val_iou", "metrics")},
@@ -259,8 +226,6 @@ def main(argv=None) -> dict:
 
 
 def _report(r, args) -> str:
-    from jaxell.workflow import POSITION_METRICS
-
     head = "| ellipsoid | axes (m) | val IoU | " + " | ".join(POSITION_METRICS) + " | P1E failed |"
     rule = "|---" * (len(POSITION_METRICS) + 4) + "|"
 

@@ -29,12 +29,13 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from pathlib import Path
 
 import numpy as np
 
 from experiments import _regressor as reg
 from jaxell.io import write_json_atomic, write_text_atomic
+from jaxell.pipeline.losses import pair_losses, pair_study
+from jaxell.viz import scatter_panels, step_curves
 
 #: Paper order, from the form it found worst to the one it found best (its Table).
 PAPER_ORDER = ("inv_ab2", "inv_ab", "ab2", "ab")
@@ -72,151 +73,6 @@ def _parser():
         "--pairs", type=int, default=DEFAULT_PAIRS, help="random ellipse pairs of study (c)"
     )
     return p
-
-
-# ----------------------------------------------------------------------------- (c) pairs
-
-
-def crop_ellipse_pairs(rng: np.random.Generator, n: int):
-    """``n`` pairs (gt, other) of crop-normalised ellipses, as float64 arrays.
-
-    The gt looks like a label (centre near the crop's, major semi-axis 15–50 % of the crop,
-    aspect 0.2–1). The first half of the others perturb it (centre by N(0, σα), axes by
-    exp N(0, σ), angle by N(0, σ) rad, σ ~ U(0, 0.4) per pair): a trained network's errors.
-    The second half are independent ellipses of the same distribution.
-    """
-
-    def draw(k):
-        a = rng.uniform(0.15, 0.5, k)
-        axes = np.stack([a, a * rng.uniform(0.2, 1.0, k)], -1)
-        return rng.uniform(0.35, 0.65, (k, 2)), axes, rng.uniform(-np.pi / 2, np.pi / 2, k)
-
-    c, ax, th = draw(n)
-    near = n // 2
-    s = rng.uniform(0.0, 0.4, near)
-    c2, ax2, th2 = draw(n)
-    c2[:near] = c[:near] + rng.normal(size=(near, 2)) * (s * ax[:near, 0])[:, None]
-    ax2[:near] = ax[:near] * np.exp(rng.normal(size=(near, 2)) * s[:, None])
-    th2[:near] = th[:near] + rng.normal(size=near) * s
-    kind = np.array(["near"] * near + ["independent"] * (n - near))
-    return (c, ax, th), (c2, ax2, th2), kind
-
-
-def pair_study(forms, n: int, seed: int) -> dict:
-    """Per form: Spearman ρ between the loss and the IoU (all pairs, near, independent)."""
-    import jax
-    from scipy.stats import spearmanr
-
-    from jaxell.geometry import Ellipse, ellipse_iou
-    from jaxell.nn.losses import sampling_loss
-
-    gt, other, kind = crop_ellipse_pairs(np.random.default_rng([seed, 7]), n)
-    g = Ellipse.create(*gt, dtype=np.float32)
-    o = Ellipse.create(*other, dtype=np.float32)
-    iou = np.asarray(ellipse_iou(o, g), np.float64)
-    out = {"n": n, "iou_mean": {}, "spearman": {}}
-    for k in ("near", "independent"):
-        out["iou_mean"][k] = float(iou[kind == k].mean())
-    loss_fn = jax.jit(sampling_loss, static_argnames="form")
-    for form in forms:
-        loss = np.asarray(loss_fn(o, g, form=form), np.float64)
-        rho = {}
-        for name, sel in (("all", slice(None)), ("near", kind == "near")):
-            rho[name] = float(spearmanr(loss[sel], iou[sel]).statistic)
-        sel = kind == "near"
-        hi = iou[sel] > 0.5  # the regime that decides IoU > 0.8
-        rho["near_iou_gt_0.5"] = float(spearmanr(loss[sel][hi], iou[sel][hi]).statistic)
-        rho["independent"] = float(
-            spearmanr(loss[kind == "independent"], iou[kind == "independent"]).statistic
-        )
-        out["spearman"][form] = rho
-    return out
-
-
-# ----------------------------------------------------------------------------- figures
-
-
-def gradient_figure(units: dict, forms, name: str, path: Path) -> None:
-    """Per-step ‖∂ℓ/∂outputs‖, ‖∂L/∂weights‖ and loss of inv_ab2 and ab (the paper's figure)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from jaxell.io import write_bytes_atomic
-
-    # The paper's figure compares the ellipse's own quadratic form with its choice.
-    rows = [f for f in ("inv_ab2", "ab") if f in forms and f in units]
-    rows = rows if len(rows) == 2 else [f for f in forms if f in units][:2]
-    cols = (
-        ("step_out_grad_norm", "‖∂ℓ/∂ellipse outputs‖ (mean over batch)"),
-        ("step_grad_norm", "‖∂L/∂weights‖"),
-        ("step_loss", "loss"),
-    )
-    fig, axs = plt.subplots(
-        len(rows), 3, figsize=(11, 2.2 * len(rows) + 0.4), dpi=80, squeeze=False
-    )
-    for i, form in enumerate(rows):
-        u = units[form]
-        for j, (key, title) in enumerate(cols):
-            y = np.asarray(u.get(key, []), np.float64)
-            x = u["first_step"] + np.arange(len(y))
-            ax = axs[i, j]
-            ax.plot(x, y, lw=0.8)
-            ax.set_yscale("log")
-            ax.grid(alpha=0.3)
-            if i == 0:
-                ax.set_title(title, fontsize=9)
-            if j == 0:
-                ax.set_ylabel(LABELS.get(form, form), fontsize=9)
-            if i == len(rows) - 1:
-                ax.set_xlabel("step")
-    fig.suptitle(f"training of {name}: gradient norms and loss per step (log scale)", fontsize=10)
-    fig.tight_layout()
-    import io
-
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png")
-    plt.close(fig)
-    write_bytes_atomic(path, buf.getvalue())
-
-
-def pair_figure(forms, n: int, seed: int, path: Path) -> None:
-    """Loss against IoU over the pairs of study (c), one panel per form."""
-    import io
-
-    import jax
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from jaxell.geometry import Ellipse, ellipse_iou
-    from jaxell.io import write_bytes_atomic
-    from jaxell.nn.losses import sampling_loss
-
-    gt, other, kind = crop_ellipse_pairs(np.random.default_rng([seed, 7]), n)
-    g = Ellipse.create(*gt, dtype=np.float32)
-    o = Ellipse.create(*other, dtype=np.float32)
-    iou = np.asarray(ellipse_iou(o, g))
-    loss_fn = jax.jit(sampling_loss, static_argnames="form")
-    fig, axs = plt.subplots(1, len(forms), figsize=(2.6 * len(forms), 2.6), dpi=80, squeeze=False)
-    for ax, form in zip(axs[0], forms, strict=True):
-        loss = np.asarray(loss_fn(o, g, form=form))
-        for k, col in (("independent", "tab:orange"), ("near", "tab:blue")):
-            sel = kind == k
-            ax.scatter(iou[sel], loss[sel], s=2, alpha=0.4, c=col, label=k, rasterized=True)
-        ax.set_yscale("log")
-        ax.set_xlabel("IoU")
-        ax.set_title(LABELS.get(form, form), fontsize=9)
-        ax.grid(alpha=0.3)
-    axs[0, 0].set_ylabel("loss")
-    axs[0, 0].legend(fontsize=7, markerscale=4)
-    fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png")
-    plt.close(fig)
-    write_bytes_atomic(path, buf.getvalue())
 
 
 # ----------------------------------------------------------------------------- main
@@ -277,8 +133,24 @@ def main(argv=None) -> dict:
         pairs = pair_study(args.forms, args.pairs, args.seed)
         write_json_atomic(pairs_path, pairs)
     first = objects[0][1]
-    gradient_figure(units[first], args.forms, first, out / "gradients.png")
-    pair_figure(args.forms, args.pairs, args.seed, out / "pairs.png")
+    # The paper's gradient figure compares the ellipse's own quadratic form with its choice.
+    shown = [f for f in ("inv_ab2", "ab") if f in args.forms]
+    shown = shown if len(shown) == 2 else list(args.forms)[:2]
+    step_curves(
+        {LABELS.get(f, f): units[first][f] for f in shown},
+        (
+            ("step_out_grad_norm", "‖∂ℓ/∂ellipse outputs‖ (mean over batch)"),
+            ("step_grad_norm", "‖∂L/∂weights‖"),
+            ("step_loss", "loss"),
+        ),  # fmt: skip
+        out / "gradients.png",
+        f"training of {first}: gradient norms and loss per step (log scale)",
+    )
+    iou, losses, kind = pair_losses(args.forms, args.pairs, args.seed)
+    scatter_panels(
+        iou, {LABELS.get(f, f): losses[f] for f in args.forms}, kind,
+        {"independent": "tab:orange", "near": "tab:blue"}, out / "pairs.png", "IoU", "loss",
+    )  # fmt: skip
 
     names = [n for _, n in objects]
     mean = {

@@ -18,7 +18,6 @@ reused.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import time
 from pathlib import Path
@@ -26,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from jaxell.io import write_json_atomic, write_text_atomic
+from jaxell.metrics import POSITION_METRICS
 
 #: Objects of the default run: chosen by measurement to finish in ≤ 15 min on a 2-core CPU
 #: (3 objects took 5.1 min), spanning small (ape, duck), compact (cat), elongated with a handle
@@ -66,7 +66,9 @@ def _parser():
     )
     p.add_argument("--images", type=int, default=DEFAULT_IMAGES, help="synthetic images per object")
     p.add_argument("--preset", choices=["cpu", "paper"], default="cpu")
-    p.add_argument("--epochs", type=int, help="override the preset's epochs")
+    p.add_argument(
+        "--epochs", type=int, help="override the preset's epochs (lr halvings moved in proportion)"
+    )
     p.add_argument("--batch-size", type=int, help="override the preset's batch size")
     p.add_argument("--out", type=Path, default=Path("results/linemod_position"))
     p.add_argument("--seed", type=int, default=0)
@@ -74,55 +76,22 @@ def _parser():
     return p
 
 
-def _resolve_objects(root: Path, requested, synthetic: bool) -> list[tuple[int, str]]:
-    from jaxell.data.bop import models_info
-
-    ids = sorted(models_info(root))
-    if synthetic:
-        from jaxell.data.synth import objects as lib
-
-        names = {i: lib.by_id(i) for i in ids if _safe_name(lib, i)}
-    else:
-        names = {i: f"obj_{i:02d}" for i in ids}
-    if requested is None:
-        requested = list(DEFAULT_OBJECTS) if synthetic else [str(i) for i in ids]
-    if requested == ["all"]:
-        return [(i, names.get(i, str(i))) for i in ids if i in names]
-    out = []
-    for r in requested:
-        if str(r).isdigit():
-            out.append((int(r), names.get(int(r), str(r))))
-        else:
-            hit = [i for i, n in names.items() if n == r]
-            if not hit:
-                raise SystemExit(f"unknown object {r!r}; known: {sorted(names.values())}")
-            out.append((hit[0], r))
-    return out
-
-
-def _safe_name(lib, i):
-    try:
-        return lib.by_id(i) in lib.LINEMOD_NAMES
-    except (KeyError, ValueError):
-        return False
-
-
 def run_object(root: Path, split: str, obj_id: int, name: str, args, out: Path) -> dict:
     """One object end to end; cached in ``out/objects/<name>.json``."""
-    from jaxell.data._files import read_image
+    from jaxell.data import read_rgb
     from jaxell.geometry import ellipse_from_box
-    from jaxell.nn.train import TRAIN_PRESETS
-    from jaxell.viz import GREEN, RED, crop_grid, save_png
-    from jaxell.workflow import (
-        evaluate_positions,
+    from jaxell.nn.train import training_config
+    from jaxell.pipeline import (
+        finite_or_none,
         labelled,
         model_sample,
         noisy_orientations,
-        predict_frames,
+        position_tables,
+        predict_views,
         split_object,
-        summarise_positions,
-        train_regressor,
+        train_object,
     )
+    from jaxell.viz import GREEN, RED, crop_grid, save_png
 
     cache = out / "objects" / f"{name}.json"
     if cache.is_file():
@@ -130,48 +99,43 @@ def run_object(root: Path, split: str, obj_id: int, name: str, args, out: Path) 
         if entry.get("version") == CACHE_VERSION:
             return entry
     t0 = time.perf_counter()
-    obj = split_object(root, split, obj_id, args.seed)
+    try:
+        obj = split_object(root, split, obj_id, args.seed)
+    except ValueError as e:
+        raise SystemExit(str(e)) from None
     ellipsoid = obj.ellipsoid
-    train_f, labels_tr = labelled(ellipsoid, obj.train)
-    test_f, labels_te = labelled(ellipsoid, obj.test)
-    cfg = dataclasses.replace(TRAIN_PRESETS[args.preset], seed=args.seed)
-    if args.epochs:
-        cfg = dataclasses.replace(cfg, epochs=args.epochs)
-    if args.batch_size:
-        cfg = dataclasses.replace(cfg, batch_size=args.batch_size)
-    # A sixth of the training images validates (best checkpoint), as the reference does.
-    net, result = train_regressor(
-        train_f, labels_tr, cfg, out / "runs" / name, args.seed, progress=True
+    train_v, labels_tr = labelled(ellipsoid, obj.train)
+    test_v, labels_te = labelled(ellipsoid, obj.test)
+    cfg = training_config(
+        args.preset, epochs=args.epochs, batch_size=args.batch_size, seed=args.seed
     )
-
-    images = [read_image(f.image_path)[..., :3] for f in test_f]
-    boxes = np.stack([f.box for f in test_f])
-    pred = predict_frames(test_f, net, images)
-    inscribed = ellipse_from_box(boxes)
-    R_noisy = noisy_orientations(test_f, [args.seed, obj_id], args.noise_deg)
+    # A sixth of the training images validates (best checkpoint), as the reference does.
+    net, result, _ = train_object(
+        train_v, labels_tr, cfg, out / "runs" / name, seed=args.seed, progress=True
+    )
+    images = [read_rgb(v.image_path) for v in test_v]
+    boxes = np.stack([v.box for v in test_v])
+    pred = predict_views(test_v, net, images)
+    R_noisy = noisy_orientations(test_v, [args.seed, obj_id], args.noise_deg)
     pts, diameter = model_sample(root, obj_id)
-    res = {}
-    per_frame = {}
     # "projected": the projected ellipsoid itself (the training label), the floor that the
     # orientation noise alone leaves.
-    for method, ell in (("predicted", pred), ("inscribed", inscribed), ("projected", labels_te)):
-        r = evaluate_positions(ell, ellipsoid, test_f, R_noisy, pts, labels_te)
-        res[method] = summarise_positions(r, diameter)
-        # Strict JSON: a frame where P1E found no position is null (an infinite error).
-        per_frame[method] = [float(v) if np.isfinite(v) else None for v in r.position_error]
+    ells = {"predicted": pred, "inscribed": ellipse_from_box(boxes), "projected": labels_te}
+    res, per = position_tables(ells, ellipsoid, test_v, R_noisy, pts, diameter, labels_te)
     grid = crop_grid(images[:24], boxes[:24], [(labels_te[:24], RED), (pred[:24], GREEN)])
     save_png(out / f"crops_{name}.png", grid)
     entry = {
         "version": CACHE_VERSION,
         "obj_id": obj_id,
         "name": name,
-        "train_images": len(train_f),
-        "test_images": len(test_f),
+        "train_images": len(train_v),
+        "test_images": len(test_v),
         "diameter_m": diameter,
         "ellipsoid": {"center": ellipsoid.center.tolist(), "axes": ellipsoid.axes.tolist()},
         "best_val_iou": float(result.best_iou),
         "metrics": res,
-        "position_errors_m": per_frame,
+        # Strict JSON: a frame where P1E found no position is null (an infinite error).
+        "position_errors_m": {m: finite_or_none(r.position_error) for m, r in per.items()},
         "seconds": time.perf_counter() - t0,
     }
     write_json_atomic(cache, entry)
@@ -183,8 +147,6 @@ def _errors(per_obj: dict, method: str) -> list:
 
 
 def _table(rows: dict, method: str) -> str:
-    from jaxell.workflow import POSITION_METRICS
-
     head = "| object | " + " | ".join(POSITION_METRICS) + " |"
     rule = "|---" * (len(POSITION_METRICS) + 1) + "|"
     lines = [head, rule]
@@ -195,35 +157,32 @@ def _table(rows: dict, method: str) -> str:
 
 
 def main(argv=None) -> dict:
-    args = _parser().parse_args(argv)
+    p = _parser()
+    args = p.parse_args(argv)
+    for flag, v, lo in (("--images", args.images, 10), ("--epochs", args.epochs, 1),
+                        ("--batch-size", args.batch_size, 1)):  # fmt: skip
+        if v is not None and v < lo:
+            p.error(f"{flag} must be >= {lo}, got {v}")
+    if args.noise_deg < 0:
+        p.error(f"--noise-deg must be >= 0, got {args.noise_deg}")
     t0 = time.perf_counter()
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
-    synthetic = args.data is None
-    root = args.synthetic_root if synthetic else args.data
-    if not synthetic and not (root / "models" / "models_info.json").is_file():
-        raise SystemExit(f"--data {root}: no models/models_info.json, not a BOP dataset root")
-    objects_req = args.objects
-    if synthetic:
-        from jaxell.data.synth import generate
-
-        names = (
-            list(DEFAULT_OBJECTS)
-            if objects_req is None
-            else (None if objects_req == ["all"] else objects_req)
-        )
-        generate(
-            "linemod", root, objects=names, images=args.images, seed=args.seed, split=args.split
-        )
-    objects = _resolve_objects(root, objects_req, synthetic)
     from tqdm import tqdm
 
+    from jaxell.pipeline import linemod_dataset
+    from jaxell.viz import cumulative_plot
+
+    try:
+        root, objects, synthetic = linemod_dataset(
+            args.data, args.objects, synthetic_root=args.synthetic_root,
+            default=DEFAULT_OBJECTS, images=args.images, seed=args.seed, split=args.split,
+        )  # fmt: skip
+    except ValueError as e:
+        raise SystemExit(f"--data/--objects: {e}") from None
     per_obj = {}
     for obj_id, name in tqdm(objects, desc="objects", unit="obj"):
         per_obj[name] = run_object(root, args.split, obj_id, name, args, out)
-    from jaxell.viz import cumulative_plot
-    from jaxell.workflow import POSITION_METRICS
-
     metrics = {n: e["metrics"] for n, e in per_obj.items()}
     mean = {
         m: {k: float(np.mean([metrics[n][m][k] for n in metrics])) for k in POSITION_METRICS}

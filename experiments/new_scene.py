@@ -4,32 +4,37 @@
     python -m experiments.new_scene --no-train            # inscribed ellipses only
     python -m experiments.new_scene --cameras truth       # skip SfM (renderer's cameras)
 
-What a user does (the paper's Sec. 4.1 and 5.4): take images of the room; calibrate them by
-structure from motion (pycolmap, ``jaxell.data.colmap.run_sfm``, on the *training* images
-only); draw a box around every object in 3 images (here the renderer's visible boxes of 3
-well-spread training views stand in for a person's clicks); reconstruct one ellipsoid per
-object in the SfM frame (``build_scene_model``); label every training image by projecting
-the ellipsoids (``annotate``); train one ellipse regressor per object instance; then localise
-new (test) images from their detections (the renderer's visible boxes stand in for a detector)
-with ``jaxell.pose.ransac.localize`` (P3P in RANSAC over ellipse–ellipsoid associations).
+What a user does (the paper's Sec. 4.1 and 5.4), as the steps of ``python -m jaxell`` (README,
+"Your own scene"), each the library function that command calls:
+
+1. ``jaxell sfm``: calibrate the *training* images by structure from motion (pycolmap,
+   ``jaxell.data.colmap.run_sfm``);
+2. ``jaxell scene``: draw a box around every object in 3 images (here the renderer's visible
+   boxes of 3 well-spread training views, ``jaxell.pipeline.annotation_views``, stand in for a
+   person's clicks) and reconstruct one ellipsoid per object in the SfM frame
+   (``build_scene_model``);
+3. ``jaxell label``: label every training image by projecting the ellipsoids (``annotate``);
+4. ``jaxell train``: train one ellipse regressor per object instance on its labelled crops
+   (``jaxell.pipeline.train_scene``);
+5. ``jaxell localize``: localise new (test) images from their detections (the renderer's
+   visible boxes stand in for a detector) with the predicted ellipses
+   (``jaxell.pipeline.localize_images``: P3P in RANSAC over ellipse–ellipsoid associations).
 
 Evaluation, in the renderer's (metric) frame: the SfM frame is aligned to it by the
-least-squares similarity of the registered training cameras' centres (``workflow.umeyama``).
-Reported: the SfM registration rate, the alignment residual and the scale error; per object
-the distance of the ellipsoid's centre, its axis error and the IoU of its projections into
-the test views against the same boxes reconstructed with the true cameras; and the test
-poses (median position and orientation error, fraction within 20 cm and 20°), with the
-predicted ellipses and with the ellipses inscribed in the boxes (no training needed).
+least-squares similarity of the registered training cameras' centres
+(``jaxell.geometry.umeyama``). Reported: the SfM registration rate, the alignment residual and
+the scale error; per object the distance of the ellipsoid's centre, its axis error and the IoU
+of its projections into the test views against the same boxes reconstructed with the true
+cameras; and the test poses (median position and orientation error, fraction within 20 cm and
+20°), with the predicted ellipses and with the ellipses inscribed in the boxes (no training
+needed).
 
 Images: ``--images`` views of the room's camera loop (default 60: half of the loop, 2–6 m
-from the objects); every 4th is a test image, the others train. Default run (measured, see
-docs/results/new_scene.md, on the 2-core CPU shared with other jobs): 5.4 min in all —
-rendering 24 s, SfM 22 s, the 8 networks of the room (the ``cpu`` preset's model, ``--epochs
-100`` at the preset's initial rate on ``--samples 64`` crops each, resampled so that every
-network shares one compilation) 253 s, localisation 16 s. 100 epochs rather than the
-preset's 150 keep the default run within 10 minutes even under the heavier load seen during
-development (the same training took 326 s then, rendering 90 s and SfM 97 s). Writes
-``results.json``, ``report.md``, ``position_error.png`` and ``localisation.png`` into
+from the objects); every 4th is a test image, the others train. Training: the ``cpu``
+preset's model, ``--epochs 100`` (learning-rate halvings moved in proportion) on ``--samples
+64`` crops per network, resampled so that every network shares one compilation; a network's
+crop box is its label's box (the reference's choice) and a sixth of its views validates.
+Writes ``results.json``, ``report.md``, ``position_error.png`` and ``localisation.png`` into
 ``--out``; resumable (SfM, scene models, training runs and the localisation are cached there).
 """
 
@@ -52,8 +57,6 @@ DEFAULT_EPOCHS = 100
 DEFAULT_SAMPLES = 64
 #: A detection (test) or a training crop needs this much of the object visible.
 MIN_VISIB = 0.3
-#: Annotated views: the object at least this visible and its box clear of the image border.
-ANNOTATE_VISIB = 0.9
 
 
 def _parser():
@@ -127,8 +130,8 @@ def _sfm_cameras(train, out: Path, mode: str) -> tuple[dict, dict]:
 
 def _alignment(cams: dict, truth: dict) -> tuple[tuple, dict]:
     """Similarity SfM → truth from the camera centres, and how well it fits."""
+    from jaxell.geometry import umeyama
     from jaxell.metrics import rotation_error_deg
-    from jaxell.workflow import umeyama
 
     names = sorted(cams)
     A = np.stack([cams[n].center for n in names])
@@ -154,67 +157,6 @@ def _alignment(cams: dict, truth: dict) -> tuple[tuple, dict]:
         "intrinsics_error_max_px": float(K_err),
     }
     return (s, Ra, b), stats
-
-
-def _to_truth(q, sim):
-    """An `Ellipsoid` (N,) moved by the similarity ``X ↦ s R X + b``."""
-    from jaxell.geometry import Ellipsoid
-
-    s, Ra, b = sim
-    return Ellipsoid(
-        np.asarray(q.center) @ (s * Ra).T + b,
-        s * np.asarray(q.axes),
-        np.einsum("ij,njk->nik", Ra, np.asarray(q.rotation)),
-    )
-
-
-# ---------------------------------------------------------------------- annotation
-
-
-def _pick_views(frames_with_obj, cams, k=3) -> list:
-    """``k`` annotated views of one object: clearly visible, spread along the trajectory
-    (farthest point on the SfM camera centres, from the most visible view)."""
-    ok = [(f, o) for f, o in frames_with_obj if f.image_path.name in cams]
-    good = [
-        (f, o)
-        for f, o in ok
-        if o.visib_fract >= ANNOTATE_VISIB
-        and o.bbox_visib[0] > 1
-        and o.bbox_visib[1] > 1
-        and o.bbox_visib[2] < f.width - 2
-        and o.bbox_visib[3] < f.height - 2
-    ]
-    if len(good) < k:
-        good = sorted(ok, key=lambda fo: -fo[1].visib_fract)[: max(k, len(good))]
-    if len(good) < k:
-        return []
-    C = np.stack([cams[f.image_path.name].center for f, _ in good])
-    chosen = [int(np.argmax([o.visib_fract for _, o in good]))]
-    while len(chosen) < k:
-        d = np.linalg.norm(C[:, None] - C[chosen][None], axis=-1).min(axis=1)
-        chosen.append(int(np.argmax(d)))
-    return [good[i] for i in chosen]
-
-
-def _annotate_boxes(train, cams) -> tuple[list, list[int]]:
-    """Box annotations (3 per object instance) and the instances left out (too few views)."""
-    from jaxell.data.scene import BoxAnnotation
-
-    per_obj: dict[int, list] = {}
-    for f in train:
-        for o in f.objects:
-            if o.bbox_visib is not None and (o.visib_fract or 0) > 0:
-                per_obj.setdefault(o.gt_index, []).append((f, o))
-    boxes, skipped = [], []
-    for g in sorted(per_obj):
-        views = _pick_views(per_obj[g], cams)
-        if not views:
-            skipped.append(g)
-        for f, o in views:
-            boxes.append(
-                BoxAnnotation(f.image_path.name, g, o.obj_id, tuple(o.bbox_visib.tolist()))
-            )
-    return boxes, skipped
 
 
 # ---------------------------------------------------------------------- reconstruction
@@ -258,173 +200,73 @@ def _reconstruction_errors(q_sfm, q_truth, scene, test, names) -> dict:
     return out
 
 
-# ---------------------------------------------------------------------- training
-
-
-def _object_data(train, cams, labels, oid: int):
-    """Crops of one instance: frames where SfM registered it, it is visible and labelled."""
-    from jaxell.data._files import read_image
-    from jaxell.geometry import Ellipse
-    from jaxell.nn.augment import EllipseData
-
-    lab = {lb.image: lb.ellipse for lb in labels if lb.object_id == oid}
-    ims, boxes, ells, masks = [], [], [], []
-    for f in train:
-        name = f.image_path.name
-        o = next((o for o in f.objects if o.gt_index == oid), None)
-        if name not in cams or name not in lab or o is None or o.bbox_visib is None:
-            continue
-        if (o.visib_fract or 0) < MIN_VISIB:
-            continue
-        ims.append(read_image(f.image_path)[..., :3])
-        boxes.append(o.bbox_visib)
-        ells.append(lab[name])
-        masks.append(read_image(o.mask_visib_path) > 0)
-    if not ims:
-        return None
-    e = Ellipse(*(np.stack([getattr(x, k) for x in ells]) for k in ("center", "axes", "angle")))
-    return EllipseData(ims, np.stack(boxes), e, masks)
-
-
-def _train_networks(train, cams, scene, labels, args, out: Path) -> dict:
-    """One network per instance (``out/runs/obj_<id>``); returns ``{object_id: info}``."""
-    from tqdm import tqdm
-
-    from jaxell.nn.train import TRAIN_PRESETS
-    from jaxell.nn.train import train as train_net
-
-    cfg = dataclasses.replace(TRAIN_PRESETS[args.preset], seed=args.seed)
-    epochs = args.epochs or (DEFAULT_EPOCHS if args.preset == "cpu" else cfg.epochs)
-    cfg = dataclasses.replace(cfg, epochs=epochs, eval_every=min(cfg.eval_every, epochs))
-    info = {}
-    for oid in tqdm([int(o) for o in scene.object_ids], desc="networks", unit="net"):
-        data = _object_data(train, cams, labels, oid)
-        if data is None or len(data) < 4:
-            info[oid] = {"trained": False, "frames": 0 if data is None else len(data)}
-            continue
-        rng = np.random.default_rng([args.seed, oid])
-        n = len(data)
-        val = np.arange(n)[:: max(2, n // max(2, n // 6))][: max(2, n // 6)]
-        fit = np.setdiff1d(np.arange(n), val)
-        # A fixed sample count: every network has the same steps per epoch, one compilation.
-        fit = rng.choice(fit, args.samples, replace=len(fit) < args.samples)
-        run = out / "runs" / f"obj_{oid}"
-        res = train_net(data.subset(fit), data.subset(val), cfg, run, progress=False)
-        info[oid] = {
-            "trained": True,
-            "frames": n,
-            "val_frames": len(val),
-            "best_val_iou": float(res.best_iou),
-            "run": str(run),
-        }
-    return info
-
-
 # ---------------------------------------------------------------------- localisation
 
 
-def _detections(f, scene, nets=None, image=None):
-    """The frame's visible boxes of the scene's categories (a detector's output), with the
-    ellipses predicted by every candidate instance's network when ``nets`` is given."""
-    from jaxell.detections import Detections
-    from jaxell.geometry import Ellipse, ellipse_from_box
-    from jaxell.nn.predict import predict_ellipses
+def _test_detections(test, scene):
+    """The test frames' visible boxes of the scene's categories (a detector's output), keyed
+    by file name, and the views they come from (for the instance of each detection)."""
+    from jaxell.data import frame_views
+    from jaxell.pipeline import true_detections
 
-    cats = set(int(c) for c in scene.category_ids)
-    objs = [
-        o
-        for o in f.objects
-        if o.obj_id in cats and o.bbox_visib is not None and (o.visib_fract or 0) >= MIN_VISIB
-    ]
-    if not objs:
-        return Detections(np.zeros((0, 4)), np.zeros(0, int), np.zeros(0)), []
-    boxes = np.stack([o.bbox_visib for o in objs])
-    cat = np.array([o.obj_id for o in objs])
-    ell = None
-    if nets is not None:
-        M = max(int((scene.category_ids == c).sum()) for c in cats)
-        center = np.zeros((len(objs), M, 2))
-        axes = np.ones((len(objs), M, 2))
-        angle = np.zeros((len(objs), M))
-        for c in np.unique(cat):
-            rows = np.flatnonzero(cat == c)
-            oids = scene.object_ids[scene.category_ids == c]
-            cand = [nets.get(int(o)) for o in oids]
-            have = [h for h, n in enumerate(cand) if n is not None]
-            ins = ellipse_from_box(boxes[rows])
-            for h in range(len(oids)):  # an instance without a network: its inscribed ellipse
-                center[rows, h], axes[rows, h] = np.asarray(ins.center), np.asarray(ins.axes)
-                angle[rows, h] = np.asarray(ins.angle)
-            if have:
-                p = predict_ellipses(image, boxes[rows], [cand[h] for h in have])
-                for j, h in enumerate(have):
-                    center[rows, h] = p.center[:, j]
-                    axes[rows, h] = p.axes[:, j]
-                    angle[rows, h] = p.angle[:, j]
-        ell = Ellipse(center, axes, angle)
-    return Detections(boxes, cat, np.ones(len(objs)), ell), objs
+    cats = {int(c) for c in scene.category_ids}
+    views = {f.image_path.name: [v for v in frame_views(f, MIN_VISIB) if v.category_id in cats]
+             for f in test}  # fmt: skip
+    return {n: true_detections(vs) for n, vs in views.items()}, views
 
 
-def _localise(test, scene, K, sim, nets) -> list[dict]:
-    """Every test frame localised; poses moved to the truth frame and scored. Frames with ≥ 3
-    usable detections go through one batched RANSAC (one compilation), the others alone."""
-    from jaxell.data._files import read_image
+def _localise(test, scene, K, sim, nets, cached: dict):
+    """Step 5 on the test frames (``localize_images``), the poses moved to the truth frame and
+    scored (``cached[method]``'s rows when there); also the detections with their ellipses."""
+    from jaxell.data import read_rgb
+    from jaxell.geometry import similarity_camera
     from jaxell.metrics import rotation_error_deg
-    from jaxell.pose.ransac import LocalizeConfig, localize, localize_batch
+    from jaxell.pipeline import QueryImage, localize_images, with_predicted_ellipses
+    from jaxell.pose import LocalizeConfig
 
-    s, Ra, b = sim
-    config = LocalizeConfig(seed=0)
-    dets = []
-    for f in test:
-        image = read_image(f.image_path)[..., :3] if nets is not None else None
-        dets.append(_detections(f, scene, nets, image)[0])
-    batch = [i for i, d in enumerate(dets) if len(d) >= 3]
-    locs = {}
-    if batch:
-        found = localize_batch([dets[i] for i in batch], scene, K, config=config)
-        locs = dict(zip(batch, found, strict=True))
-    for i, d in enumerate(dets):
-        if i not in locs:
-            locs[i] = localize(d, scene, K, config=config)
+    dets, _ = _test_detections(test, scene)
+    rows = cached.get("inscribed" if nets is None else "predicted")
+    if rows:
+        if nets is None:
+            return rows, [dets[f.image_path.name] for f in test]
+        return rows, [with_predicted_ellipses(read_rgb(f.image_path), dets[f.image_path.name],
+                                              scene, nets) for f in test]  # fmt: skip
+    images = [QueryImage(f.image_path.name, f.image_path, K) for f in test]
+    locs, used, _ = localize_images(images, dets, scene, nets, LocalizeConfig(seed=0))
     rows = []
-    for i, f in enumerate(test):
-        loc = locs[i]
-        row = {"image": f.image_path.name, "detections": len(dets[i]), "ok": bool(loc.ok)}
+    for f, d, loc in zip(test, used, locs, strict=True):
+        row = {"image": f.image_path.name, "detections": len(d), "ok": bool(loc.ok)}
         if loc.ok:
-            C = s * Ra @ (-loc.R.T @ loc.t) + b
-            R = loc.R @ Ra.T
+            R, C = similarity_camera(loc.R, loc.t, *sim)
             C_true = -f.R_w2c.T @ f.t_w2c
             row["position_error_m"] = float(np.linalg.norm(C - C_true))
             row["orientation_error_deg"] = float(rotation_error_deg(R, f.R_w2c))
             row["R"], row["t"] = loc.R.tolist(), loc.t.tolist()
             row["inliers"] = int(np.sum(loc.inliers >= 0))
         rows.append(row)
-    return rows
+    return rows, used
 
 
-def _ellipse_ious(test, scene, q_t, nets) -> list[float]:
+def _ellipse_ious(test, scene, q_t, used, views) -> list[float]:
     """IoU of the ellipse each detection gets for its own instance (predicted by that
     instance's network, or inscribed in the box) with the projection of the instance's aligned
     ellipsoid ``q_t`` (truth frame) by the true camera: the quality of the regressor's input to
     the pose."""
-    from jaxell.data._files import read_image
     from jaxell.geometry import Ellipse, ellipse_from_box, ellipse_iou, project_ellipsoid
+    from jaxell.pipeline import candidate_column
 
     ious = []
     index = {int(o): n for n, o in enumerate(scene.object_ids)}
-    for f in test:
-        image = read_image(f.image_path)[..., :3] if nets is not None else None
-        det, objs = _detections(f, scene, nets, image)
+    for f, det in zip(test, used, strict=True):
         P = _truth_camera(f).P
-        for d, o in enumerate(objs):
-            n = index.get(o.gt_index)
+        for d, v in enumerate(views[f.image_path.name]):
+            n = index.get(v.object_id)
             if n is None:
                 continue
             if det.ellipses is None:
                 e = ellipse_from_box(det.boxes[d])
             else:
-                same = scene.object_ids[scene.category_ids == scene.category_ids[n]]
-                e = det.ellipses[d, int(np.flatnonzero(same == o.gt_index)[0])]
+                e = det.ellipses[d, candidate_column(scene, v.category_id, v.object_id)]
             lab, ok = project_ellipsoid(q_t[n], P)
             if bool(ok):
                 e = Ellipse(*(np.asarray(x) for x in (e.center, e.axes, e.angle)))
@@ -433,46 +275,41 @@ def _ellipse_ious(test, scene, q_t, nets) -> list[float]:
 
 
 def _summary(rows: list[dict]) -> dict:
+    from jaxell.metrics import summarise_poses
+
     pe = np.array([r.get("position_error_m", np.inf) for r in rows])
     oe = np.array([r.get("orientation_error_deg", np.inf) for r in rows])
+    s = summarise_poses(pe, oe, within=((0.2, 20.0), (0.1, 10.0)))
     return {
         "images": len(rows),
         "localised": int(sum(r["ok"] for r in rows)),
-        "median_position_error_m": float(np.median(pe)),
-        "median_orientation_error_deg": float(np.median(oe)),
-        "within_20cm_20deg": float(np.mean((pe < 0.2) & (oe < 20))),
-        "within_10cm_10deg": float(np.mean((pe < 0.1) & (oe < 10))),
+        "median_position_error_m": s["median_position_error_m"],
+        "median_orientation_error_deg": s["median_rotation_error_deg"],
+        "within_20cm_20deg": s["within"][0],
+        "within_10cm_10deg": s["within"][1],
     }
 
 
-def _figure(f, scene, K, rows, nets, out: Path):
-    """A test image: boxes' predicted (green) ellipses, scene ellipsoids at the estimated pose
-    (red)."""
-    from jaxell.data._files import read_image
-    from jaxell.geometry import project_ellipsoid, projection_matrix
-    from jaxell.viz import GREEN, RED, draw_ellipse, save_png
+def _figure(f, scene, K, rows, used, views, path: Path):
+    """A test image: each detection's ellipse from its own instance's network (green) and the
+    scene's ellipsoids at the estimated pose (red)."""
+    from jaxell.data import read_rgb
+    from jaxell.pipeline import candidate_column
+    from jaxell.viz import localization_overlay, save_png
 
-    image = read_image(f.image_path)[..., :3]
-    det, objs = _detections(f, scene, nets, image if nets else None)
-    canvas = image.copy()
+    det = used[0]
+    own = None
     if det.ellipses is not None:
-        for d, o in enumerate(objs):  # the ellipse of the box's own instance's network
-            same = scene.object_ids[scene.category_ids == o.obj_id]
-            h = int(np.flatnonzero(same == o.gt_index)[0]) if o.gt_index in same else 0
-            canvas = draw_ellipse(canvas, det.ellipses[d, h], GREEN)
+        cols = []
+        for v in views[f.image_path.name]:
+            try:
+                cols.append(candidate_column(scene, v.category_id, v.object_id))
+            except KeyError:  # an instance left out of the scene model
+                cols.append(0)
+        own = det.ellipses[np.arange(len(det)), np.asarray(cols, int)]
     row = next(r for r in rows if r["image"] == f.image_path.name)
-    if row["ok"]:
-        P = np.asarray(projection_matrix(K, np.array(row["R"]), np.array(row["t"])))
-        n = len(scene)
-        e, ok = project_ellipsoid(scene.ellipsoids, np.broadcast_to(P, (n, 3, 4)))
-        for n in np.flatnonzero(np.asarray(ok)):
-            canvas = draw_ellipse(canvas, e[n], RED)
-    if canvas.shape[1] > 512:  # keep the figure small (a report's image, not a dataset's)
-        import cv2
-
-        f = 512 / canvas.shape[1]
-        canvas = cv2.resize(canvas, None, fx=f, fy=f, interpolation=cv2.INTER_AREA)
-    save_png(out, canvas)
+    R, t = (np.array(row["R"]), np.array(row["t"])) if row["ok"] else (None, None)
+    save_png(path, localization_overlay(read_rgb(f.image_path), scene, K, R, t, own))
 
 
 # ---------------------------------------------------------------------- main
@@ -489,10 +326,12 @@ def main(argv=None) -> dict:
 
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
-    from jaxell.data import BopDataset
+    from jaxell.data import BopDataset, frame_views
     from jaxell.data.scene import SceneModel, annotate, build_scene_model, estimate_up
     from jaxell.data.synth import generate
     from jaxell.data.synth.objects import by_id
+    from jaxell.geometry import similarity_ellipsoid
+    from jaxell.pipeline import scene_from_views
 
     root = args.data or Path(f"data/synth_room_s{args.scale:g}_seed{args.seed}")
     generate("room", root, images=args.images, seed=args.seed, scale=args.scale)
@@ -502,6 +341,7 @@ def main(argv=None) -> dict:
     truth = {f.image_path.name: _truth_camera(f) for f in frames}
     lap("render")
 
+    # 1. sfm
     cams, sfm_info = _sfm_cameras(train, out, args.cameras)
     sim, align = _alignment(cams, truth)
     sfm = {
@@ -513,46 +353,59 @@ def main(argv=None) -> dict:
     }
     lap("sfm")
 
-    boxes, skipped = _annotate_boxes(train, cams)
+    # 2. scene: 3 boxes per object (the renderer's, in well-spread registered views).
+    views: dict[int, list] = {}
+    for f in train:
+        if f.image_path.name in cams:
+            for v in frame_views(f, camera=cams[f.image_path.name]):
+                if v.visib_fract > 0:
+                    views.setdefault(v.object_id, []).append(v)
+    scene, boxes, skipped = scene_from_views(views, 3, None, estimate_up(cams.values()))
     names = {int(b.category_id): by_id(int(b.category_id)) for b in boxes}
     scene_path = out / "scene_model.json"
     if scene_path.is_file():
         scene = SceneModel.load(scene_path)
     else:
-        scene = build_scene_model(cams, boxes, names, up=estimate_up(cams.values()))
+        scene.category_id_to_label = names
         scene.save(scene_path)
     truth_scene = build_scene_model(truth, boxes, names)
-    q_sfm_t = _to_truth(scene.ellipsoids, sim)
+    q_sfm_t = similarity_ellipsoid(scene.ellipsoids, *sim)
     recon = _reconstruction_errors(q_sfm_t, truth_scene.ellipsoids, scene, test, names)
 
+    # 3. label
     labels = annotate(scene, cams.values())
     lap("scene model")
     K = np.mean([c.K for c in cams.values()], axis=0)
-    methods = {}
-    nets_info = {}
+    methods, used, records = {}, {}, {}
     loc_path = out / "localisation.json"
     cached = json.loads(loc_path.read_text()) if loc_path.is_file() else {}
     # Predicted poses depend on the networks: reuse them only for the same training settings.
     train_key = {"preset": args.preset, "epochs": args.epochs, "samples": args.samples}
     if cached.pop("training", None) != train_key:
         cached.pop("predicted", None)
-    methods["inscribed"] = cached.get("inscribed") or _localise(test, scene, K, sim, None)
+    # 5. localize, with the inscribed ellipses
+    methods["inscribed"], used["inscribed"] = _localise(test, scene, K, sim, None, cached)
     lap("localise (inscribed)")
-    nets = None
     if not args.no_train:
-        from jaxell.nn.predict import load_network
+        from jaxell.nn.train import TRAIN_PRESETS, training_config
+        from jaxell.pipeline import train_scene
 
-        nets_info = _train_networks(train, cams, scene, labels, args, out)
-        nets = {
-            o: load_network(Path(i["run"]) / "best") for o, i in nets_info.items() if i["trained"]
-        }
+        # 4. train
+        epochs = args.epochs or (DEFAULT_EPOCHS if args.preset == "cpu" else None)
+        cfg = training_config(args.preset, epochs=epochs or TRAIN_PRESETS[args.preset].epochs,
+                              seed=args.seed)  # fmt: skip
+        nets, records = train_scene(
+            scene, labels, cams.values(), cfg, out / "runs", seed=args.seed, samples=args.samples
+        )
         lap("training")
-        methods["predicted"] = cached.get("predicted") or _localise(test, scene, K, sim, nets)
+        # 5. localize, with the predicted ellipses
+        methods["predicted"], used["predicted"] = _localise(test, scene, K, sim, nets, cached)
         lap("localise (predicted)")
     write_json_atomic(loc_path, {**methods, "training": train_key})
+    _, test_views = _test_detections(test, scene)
     summary = {m: _summary(r) for m, r in methods.items()}
     for m in summary:
-        iou = np.array(_ellipse_ious(test, scene, q_sfm_t, nets if m == "predicted" else None))
+        iou = np.array(_ellipse_ious(test, scene, q_sfm_t, used[m], test_views))
         summary[m]["ellipse_iou_mean"] = float(iou.mean()) if len(iou) else float("nan")
         summary[m]["ellipse_iou_gt_0.8"] = float(np.mean(iou > 0.8)) if len(iou) else float("nan")
 
@@ -567,7 +420,7 @@ def main(argv=None) -> dict:
         title="test images of the new room (P3P-RANSAC, truth frame)",
     )  # fmt: skip
     best = "predicted" if "predicted" in methods else "inscribed"
-    _figure(test[0], scene, K, methods[best], nets, out / "localisation.png")
+    _figure(test[0], scene, K, methods[best], used[best], test_views, out / "localisation.png")
 
     lap("figures")
     seconds = time.perf_counter() - t0
@@ -580,7 +433,7 @@ def main(argv=None) -> dict:
         "annotations": [dataclasses.asdict(b) for b in boxes],
         "skipped_objects": skipped,
         "reconstruction": recon,
-        "networks": {str(k): v for k, v in nets_info.items()},
+        "networks": {str(k): v for k, v in records.items()},
         "localisation": summary,
         "preset": args.preset,
         "stages_s": stages,
@@ -630,10 +483,11 @@ def _report(r: dict, args) -> str:
         lines += ["", f"Left out (fewer than 3 usable views): {r['skipped_objects']}."]
     if r["networks"]:
         lines += ["", "## Networks (best validation mean IoU)", "",
-                  "| object | frames | val IoU |", "|---|---|---|"]  # fmt: skip
+                  "| object | crops (fit + validation) | val IoU |", "|---|---|---|"]  # fmt: skip
         for oid, n in r["networks"].items():
             iou = f"{n['best_val_iou']:.3f}" if n["trained"] else "not trained"
-            lines.append(f"| {oid} | {n['frames']} | {iou} |")
+            crops = f"{n['train_crops']} + {n['val_crops']}" if n["trained"] else n["views"]
+            lines.append(f"| {oid} | {crops} | {iou} |")
     lines += [
         "",
         "## Test poses (truth frame)",

@@ -19,6 +19,8 @@ refused unless the caller says the file has no scores (``scores_absent=True``: e
 then 1). ``bbox`` is ``[x, y, w, h]`` (COCO's, the default) or ``[x0, y0, x1, y1]``
 (``bbox_format="xyxy"``: the reference code's and OA-SLAM's files). Boxes are kept as given,
 including those that touch or cross the image border (a truncated object's box ends there).
+
+``save_detections`` writes the per-image layout (``detections_json``), xyxy by default.
 """
 
 from __future__ import annotations
@@ -33,7 +35,14 @@ import numpy as np
 from jaxell.geometry import Ellipse
 from jaxell.geometry import validation as _checks
 
-__all__ = ["Detections", "SCORE_KEYS", "find_detections", "load_detections"]
+__all__ = [
+    "Detections",
+    "SCORE_KEYS",
+    "detections_json",
+    "find_detections",
+    "load_detections",
+    "save_detections",
+]
 
 #: The keys a detection's score is read from, in this order.
 SCORE_KEYS = ("score", "detection_score", "confidence")
@@ -93,14 +102,14 @@ class Detections:
 
 
 def _read_json(path: Path):
-    from jaxell.data._files import read_json
+    from jaxell.data.files import read_json
 
     return read_json(path, "detections file")
 
 
 def _image_names(image_names, path: Path) -> dict[int, str]:
     """The image id → file name map, from a dict or a COCO annotation file's ``images``."""
-    from jaxell.data._files import as_int, get, read_json
+    from jaxell.data.files import as_int, get, read_json
 
     if isinstance(image_names, Mapping):
         out = {}
@@ -217,7 +226,7 @@ def load_detections(
 
 
 def _load_flat(path, data, bbox_format, image_names, scores_absent) -> dict[str, Detections]:
-    from jaxell.data._files import as_int
+    from jaxell.data.files import as_int
 
     if image_names is None:
         raise ValueError(
@@ -265,3 +274,33 @@ def find_detections(table: Mapping[str, Detections], name: str) -> Detections | 
                 f"image {name!r} matches {len(hits)} entries of the detections: {hits[:3]}"
             )
     return None
+
+
+def detections_json(table, bbox_format: str = "xyxy") -> list:
+    """``{file_name: Detections}`` (or a sequence of ``(file_name, Detections)``) as the JSON
+    list that ``load_detections`` reads, boxes in ``bbox_format``."""
+    if bbox_format not in ("xywh", "xyxy"):
+        raise ValueError(f"bbox_format must be 'xywh' or 'xyxy', got {bbox_format!r}")
+    items = table.items() if isinstance(table, dict) else table
+    out = []
+    for name, d in items:
+        boxes = np.asarray(d.boxes, np.float64)
+        if bbox_format == "xywh":
+            boxes = np.concatenate([boxes[:, :2], boxes[:, 2:] - boxes[:, :2]], axis=1)
+        out.append(
+            {
+                "file_name": str(name),
+                "detections": [
+                    {"category_id": int(c), "score": float(s), "bbox": [float(v) for v in b]}
+                    for b, c, s in zip(boxes, d.categories, d.scores, strict=True)
+                ],
+            }
+        )
+    return out
+
+
+def save_detections(path: str | os.PathLike, table, bbox_format: str = "xyxy") -> Path:
+    """Write ``detections_json(table, bbox_format)`` atomically."""
+    from jaxell.io import write_json_atomic
+
+    return write_json_atomic(path, detections_json(table, bbox_format))

@@ -9,18 +9,35 @@
   CVPR 2016; PVNet's "2D projection" metric, accepted below 5 px).
 
 All take leading batch dimensions (same rank) and work in the dtype they are given.
+
+Tables of them (NumPy, per-frame errors where a failed frame counts as an infinite error):
+``PositionResult`` and ``summarise_positions``, the paper's camera-position table (Tables 2–4,
+``POSITION_METRICS``); ``summarise_poses``, medians and fractions within (metres, degrees)
+thresholds of 6-DoF poses.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 from jaxell.geometry import camera_center
 
-__all__ = ["rotation_error_deg", "position_error", "add", "adds", "proj_2d"]
+__all__ = [
+    "rotation_error_deg",
+    "position_error",
+    "add",
+    "adds",
+    "proj_2d",
+    "POSITION_METRICS",
+    "PositionResult",
+    "summarise_positions",
+    "summarise_poses",
+]
 
 
 def rotation_error_deg(R_est: Float[Array, "*b 3 3"], R_gt: Float[Array, "*b 3 3"]):
@@ -73,3 +90,56 @@ def proj_2d(R_est, t_est, R_gt, t_gt, K: Float[Array, "*b 3 3"], points: Float[A
 
     d = project(R_est, t_est) - project(R_gt, t_gt)
     return jnp.mean(jnp.sqrt(jnp.sum(d * d, axis=-1)), axis=-1)
+
+
+# ----------------------------------------------------------------------------- tables
+
+#: The metrics of the paper's position tables, in ``summarise_positions``' output.
+POSITION_METRICS = (
+    "proj_5", "proj_10", "proj_15", "proj_20", "add_10", "add_15", "add_25",
+    "median_position_error_m", "mean_iou",
+)  # fmt: skip
+
+
+@dataclasses.dataclass
+class PositionResult:
+    """Per test frame ``(N,)``: position error (m), 2D projection error (px), ADD (m), IoU of
+    the ellipse used with the projected ellipsoid, and whether a position was found (an
+    invalid frame has infinite errors)."""
+
+    position_error: np.ndarray
+    proj_2d: np.ndarray
+    add: np.ndarray
+    iou: np.ndarray
+    valid: np.ndarray
+
+
+def summarise_positions(r: PositionResult, diameter: float) -> dict[str, float]:
+    """The paper's table entries (``POSITION_METRICS``; fractions in [0, 1]) of per-frame
+    results: 2D projection error below 5, 10, 15, 20 px; ADD below 10, 15, 25 % of the
+    object's ``diameter`` (m); the median position error (m) and the mean IoU."""
+    out = {f"proj_{k}": float(np.mean(r.proj_2d < k)) for k in (5, 10, 15, 20)}
+    out.update({f"add_{k}": float(np.mean(r.add < k / 100 * diameter)) for k in (10, 15, 25)})
+    out["median_position_error_m"] = float(np.median(r.position_error))
+    out["mean_iou"] = float(np.mean(r.iou))
+    return out
+
+
+def summarise_poses(
+    position_error, rotation_error_deg, within: tuple[tuple[float, float], ...] = ((0.2, 20.0),)
+) -> dict:
+    """Medians of per-frame errors ``(N,)`` (metres, degrees; ``inf`` or NaN for a frame
+    without a pose) and the fraction of frames within each ``(metres, degrees)`` of
+    ``within``: ``{"frames", "median_position_error_m", "median_rotation_error_deg",
+    "within": [fractions]}``; a median is ``inf`` when over half the frames failed."""
+    pe = np.asarray(position_error, np.float64)
+    re = np.asarray(rotation_error_deg, np.float64)
+    if pe.shape != re.shape or pe.ndim != 1:
+        raise ValueError(f"errors must be two (N,) arrays, got {pe.shape} and {re.shape}")
+    pe, re = np.where(np.isnan(pe), np.inf, pe), np.where(np.isnan(re), np.inf, re)
+    return {
+        "frames": len(pe),
+        "median_position_error_m": float(np.median(pe)) if len(pe) else float("nan"),
+        "median_rotation_error_deg": float(np.median(re)) if len(re) else float("nan"),
+        "within": [float(np.mean((pe < m) & (re < d))) if len(pe) else 0.0 for m, d in within],
+    }

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from jaxell.geometry import axis_angle, look_at
+
 #: Kinds of ellipse pairs produced by :func:`ellipse_pairs`.
 PAIR_KINDS = (
     "random",
@@ -129,19 +131,6 @@ def random_rotations(rng: np.random.Generator, shape=()) -> np.ndarray:
     )
 
 
-def look_at_np(eye, target, up=(0.0, 0.0, 1.0)):
-    """World→camera ``(R, t)`` (NumPy) of a camera at ``eye`` looking at ``target`` with zero
-    roll (x right, y down, z forward; ``up`` appears towards the top of the image)."""
-    eye, target, up = (np.asarray(v, np.float64) for v in (eye, target, up))
-    z = target - eye
-    z /= np.linalg.norm(z)
-    x = np.cross(z, up)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z])
-    return R, -R @ eye
-
-
 def room_scene(rng: np.random.Generator, n_objects: int, n_categories: int | None = None):
     """Ellipsoids of a room-sized scene: ``(centers (n, 3), axes (n, 3), rotations (n, 3, 3),
     categories (n,))``. Objects of 10–50 cm on a 6 m × 6 m floor, 0–1.5 m high; categories
@@ -179,7 +168,7 @@ def camera_looking_at_scene(rng: np.random.Generator, centers, distance=(2.0, 6.
     az = rng.uniform(-np.pi, np.pi)
     d = rng.uniform(*distance)
     eye = np.array([np.cos(az) * d, np.sin(az) * d, rng.uniform(1.0, 2.0)])
-    R, t = look_at_np(eye, target)
+    R, t = look_at(eye, target)
     if roll_deg:
         r = np.radians(roll_deg)
         Rr = np.array([[np.cos(r), -np.sin(r), 0], [np.sin(r), np.cos(r), 0], [0, 0, 1.0]])
@@ -199,11 +188,7 @@ def perturb_ellipses(rng: np.random.Generator, center, axes, angle, sigma_px: fl
 def perturb_pose(rng: np.random.Generator, R, t, angle_deg: float, distance_m: float):
     """The pose with its orientation turned by exactly ``angle_deg`` about a random axis and its
     camera centre moved by exactly ``distance_m`` in a random direction."""
-    axis = rng.normal(size=3)
-    axis /= np.linalg.norm(axis)
-    a = np.radians(angle_deg)
-    Kx = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    dR = np.eye(3) + np.sin(a) * Kx + (1 - np.cos(a)) * Kx @ Kx
+    dR = axis_angle(rng.normal(size=3), np.radians(angle_deg))
     C = -R.T @ t
     move = rng.normal(size=3)
     C2 = C + move / np.linalg.norm(move) * distance_m
@@ -249,7 +234,7 @@ def refinement_frames(rng, n_frames: int, n_objects: int = 5, noise_px: float = 
         rots = random_rotations(rng, (n_objects,))
         az, d = rng.uniform(-np.pi, np.pi), rng.uniform(3.0, 5.0)
         eye = np.array([np.cos(az) * d, np.sin(az) * d, rng.uniform(0.5, 2.5)])
-        R, t = look_at_np(eye, centers.mean(0) + rng.normal(0, 0.1, 3))
+        R, t = look_at(eye, centers.mean(0) + rng.normal(0, 0.1, 3))
         q = Ellipsoid.create(centers, axes, rots)
         P = np.asarray(projection_matrix(CAMERA_K, R, t))
         e, ok = project_ellipsoid(q, np.broadcast_to(P, (n_objects, 3, 4)))

@@ -3,6 +3,9 @@ synthetic generator.
 
 Every reader yields `CalibratedImage`s (world→camera pose, metres, pixel-centre origin) and
 raises ``FileNotFoundError``/``ValueError`` naming the file and the key or line on bad input.
+`ObjectView` (``views``) is one object instance in one calibrated image, what the per-object
+procedure passes around; `BoxAnnotation` a box a person draws; `read_image` / `read_rgb` read
+image files.
 
 Names are imported on first use (PEP 562), so that ``python -m jaxell.data.scene`` runs its
 module once and importing ``jaxell.data`` stays cheap.
@@ -35,6 +38,11 @@ _EXPORTS = {
     "undistort_model": "colmap",
     "undistort_image": "colmap",
     "CalibratedImage": "types",
+    "read_image": "files",
+    "read_rgb": "files",
+    "ObjectView": "views",
+    "object_views": "views",
+    "frame_views": "views",
 }
 
 __all__ = sorted(_EXPORTS)

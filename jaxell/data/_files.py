@@ -245,3 +245,16 @@ def read_image(path: str | os.PathLike, flags: int | None = None) -> np.ndarray:
     elif img.ndim == 3 and img.shape[2] == 4:
         img = img[..., [2, 1, 0, 3]]
     return np.ascontiguousarray(img)
+
+
+def read_rgb(path: str | os.PathLike) -> np.ndarray:
+    """An image as ``(H, W, 3)`` uint8 RGB: grey is repeated to three channels, alpha dropped.
+
+    What the regressor's crops are made of. ``ValueError`` naming the file if it is not 8-bit.
+    """
+    img = read_image(path)
+    if img.dtype != np.uint8:
+        raise ValueError(f"{path}: expected an 8-bit image, got {img.dtype}")
+    if img.ndim == 2:
+        return np.repeat(img[..., None], 3, -1)
+    return img[..., :3]

@@ -18,7 +18,7 @@ File formats (JSON):
 - labels (what ``annotate`` writes): ``{"min_inside": f, "labels": [{"image", "object_id",
   "category_id", "ellipse": {"center", "axes", "angle"}, "bbox", "inside_fraction"}]}``.
 
-CLI::
+CLI (the same steps as ``python -m jaxell scene`` and ``python -m jaxell label``)::
 
     python -m jaxell.data.scene build --cameras (colmap model dir | bop scene dir) \\
         --boxes boxes.json --out scene.json
@@ -166,6 +166,29 @@ class SceneModel:
         if hit.size == 0:
             raise KeyError(f"object id {object_id} not in the scene model")
         return int(hit[0])
+
+    def candidates(self, categories) -> tuple[np.ndarray, np.ndarray]:
+        """The candidate objects of detections of ``categories (D,)``: ``index (D, M)`` int32
+        positions in the arrays and ``valid (D, M)``.
+
+        Row ``d`` lists the objects of category ``categories[d]`` in scene order (the ``h``-th
+        candidate is the ``h``-th instance of the category), padded with index 0 and
+        ``valid = False``; ``M`` is the scene's largest instance count of one category, so
+        every frame of a scene has the same width. This is the order of ``Detections.ellipses``
+        (one ellipse per candidate instance's network) and of the RANSAC's hypotheses.
+        """
+        categories = np.asarray(categories, np.int64).reshape(-1)
+        per_cat = {
+            int(c): np.flatnonzero(self.category_ids == c) for c in np.unique(self.category_ids)
+        }
+        M = max((len(v) for v in per_cat.values()), default=0)
+        index = np.zeros((len(categories), M), np.int32)
+        valid = np.zeros((len(categories), M), bool)
+        for d, c in enumerate(categories):
+            objs = per_cat.get(int(c), np.zeros(0, int))
+            index[d, : len(objs)] = objs
+            valid[d, : len(objs)] = True
+        return index, valid
 
     # ------------------------------------------------------------------ JSON
 
@@ -709,8 +732,15 @@ def load_labels(path) -> list[EllipseLabel]:
 # ---------------------------------------------------------------------- CLI
 
 
-def load_calibrated_images(path: str | os.PathLike, world_obj: int | None = None):
-    """Calibrated images from a COLMAP model folder or a BOP scene folder (auto-detected)."""
+def load_calibrated_images(
+    path: str | os.PathLike,
+    world_obj: int | None = None,
+    image_dir: str | os.PathLike | None = None,
+):
+    """Calibrated images from a COLMAP model folder or a BOP scene folder (auto-detected).
+
+    ``image_dir``: where a COLMAP model's images are (their ``path``); BOP scenes know theirs.
+    """
     path = Path(path)
     if not path.is_dir():
         raise FileNotFoundError(f"{path}: cameras folder not found")
@@ -718,7 +748,7 @@ def load_calibrated_images(path: str | os.PathLike, world_obj: int | None = None
     if any((path / f).is_file() for f in colmap_files):
         from jaxell.data.colmap import load_cameras
 
-        return load_cameras(path)
+        return load_cameras(path, image_dir=image_dir)
     if (path / "scene_camera.json").is_file():
         from jaxell.data.bop import calibrated_images
 

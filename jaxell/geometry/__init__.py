@@ -1,10 +1,14 @@
-"""Pure-JAX geometry of ellipses, ellipsoids and cameras (imports nothing else of jaxell)."""
+"""Geometry of ellipses, ellipsoids and cameras (imports nothing else of jaxell).
+
+Pure JAX functions with leading batch dimensions, jit- and vmap-able, except the host-side
+NumPy constructions of ``transforms`` (look-at cameras, axis-angle and Euler rotations,
+Umeyama's similarity), which are float64 whatever the JAX configuration.
+"""
 
 from jaxell.geometry.camera import (
     camera_center,
     det3,
     inv3,
-    look_at,
     project_ellipsoid,
     project_ellipsoid_gaussian,
     project_points,
@@ -41,11 +45,20 @@ from jaxell.geometry.overlap import (
     gaussian_wasserstein,
 )
 from jaxell.geometry.reconstruct import reconstruct_ellipsoid
+from jaxell.geometry.transforms import (
+    axis_angle,
+    euler_rotations,
+    look_at,
+    similarity_camera,
+    similarity_ellipsoid,
+    umeyama,
+)
 
 __all__ = [
     "EMBEDDING_FORMS",
     "Ellipse",
     "Ellipsoid",
+    "axis_angle",
     "bhattacharyya",
     "camera_center",
     "det3",
@@ -65,6 +78,7 @@ __all__ = [
     "ellipsoid_points",
     "ellipsoid_to_dual",
     "embedding",
+    "euler_rotations",
     "radial_distance",
     "gaussian_wasserstein",
     "look_at",
@@ -75,5 +89,8 @@ __all__ = [
     "reconstruct_ellipsoid",
     "sampling_grid",
     "shape_matrix",
+    "similarity_camera",
+    "similarity_ellipsoid",
     "transform_ellipse",
+    "umeyama",
 ]

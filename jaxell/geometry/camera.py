@@ -21,7 +21,6 @@ __all__ = [
     "project_points",
     "project_ellipsoid",
     "project_ellipsoid_gaussian",
-    "look_at",
     "det3",
     "inv3",
 ]
@@ -129,23 +128,3 @@ def project_ellipsoid_gaussian(ellipsoid: Ellipsoid, P: Float[Array, "*batch 3 4
     center, sigma, ok = gaussian_from_factors(S, g)
     in_front = g[..., 2] * jnp.sign(det3(M)) > 0
     return center, sigma, ok & in_front
-
-
-def look_at(
-    eye: Float[Array, "*batch 3"],
-    target: Float[Array, "*batch 3"],
-    up: Float[Array, "*batch 3"],
-) -> tuple[Float[Array, "*batch 3 3"], Float[Array, "*batch 3"]]:
-    """World→camera ``(R, t)`` of a camera at ``eye`` looking at ``target``.
-
-    Camera axes follow the pixel convention: z forward, x right, y down; ``up`` is the world
-    direction that appears towards the top of the image.
-    """
-    z = target - eye
-    z = z / jnp.linalg.norm(z, axis=-1, keepdims=True)
-    x = cross3(z, up)
-    x = x / jnp.linalg.norm(x, axis=-1, keepdims=True)
-    y = cross3(z, x)
-    R = jnp.stack([x, y, z], axis=-2)
-    t = -jnp.sum(R * eye[..., None, :], axis=-1)
-    return R, t

@@ -5,7 +5,9 @@ Entry points for the experiments:
 - ``EllipseData``: one object's frames, boxes, ellipse labels (image pixels), optional masks.
 - ``jaxell.nn.train.train(train_data, val_data, TRAIN_PRESETS["cpu"], out_dir)`` (or
   ``python -m jaxell.nn.train``; not re-exported here, where ``train`` is the module): one
-  network per object, checkpoints in ``out_dir/best`` and ``last``.
+  network per object, checkpoints in ``out_dir/best`` and ``last``; the recipe every entry
+  point runs it with: ``training_config`` (a preset at other epochs, its learning-rate halvings
+  moved in proportion) and ``validation_split`` (a seeded sixth validates).
 - ``load_network(out_dir / "best")`` and ``predict_ellipses(image, boxes, networks)``: one
   ellipse per (box, network), image pixels.
 """
@@ -32,6 +34,8 @@ _WHERE = {
     "TRAIN_PRESETS": "train",
     "TrainConfig": "train",
     "TrainResult": "train",
+    "training_config": "train",
+    "validation_split": "train",
 }
 
 
@@ -59,4 +63,6 @@ __all__ = [
     "multibin_loss",
     "predict_ellipses",
     "sampling_loss",
+    "training_config",
+    "validation_split",
 ]

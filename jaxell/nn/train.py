@@ -738,6 +738,72 @@ def train(
     return TrainResult(losses, metrics, best, out, trainer, diagnostics)
 
 
+# ----------------------------------------------------------------------------- the recipe
+
+
+def training_config(
+    preset: str = "cpu",
+    *,
+    epochs: int | None = None,
+    batch_size: int | None = None,
+    seed: int = 0,
+    model: dict | None = None,
+    **fields,
+) -> TrainConfig:
+    """``TRAIN_PRESETS[preset]`` as every entry point of jaxell runs it.
+
+    **Arguments:**
+    - `epochs`: run for this many epochs instead of the preset's; the learning-rate halvings
+      move in proportion (``round(h · epochs / preset epochs)``, at least 1, repeats merged),
+      and the evaluation and checkpoint periods are capped at ``epochs``.
+    - `batch_size`, `seed`: replace the preset's.
+    - `model`: fields of the ``ModelConfig`` to replace (e.g. ``{"head": "multibin"}``).
+    - `fields`: other ``TrainConfig`` fields to replace (e.g. ``masking="mask"``).
+
+    ``ValueError`` naming the argument for an unknown preset or field or a bad value.
+    """
+    if preset not in TRAIN_PRESETS:
+        raise ValueError(f"preset must be one of {sorted(TRAIN_PRESETS)}, got {preset!r}")
+    cfg = TRAIN_PRESETS[preset]
+    if epochs is not None:
+        if not (isinstance(epochs, int) and epochs >= 1):
+            raise ValueError(f"epochs must be an integer >= 1, got {epochs!r}")
+        halve = cfg.lr_halve_at
+        if halve is not None and epochs != cfg.epochs:
+            halve = (halve,) if isinstance(halve, int) else halve
+            halve = tuple(sorted({max(1, round(h * epochs / cfg.epochs)) for h in halve}))
+        cfg = dataclasses.replace(
+            cfg,
+            epochs=epochs,
+            lr_halve_at=halve,
+            eval_every=min(cfg.eval_every, epochs),
+            checkpoint_every=min(cfg.checkpoint_every, epochs),
+        )
+    if batch_size is not None:
+        fields["batch_size"] = batch_size
+    if model:
+        fields["model"] = dataclasses.replace(cfg.model, **model)
+    unknown = set(fields) - {f.name for f in dataclasses.fields(TrainConfig)}
+    if unknown:
+        raise ValueError(f"unknown TrainConfig fields {sorted(unknown)}")
+    return dataclasses.replace(cfg, seed=seed, **fields)
+
+
+def validation_split(n: int, seed, minimum: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    """The reference's split of ``n`` training samples: ``(fit, val)`` sorted indices, a
+    seeded random sixth validating (the best checkpoint) — at least ``minimum`` but at most
+    half of them — and the rest fitting. ``seed``: anything ``numpy.random.default_rng``
+    takes (e.g. ``[seed, object]``). ``ValueError`` for fewer than 2 samples.
+    """
+    if not (isinstance(minimum, int) and minimum >= 1):
+        raise ValueError(f"minimum must be an integer >= 1, got {minimum!r}")
+    if n < 2:
+        raise ValueError(f"n must be >= 2 (one sample fits, one validates), got {n}")
+    k = max(min(minimum, n // 2), n // 6)
+    val = np.sort(np.random.default_rng(seed).permutation(n)[:k])
+    return np.setdiff1d(np.arange(n), val), val
+
+
 # ----------------------------------------------------------------------------- CLI
 
 

@@ -63,6 +63,7 @@ __all__ = [
     "count_hypotheses",
     "Frame",
     "Hypotheses",
+    "padded_count",
 ]
 
 
@@ -543,7 +544,7 @@ def _compiled(solver: str, top_k: int, prescore: bool, batched: bool, sharding=N
 # ----------------------------------------------------------------------------- host side
 
 
-def _pad_to(n: int, minimum: int) -> int:
+def padded_count(n: int, minimum: int) -> int:
     """Padded size: the next multiple of 4 (compiled kernels are shared across frames)."""
     return max(minimum, -(-n // 4) * 4)
 
@@ -551,19 +552,14 @@ def _pad_to(n: int, minimum: int) -> int:
 def prepare_frame(detections: Detections, scene: Any, dtype, n_det: int | None = None) -> Frame:
     """Padded kernel inputs of one frame, a ``Frame`` of NumPy arrays ``(E (Dp, M),
     det_ok (Dp,), cand (Dp, M), cand_ok (Dp, M))``. ``scene``: a ``SceneModel``."""
-    cats = np.asarray(scene.category_ids)
-    per_cat = {int(c): np.flatnonzero(cats == c) for c in np.unique(cats)}
-    M = max(len(v) for v in per_cat.values())
     D = len(detections)
     Dp = n_det if n_det is not None else D
+    index, valid = scene.candidates(detections.categories)
+    M = index.shape[1]
     cand = np.zeros((Dp, M), np.int32)
     cand_ok = np.zeros((Dp, M), bool)
-    det_ok = np.zeros(Dp, bool)
-    for d in range(D):
-        objs = per_cat.get(int(detections.categories[d]), np.zeros(0, int))
-        cand[d, : len(objs)] = objs
-        cand_ok[d, : len(objs)] = True
-        det_ok[d] = len(objs) > 0
+    cand[:D], cand_ok[:D] = index, valid
+    det_ok = cand_ok.any(axis=1)
     center = np.zeros((Dp, M, 2))
     axes = np.ones((Dp, M, 2))
     angle = np.zeros((Dp, M))
@@ -810,7 +806,7 @@ def localize(
 def _localize(detections, scene, K, orientation, config, dtype) -> Localization:
     if len(detections) == 0:
         return _failure(detections, None, "no detections")
-    frame = prepare_frame(detections, scene, dtype, _pad_to(len(detections), 3))
+    frame = prepare_frame(detections, scene, dtype, padded_count(len(detections), 3))
     solver, reason = _solver_for(int(frame.det_ok.sum()), orientation, scene)
     if solver is None:
         return _failure(detections, None, reason)
@@ -864,7 +860,7 @@ def localize_batch(
     dtype = np.dtype(config.dtype)
     K = _check_K(K)
     scene, origin = _recentre(scene, dtype)
-    Dp = _pad_to(max(len(d) for d in frames), 3)
+    Dp = padded_count(max(len(d) for d in frames), 3)
     prepared = [prepare_frame(d, scene, dtype, Dp) for d in frames]
     few = [i for i, p in enumerate(prepared) if p.det_ok.sum() < 3]
     if few:

@@ -3,7 +3,7 @@
 import numpy as np
 
 from jaxell.data import CalibratedImage
-from jaxell.testing import look_at_np as look_at  # noqa: F401  (re-exported for the tests)
+from jaxell.geometry import look_at  # noqa: F401  (re-exported for the tests)
 
 K640 = np.array([[600.0, 0.0, 319.5], [0.0, 600.0, 239.5], [0.0, 0.0, 1.0]])
 

@@ -6,15 +6,9 @@ import numpy as np
 import pytest
 
 from experiments import background_masks as bm
-from jaxell.data._files import read_image
+from jaxell.data import object_views, read_image, read_rgb
 from jaxell.geometry import ellipse_from_box, ellipse_iou
-from jaxell.workflow import (
-    object_frames,
-    project_labels,
-    reconstruct_from_boxes,
-    split_frames,
-    spread_views,
-)
+from jaxell.pipeline import project_labels, reconstruct_from_boxes, split_frames, spread_views
 
 
 def test_tiny_run(tmp_path):
@@ -33,10 +27,10 @@ def test_tiny_run(tmp_path):
     # Independent truth: the inscribed baseline on the unseen scene, recomputed here.
     from jaxell.data import BopDataset
 
-    frames = object_frames(BopDataset(tmp_path / "lm", "test"), r["obj_id"])[:40]
+    frames = object_views(BopDataset(tmp_path / "lm", "test"), r["obj_id"])[:40]
     train_f = [frames[i] for i in split_frames(len(frames), 0)[0]]
     q = reconstruct_from_boxes([train_f[i] for i in spread_views(train_f, 3)])
-    unseen = object_frames(BopDataset(r["unseen_data"], "test"), r["obj_id"])[:6]
+    unseen = object_views(BopDataset(r["unseen_data"], "test"), r["obj_id"])[:6]
     lab, ok = project_labels(q, unseen)
     assert ok.all()
     iou = np.asarray(ellipse_iou(ellipse_from_box(np.stack([f.box for f in unseen])), lab))
@@ -45,7 +39,7 @@ def test_tiny_run(tmp_path):
     # The unseen scene really has another background: its images differ from the training
     # scene's beyond the object (mean colour outside the object's mask).
     def background_colour(f):
-        im, m = read_image(f.image_path)[..., :3], read_image(f.mask_path) > 0
+        im, m = read_rgb(f.image_path), read_image(f.mask_path) > 0
         return im[~m].mean(axis=0)
 
     a = np.mean([background_colour(f) for f in frames[:6]], axis=0)

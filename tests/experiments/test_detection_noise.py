@@ -7,6 +7,7 @@ import pytest
 
 from experiments import detection_noise
 from jaxell.geometry import Ellipsoid, ellipse_from_box, ellipse_iou, project_ellipsoid
+from jaxell.pipeline import perturb_boxes
 
 
 @pytest.fixture(scope="module")
@@ -63,7 +64,7 @@ def test_inscribed_iou_at_zero_noise_is_the_direct_iou(run):
 def test_perturb_boxes_is_bounded_and_valid():
     boxes = np.array([[10.0, 10.0, 40.0, 30.0], [0.0, 0.0, 3.0, 3.0]])
     unit = np.array([[1.0, -1.0, -1.0, 1.0], [-1.0, -1.0, -1.0, -1.0]])
-    b = detection_noise.perturb_boxes(boxes, unit, 4.0, 50, 50)
+    b = perturb_boxes(boxes, unit, 4.0, 50, 50)
     np.testing.assert_allclose(b[0], [14.0, 6.0, 36.0, 34.0])
     assert np.all(b[:, 2] - b[:, 0] >= 2) and np.all(b[:, 3] - b[:, 1] >= 2)
     assert np.all(b >= -0.5) and np.all(b <= 49.5)

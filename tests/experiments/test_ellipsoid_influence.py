@@ -39,10 +39,10 @@ def test_tiny_run(tmp_path):
     axes = [np.array(v["ellipsoid"]["axes"]) for v in r["variants"].values()]
     np.testing.assert_allclose(axes[1] / axes[0], [1.2, 0.8, 1.0])
     # The inscribed baseline's IoU equals the IoU computed directly against each ellipsoid.
-    from jaxell.data import BopDataset
-    from jaxell.workflow import object_frames, project_labels, split_frames
+    from jaxell.data import BopDataset, object_views
+    from jaxell.pipeline import project_labels, split_frames
 
-    frames = object_frames(BopDataset(tmp_path / "lm", "test"), r["obj_id"])[:40]
+    frames = object_views(BopDataset(tmp_path / "lm", "test"), r["obj_id"])[:40]
     test_f = [frames[i] for i in split_frames(len(frames), 0)[1]]
     ins = ellipse_from_box(np.stack([f.box for f in test_f]))
     for v in r["variants"].values():

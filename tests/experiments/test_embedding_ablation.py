@@ -5,7 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from experiments.embedding_ablation import crop_ellipse_pairs, main
+from experiments.embedding_ablation import main
+from jaxell.pipeline import crop_ellipse_pairs
 from jaxell.testing import polygon_iou
 from tests.experiments._tiny import DRILLER, tiny_linemod
 

@@ -5,7 +5,7 @@ import json
 import numpy as np
 
 from experiments import linemod_position
-from jaxell.workflow import POSITION_METRICS
+from jaxell.metrics import POSITION_METRICS
 
 
 def test_linemod_position_tiny_run_and_resume(tmp_path):

@@ -1,5 +1,6 @@
 """Smoke test of ``experiments.new_scene`` on a tiny room with the renderer's cameras (SfM
-itself is tested in tests/data/test_colmap.py, the alignment in test_workflow_umeyama.py)."""
+itself is tested in tests/data/test_colmap.py, the alignment in
+tests/geometry/test_transforms.py)."""
 
 import json
 

@@ -50,7 +50,9 @@ def _rgb(hexstr: str) -> np.ndarray:
     return c**2.2
 
 
-def _m(c1, c2=None, texture="flat", freq=4.0, axis=2):
+def material(c1, c2=None, texture="flat", freq=4.0, axis=2):
+    """A primitive's material keywords: sRGB hex colours ``c1`` (and ``c2`` for the texture's
+    second colour), the procedural ``texture`` and its frequency and axis."""
     return {
         "color": _rgb(c1),
         "color2": _rgb(c2) if c2 else None,
@@ -68,19 +70,19 @@ X = rotation(("y", 90))  # local z → world x: a cylinder lying along x
 
 
 def _ape():
-    fur = _m("7a4a2a", "5a3418", "noise", 12)
+    fur = material("7a4a2a", "5a3418", "noise", 12)
     return [
         ellipsoid([0, 0, 0.038], [0.032, 0.036, 0.038], **fur),
         ellipsoid([0.004, 0, 0.092], [0.026, 0.028, 0.025], **fur),
-        ellipsoid([0.026, 0, 0.086], [0.012, 0.018, 0.012], **_m("c8a080")),
+        ellipsoid([0.026, 0, 0.086], [0.012, 0.018, 0.012], **material("c8a080")),
         cylinder([0, 0.042, 0.03], 0.009, 0.03, rotation(("x", -15)), **fur),
         cylinder([0.012, -0.045, 0.075], 0.009, 0.032, rotation(("x", 40), ("y", -20)), **fur),
     ]
 
 
 def _benchvise():
-    blue = _m("2f5fa8", "1d3f78", "noise", 6)
-    steel = _m("a0a4a8", "70747a", "stripes", 30, 0)
+    blue = material("2f5fa8", "1d3f78", "noise", 6)
+    steel = material("a0a4a8", "70747a", "stripes", 30, 0)
     return [
         box([0, 0, 0.012], [0.1, 0.065, 0.012], **blue),
         box([-0.01, 0, 0.06], [0.075, 0.035, 0.036], **blue),
@@ -92,37 +94,39 @@ def _benchvise():
 
 
 def _bowl():
-    glaze = _m("d8d0c0", "a84030", "stripes", 5, 2)
+    glaze = material("d8d0c0", "a84030", "stripes", 5, 2)
     return [
         ellipsoid([0, 0, 0.062], [0.085, 0.085, 0.056], clip_z=(-1.0, 0.0), **glaze),
-        cylinder([0, 0, 0.062], 0.088, 0.004, **_m("a84030")),
-        cylinder([0, 0, 0.005], 0.038, 0.005, **_m("b8b0a0")),
+        cylinder([0, 0, 0.062], 0.088, 0.004, **material("a84030")),
+        cylinder([0, 0, 0.005], 0.038, 0.005, **material("b8b0a0")),
     ]
 
 
 def _camera():
-    body = _m("303030", "484848", "noise", 20)
+    body = material("303030", "484848", "noise", 20)
     return [
         box([0, 0, 0.045], [0.035, 0.065, 0.042], **body),
-        cylinder([0.062, 0.012, 0.045], 0.031, 0.028, X, **_m("101010", "606060", "stripes", 8)),
+        cylinder(
+            [0.062, 0.012, 0.045], 0.031, 0.028, X, **material("101010", "606060", "stripes", 8)
+        ),
         box([0, -0.018, 0.098], [0.025, 0.022, 0.012], **body),
-        box([0.012, -0.075, 0.04], [0.024, 0.013, 0.034], **_m("1c1c1c")),
+        box([0.012, -0.075, 0.04], [0.024, 0.013, 0.034], **material("1c1c1c")),
     ]
 
 
 def _can():
-    paint = _m("d8b020", "b08010", "noise", 6)
+    paint = material("d8b020", "b08010", "noise", 6)
     return [
         cylinder([0, 0, 0.07], 0.052, 0.07, **paint),
         ellipsoid([0, 0, 0.14], [0.045, 0.045, 0.02], clip_z=(0.0, 1.0), **paint),
         cylinder([0.085, 0, 0.1], 0.009, 0.07, rotation(("y", 45)), **paint),
-        box([-0.075, 0, 0.11], [0.007, 0.012, 0.06], rotation(("y", -20)), **_m("303030")),
-        box([-0.03, 0, 0.175], [0.05, 0.012, 0.007], rotation(("y", 10)), **_m("303030")),
+        box([-0.075, 0, 0.11], [0.007, 0.012, 0.06], rotation(("y", -20)), **material("303030")),
+        box([-0.03, 0, 0.175], [0.05, 0.012, 0.007], rotation(("y", 10)), **material("303030")),
     ]
 
 
 def _cat():
-    fur = _m("d08030", "402010", "stripes", 14, 0)
+    fur = material("d08030", "402010", "stripes", 14, 0)
     return [
         ellipsoid([0, 0, 0.045], [0.06, 0.032, 0.04], **fur),
         ellipsoid([0.055, 0, 0.098], [0.026, 0.028, 0.025], **fur),
@@ -133,8 +137,8 @@ def _cat():
 
 
 def _cup():
-    china = _m("e8e8f0", "3050a0", "stripes", 3, 2)
-    dark = _m("3050a0")
+    china = material("e8e8f0", "3050a0", "stripes", 3, 2)
+    dark = material("3050a0")
     return [
         cylinder([0, 0, 0.048], 0.04, 0.048, **china),
         box([0.05, 0, 0.075], [0.012, 0.006, 0.005], **dark),
@@ -144,29 +148,29 @@ def _cup():
 
 
 def _driller():
-    shell = _m("1f6f4a", "103826", "noise", 10)
-    black = _m("181818", "2a2a2a", "stripes", 25, 2)
+    shell = material("1f6f4a", "103826", "noise", 10)
+    black = material("181818", "2a2a2a", "stripes", 25, 2)
     return [
         cylinder([0.01, 0, 0.19], 0.036, 0.085, X, **shell),
         cylinder([0.115, 0, 0.19], 0.02, 0.022, X, **black),
-        cylinder([0.165, 0, 0.19], 0.004, 0.03, X, **_m("b0b0b0")),
+        cylinder([0.165, 0, 0.19], 0.004, 0.03, X, **material("b0b0b0")),
         box([-0.02, 0, 0.1], [0.022, 0.028, 0.065], rotation(("y", 12)), **black),
         box([-0.01, 0, 0.025], [0.06, 0.045, 0.025], **shell),
     ]
 
 
 def _duck():
-    yellow = _m("f0c820", "e0a810", "noise", 8)
+    yellow = material("f0c820", "e0a810", "noise", 8)
     return [
         ellipsoid([0, 0, 0.032], [0.048, 0.034, 0.031], **yellow),
         ellipsoid([0.028, 0, 0.074], [0.022, 0.021, 0.022], **yellow),
-        ellipsoid([0.054, 0, 0.07], [0.016, 0.011, 0.005], **_m("e06010")),
+        ellipsoid([0.054, 0, 0.07], [0.016, 0.011, 0.005], **material("e06010")),
         ellipsoid([-0.045, 0, 0.05], [0.014, 0.01, 0.018], rotation(("y", -35)), **yellow),
     ]
 
 
 def _eggbox():
-    card = _m("b8a890", "9a8a70", "noise", 25)
+    card = material("b8a890", "9a8a70", "noise", 25)
     bumps = [
         ellipsoid([x, y, 0.05], [0.022, 0.022, 0.018], clip_z=(0.0, 1.0), **card)
         for x, y in ((-0.045, -0.025), (0.0, 0.025), (0.045, -0.025))
@@ -180,27 +184,29 @@ def _eggbox():
 
 def _glue():
     return [
-        cylinder([0, 0, 0.065], (0.019, 0.013), 0.065, **_m("f0f0f0", "d02020", "stripes", 6, 2)),
-        cylinder([0, 0, 0.148], 0.011, 0.018, **_m("d02020")),
-        cylinder([0.002, 0, 0.175], 0.004, 0.012, rotation(("y", 8)), **_m("d02020")),
+        cylinder(
+            [0, 0, 0.065], (0.019, 0.013), 0.065, **material("f0f0f0", "d02020", "stripes", 6, 2)
+        ),
+        cylinder([0, 0, 0.148], 0.011, 0.018, **material("d02020")),
+        cylinder([0.002, 0, 0.175], 0.004, 0.012, rotation(("y", 8)), **material("d02020")),
     ]
 
 
 def _holepuncher():
-    grey = _m("404448", "2c2f33", "noise", 12)
+    grey = material("404448", "2c2f33", "noise", 12)
     return [
         box([0, 0, 0.01], [0.05, 0.06, 0.01], **grey),
         box([-0.015, 0, 0.035], [0.032, 0.05, 0.018], **grey),
-        box([0.01, 0, 0.066], [0.055, 0.045, 0.006], rotation(("y", 10)), **_m("2050b0")),
-        cylinder([0.025, 0.03, 0.035], 0.01, 0.02, **_m("a0a0a0")),
-        cylinder([0.025, -0.03, 0.035], 0.01, 0.02, **_m("a0a0a0")),
+        box([0.01, 0, 0.066], [0.055, 0.045, 0.006], rotation(("y", 10)), **material("2050b0")),
+        cylinder([0.025, 0.03, 0.035], 0.01, 0.02, **material("a0a0a0")),
+        cylinder([0.025, -0.03, 0.035], 0.01, 0.02, **material("a0a0a0")),
     ]
 
 
 def _iron():
-    shell = _m("3a78c8", "e8e8e8", "stripes", 3, 0)
+    shell = material("3a78c8", "e8e8e8", "stripes", 3, 0)
     return [
-        ellipsoid([0.02, 0, 0.0], [0.13, 0.058, 0.05], clip_z=(0.0, 1.0), **_m("c0c4c8")),
+        ellipsoid([0.02, 0, 0.0], [0.13, 0.058, 0.05], clip_z=(0.0, 1.0), **material("c0c4c8")),
         ellipsoid([0.0, 0, 0.05], [0.09, 0.045, 0.03], **shell),
         cylinder([-0.01, 0, 0.13], 0.013, 0.07, X, **shell),
         cylinder([0.06, 0, 0.09], 0.01, 0.04, rotation(("y", -30)), **shell),
@@ -209,21 +215,21 @@ def _iron():
 
 
 def _lamp():
-    metal = _m("c8c8c8", "909090", "noise", 15)
+    metal = material("c8c8c8", "909090", "noise", 15)
     return [
         cylinder([0, 0, 0.01], 0.065, 0.01, **metal),
         cylinder([0.03, 0, 0.1], 0.008, 0.095, rotation(("y", 20)), **metal),
         cylinder([0.01, 0, 0.23], 0.007, 0.07, rotation(("y", -70)), **metal),
         ellipsoid(
             [-0.07, 0, 0.215], [0.05, 0.05, 0.06], rotation(("y", 140)), clip_z=(0.0, 1.0),
-            **_m("c02828", "901818", "noise", 6),
+            **material("c02828", "901818", "noise", 6),
         ),
     ]  # fmt: skip
 
 
 def _phone():
-    dark = _m("2a2a2e", "3c3c42", "noise", 15)
-    keys = _m("505058", "c0c0c0", "checker", 30)
+    dark = material("2a2a2e", "3c3c42", "noise", 15)
+    keys = material("505058", "c0c0c0", "checker", 30)
     return [
         box([0, 0, 0.03], [0.075, 0.09, 0.03], **dark),
         box([0.045, 0, 0.065], [0.035, 0.07, 0.006], rotation(("y", -15)), **keys),
@@ -237,20 +243,20 @@ def _phone():
 
 
 def _chair():
-    wood = _m("8a5a30", "6a4220", "wood", 6, 0)
+    wood = material("8a5a30", "6a4220", "wood", 6, 0)
     legs = [
         box([x, y, 0.22], [0.02, 0.02, 0.22], **wood)
         for x, y in ((0.2, 0.2), (0.2, -0.2), (-0.2, 0.2), (-0.2, -0.2))
     ]
     return [
-        box([0, 0, 0.46], [0.23, 0.23, 0.025], **_m("a03020", "701810", "noise", 10)),
+        box([0, 0, 0.46], [0.23, 0.23, 0.025], **material("a03020", "701810", "noise", 10)),
         box([-0.21, 0, 0.72], [0.02, 0.22, 0.24], **wood),
         *legs,
     ]
 
 
 def _table():
-    wood = _m("b08050", "805028", "wood", 3, 0)
+    wood = material("b08050", "805028", "wood", 3, 0)
     legs = [
         box([x, y, 0.36], [0.03, 0.03, 0.36], **wood)
         for x, y in ((0.6, 0.35), (0.6, -0.35), (-0.6, 0.35), (-0.6, -0.35))
@@ -259,7 +265,7 @@ def _table():
 
 
 def _sofa():
-    fabric = _m("4a6a58", "3a5646", "noise", 8)
+    fabric = material("4a6a58", "3a5646", "noise", 8)
     return [
         box([0, 0, 0.22], [0.45, 0.95, 0.2], **fabric),
         box([-0.35, 0, 0.6], [0.12, 0.95, 0.22], **fabric),
@@ -269,33 +275,33 @@ def _sofa():
 
 
 def _bookshelf():
-    wood = _m("d0c0a0", "a89870", "wood", 4, 2)
+    wood = material("d0c0a0", "a89870", "wood", 4, 2)
     return [
         box([-0.16, 0, 0.9], [0.01, 0.45, 0.9], **wood),
         box([0, 0.44, 0.9], [0.16, 0.015, 0.9], **wood),
         box([0, -0.44, 0.9], [0.16, 0.015, 0.9], **wood),
         box([0, 0, 0.6], [0.15, 0.43, 0.015], **wood),
         box([0, 0, 1.2], [0.15, 0.43, 0.015], **wood),
-        box([0.02, 0.1, 0.75], [0.11, 0.3, 0.14], **_m("6030a0", "e0a020", "stripes", 20, 1)),
+        box([0.02, 0.1, 0.75], [0.11, 0.3, 0.14], **material("6030a0", "e0a020", "stripes", 20, 1)),
     ]
 
 
 def _floorlamp():
     return [
-        cylinder([0, 0, 0.015], 0.16, 0.015, **_m("303030")),
-        cylinder([0, 0, 0.8], 0.015, 0.78, **_m("a0a0a0")),
-        cylinder([0.1, 0, 1.6], 0.012, 0.12, rotation(("y", 60)), **_m("a0a0a0")),
+        cylinder([0, 0, 0.015], 0.16, 0.015, **material("303030")),
+        cylinder([0, 0, 0.8], 0.015, 0.78, **material("a0a0a0")),
+        cylinder([0.1, 0, 1.6], 0.012, 0.12, rotation(("y", 60)), **material("a0a0a0")),
         ellipsoid(
             [0.22, 0, 1.62], [0.14, 0.14, 0.16], rotation(("y", 150)), clip_z=(0.0, 1.0),
-            **_m("f0e0b0", "d0c090", "noise", 6),
+            **material("f0e0b0", "d0c090", "noise", 6),
         ),
     ]  # fmt: skip
 
 
 def _plant():
-    leaves = _m("3a8a30", "1e5a1a", "noise", 10)
+    leaves = material("3a8a30", "1e5a1a", "noise", 10)
     return [
-        cylinder([0, 0, 0.16], 0.14, 0.16, **_m("b05a30", "8a4020", "stripes", 4, 2)),
+        cylinder([0, 0, 0.16], 0.14, 0.16, **material("b05a30", "8a4020", "stripes", 4, 2)),
         ellipsoid([0, 0, 0.55], [0.25, 0.22, 0.3], **leaves),
         ellipsoid([0.12, 0.08, 0.85], [0.14, 0.12, 0.2], rotation(("x", 20)), **leaves),
     ]
@@ -303,19 +309,19 @@ def _plant():
 
 def _tv():
     return [
-        box([0, 0, 0.02], [0.12, 0.25, 0.02], **_m("202020")),
-        cylinder([0, 0, 0.12], 0.025, 0.1, **_m("202020")),
-        box([0.02, 0, 0.5], [0.03, 0.6, 0.35], **_m("101014", "202840", "noise", 3)),
+        box([0, 0, 0.02], [0.12, 0.25, 0.02], **material("202020")),
+        cylinder([0, 0, 0.12], 0.025, 0.1, **material("202020")),
+        box([0.02, 0, 0.5], [0.03, 0.6, 0.35], **material("101014", "202840", "noise", 3)),
     ]
 
 
 def _cabinet():
-    wood = _m("e8e4dc", "c0bcb4", "noise", 6)
+    wood = material("e8e4dc", "c0bcb4", "noise", 6)
     return [
         box([0, 0, 0.4], [0.25, 0.45, 0.4], **wood),
-        box([0.26, 0.22, 0.55], [0.01, 0.2, 0.2], **_m("d0ccc4")),
-        box([0.26, -0.22, 0.55], [0.01, 0.2, 0.2], **_m("d0ccc4")),
-        box([0.275, 0, 0.55], [0.01, 0.05, 0.015], **_m("808080")),
+        box([0.26, 0.22, 0.55], [0.01, 0.2, 0.2], **material("d0ccc4")),
+        box([0.26, -0.22, 0.55], [0.01, 0.2, 0.2], **material("d0ccc4")),
+        box([0.275, 0, 0.55], [0.01, 0.05, 0.015], **material("808080")),
     ]
 
 
@@ -478,9 +484,9 @@ def _sample_colors(solids: Solids, local: np.ndarray, which: np.ndarray) -> np.n
 
 @functools.cache
 def _albedo_fn():
-    from jaxell.data.synth.raycast import _albedo
+    from jaxell.data.synth.raycast import albedo
 
-    return jax.jit(_albedo)
+    return jax.jit(albedo)
 
 
 def _albedo_jit(p, sel):

@@ -319,7 +319,7 @@ def _albedo_components(p, color, color2, kind, freq, axis, n=None, m=None):
     return [(color[i] * (1.0 - m) + color2[i] * m) * grain for i in range(3)]
 
 
-def _albedo(p, s: Solids):
+def albedo(p, s: Solids):
     """Albedo ``(n, 3)`` of solids ``s`` (batch ``(n,)``) at local points ``p (n, 3)``."""
     rgb = _albedo_components(
         [p[:, i] for i in range(3)],

@@ -23,9 +23,9 @@ import dataclasses
 import numpy as np
 
 from jaxell.data.synth import primitives as pr
-from jaxell.data.synth.objects import LINEMOD_NAMES, ObjectModel, _m, library
+from jaxell.data.synth.objects import LINEMOD_NAMES, ObjectModel, library, material
 from jaxell.data.synth.raycast import Lights
-from jaxell.geometry import Ellipsoid
+from jaxell.geometry import Ellipsoid, look_at
 
 __all__ = [
     "Layout",
@@ -131,14 +131,14 @@ def _table_material(rng):
     contrast = {"wood": 0.8, "noise": 0.75, "checker": 0.6, "stripes": 0.65}[kind]
     other = np.clip(base * rng.uniform(contrast - 0.1, contrast + 0.1), 0, 1)
     scale = {"wood": 0.06, "noise": 0.015, "checker": 0.1, "stripes": 0.04}[kind]
-    material = dict(
+    surface = dict(
         color=base,
         color2=other,
         texture=kind,
         tex_freq=rng.uniform(0.8, 1.25),
         tex_axis=int(rng.integers(0, 2)),
     )
-    return material, scale
+    return surface, scale
 
 
 def _scatter(rng, models, names, r_range, keep_out, existing, max_tries=200):
@@ -182,8 +182,8 @@ def layout_linemod(rng: np.random.Generator, target: str, pool=LINEMOD_NAMES) ->
     ]
     parts, proxies = [], []
     insts = _place(models, names, Rs, ts, parts, proxies)
-    material, tex_scale = _table_material(rng)
-    table = pr.half_space([0, 0, table_z], [0, 0, 1], texture_scale=tex_scale, **material)
+    surface, tex_scale = _table_material(rng)
+    table = pr.half_space([0, 0, table_z], [0, 0, 1], texture_scale=tex_scale, **surface)
     a = rng.uniform(0, 2 * np.pi)
     wall_d = rng.uniform(1.6, 3.0)
     wall_n = np.array([np.cos(a), np.sin(a), 0.0])
@@ -214,18 +214,6 @@ def layout_linemod(rng: np.random.Generator, target: str, pool=LINEMOD_NAMES) ->
     )
 
 
-def _look(eye, target, up=(0.0, 0.0, 1.0), roll=0.0):
-    z = target - eye
-    z /= np.linalg.norm(z)
-    x = np.cross(z, up)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z])
-    c, s = np.cos(roll), np.sin(roll)
-    R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ R
-    return R, -R @ eye
-
-
 def camera_linemod(rng: np.random.Generator, layout: Layout, max_tries: int = 50):
     """World→camera ``(R, t)`` on the sphere cap around the target (module docstring)."""
     models = library(LINEMOD_NAMES)
@@ -243,7 +231,7 @@ def camera_linemod(rng: np.random.Generator, layout: Layout, max_tries: int = 50
         if clear:
             break
     look = rng.normal(0.0, 0.02, 3)
-    return _look(eye, look, roll=np.deg2rad(rng.uniform(-30.0, 30.0)))
+    return look_at(eye, look, roll=np.deg2rad(rng.uniform(-30.0, 30.0)))
 
 
 # ---------------------------------------------------------------------- room
@@ -296,8 +284,8 @@ def layout_room(rng: np.random.Generator, pool=None) -> Layout:
     parts, proxies = [], []
     insts = _place(models, names, Rs, ts, parts, proxies)
     X, Y, H = _ROOM
-    material, tex_scale = _table_material(rng)
-    floor = pr.half_space([0, 0, 0], [0, 0, 1], texture_scale=4 * tex_scale, **material)
+    surface, tex_scale = _table_material(rng)
+    floor = pr.half_space([0, 0, 0], [0, 0, 1], texture_scale=4 * tex_scale, **surface)
     wall_col = rng.uniform(0.55, 0.9, 3) ** 2.2
     wm = dict(
         color=wall_col, color2=wall_col * 0.85, texture="noise", tex_freq=1.0, texture_scale=0.4
@@ -308,7 +296,7 @@ def layout_room(rng: np.random.Generator, pool=None) -> Layout:
         pr.half_space([0, Y / 2, 0], [0, -1, 0], **wm),
         pr.half_space([0, -Y / 2, 0], [0, 1, 0], **wm),
         pr.half_space(
-            [0, 0, H], [0, 0, -1], texture_scale=0.5, **_m("e8e8e8", "d0d0d0", "noise", 1.0)
+            [0, 0, H], [0, 0, -1], texture_scale=0.5, **material("e8e8e8", "d0d0d0", "noise", 1.0)
         ),
     ]
     lights = _lights(rng, np.zeros(3), (2, 3), (2.4, 2.8), 3.0, scale=1.0)
@@ -340,4 +328,4 @@ def camera_room(rng: np.random.Generator, layout: Layout, i: int):
     c = layout.center
     eye = np.array([c[0] + r * np.cos(a), c[1] + 0.85 * r * np.sin(a), 1.5 + 0.3 * np.sin(2 * a)])
     look = c + rng.normal(0, 0.4, 3) * np.array([1.0, 1.0, 0.3])
-    return _look(eye, look, roll=np.deg2rad(rng.normal(0, 3.0)))
+    return look_at(eye, look, roll=np.deg2rad(rng.normal(0, 3.0)))

@@ -1,33 +1,39 @@
-"""jaxell.workflow: the per-object procedure, against known answers."""
+"""jaxell.pipeline.objects: the per-object procedure, against known answers."""
 
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from jaxell.geometry import Ellipsoid, ellipse_bbox, ellipse_iou, project_ellipsoid
+from jaxell.data import CalibratedImage, ObjectView
+from jaxell.geometry import Ellipsoid, ellipse_bbox, ellipse_iou, look_at, project_ellipsoid
 from jaxell.geometry import projection_matrix as _P
-from jaxell.testing import look_at_np
-from jaxell.workflow import (
-    ObjectFrame,
-    PositionResult,
-    euler_noise,
+from jaxell.metrics import PositionResult, summarise_positions
+from jaxell.pipeline import (
     evaluate_positions,
+    labelled,
+    noisy_orientations,
     project_labels,
     reconstruct_from_boxes,
     split_frames,
+    spread,
     spread_views,
-    summarise_positions,
 )
 
 K = np.array([[600.0, 0, 320.0], [0, 600.0, 240.0], [0, 0, 1]])
+BOX = np.array([0.0, 0.0, 10.0, 10.0])
+
+
+def _view(R, t, box=BOX, i=0):
+    camera = CalibratedImage(f"v{i}.png", K, R, t, 640, 480, Path("unused.png"))
+    return ObjectView(camera, 1, 1, box, 1.0)
 
 
 def _frames(eyes, target, box_of):
     out = []
-    for eye in eyes:
-        R, t = look_at_np(np.asarray(eye, float), target)
-        out.append(ObjectFrame(Path("unused.png"), K, R, t, box_of(R, t), None, 1.0))
+    for i, eye in enumerate(eyes):
+        R, t = look_at(np.asarray(eye, float), target)
+        out.append(_view(R, t, box_of(R, t), i))
     return out
 
 
@@ -39,14 +45,25 @@ def test_split_frames_partitions_and_is_seeded():
     assert not np.array_equal(split_frames(101, seed=4)[1], te)
 
 
-def test_euler_noise_is_rotation_within_bounds(rng):
-    R = euler_noise(rng, 500, 2.0)
-    np.testing.assert_allclose(R @ np.swapaxes(R, 1, 2), np.broadcast_to(np.eye(3), R.shape),
-                               atol=1e-12)  # fmt: skip
-    np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-12)
-    angle = np.degrees(np.arccos(np.clip((np.trace(R, axis1=1, axis2=2) - 1) / 2, -1, 1)))
+def test_noisy_orientations_are_rotations_within_bounds():
+    views = _frames([[1.0, 0, 0.5], [0, 1, 0.5], [-1, 0.2, 0.5]], np.zeros(3), lambda R, t: BOX)
+    R = noisy_orientations(views * 200, [0, 1], 2.0)
+    R_true = np.stack([v.R for v in views * 200])
+    noise = R @ np.swapaxes(R_true, 1, 2)
+    np.testing.assert_allclose(noise @ np.swapaxes(noise, 1, 2),
+                               np.broadcast_to(np.eye(3), noise.shape), atol=1e-12)  # fmt: skip
+    np.testing.assert_allclose(np.linalg.det(noise), 1.0, atol=1e-12)
+    angle = np.degrees(np.arccos(np.clip((np.trace(noise, axis1=1, axis2=2) - 1) / 2, -1, 1)))
     # Three independent U(−2°, 2°) angles: at most 2√3° in total, and not all tiny.
     assert angle.max() <= 2 * np.sqrt(3) + 1e-9 and np.median(angle) > 1.0
+    with pytest.raises(ValueError, match="deg"):
+        noisy_orientations(views, 0, -1.0)
+
+
+def test_spread_is_greedy_farthest_point():
+    pts = np.array([[0.0, 0], [1, 0], [0.1, 0], [5, 5], [0, 4]])
+    assert spread(pts, 3, 0) == [0, 3, 4]
+    assert spread(pts, 9, 2) == [2, 3, 4, 1, 0]
 
 
 def test_spread_views_picks_opposite_directions():
@@ -84,7 +101,7 @@ def test_evaluate_positions_exact_labels_give_zero_error(rng):
     q = Ellipsoid.create(np.zeros(3), np.array([0.1, 0.05, 0.04]), np.eye(3))
     eyes = rng.normal(size=(8, 3))
     eyes = eyes / np.linalg.norm(eyes, axis=1, keepdims=True) * rng.uniform(0.6, 1.2, (8, 1))
-    frames = _frames(eyes, np.zeros(3), lambda R, t: np.zeros(4))
+    frames = _frames(eyes, np.zeros(3), lambda R, t: BOX)
     labels, ok = project_labels(q, frames)
     assert ok.all()
     pts = rng.normal(size=(50, 3)) * 0.05
@@ -118,13 +135,11 @@ def test_summarise_positions_counts_thresholds():
 
 
 def test_labelled_drops_frames_the_ellipsoid_is_not_in_front_of(rng):
-    from jaxell.workflow import labelled, noisy_orientations
-
     q = Ellipsoid.create(np.zeros(3), np.full(3, 0.05), np.eye(3))
-    frames = _frames([[1.0, 0, 0], [0, 1.0, 0.2]], np.zeros(3), lambda R, t: np.zeros(4))
+    frames = _frames([[1.0, 0, 0], [0, 1.0, 0.2]], np.zeros(3), lambda R, t: BOX)
     # A third camera looking away from the object.
-    R, t = look_at_np(np.array([0.0, 0, 1.0]), np.array([0.0, 0, 2.0]), up=(1.0, 0, 0))
-    frames.append(ObjectFrame(Path("unused.png"), K, R, t, np.zeros(4), None, 1.0))
+    R, t = look_at(np.array([0.0, 0, 1.0]), np.array([0.0, 0, 2.0]), up=(1.0, 0, 0))
+    frames.append(_view(R, t, BOX, 2))
     kept, labels = labelled(q, frames)
     assert kept == frames[:2] and labels.center.shape == (2, 2)
     R0 = noisy_orientations(frames, [0, 1], 0.0)

@@ -1,0 +1,118 @@
+"""A user's own scene, step by step (the paper's Sec. 4.1; the commands of ``python -m jaxell``).
+
+1. ``sfm``: calibrate the images (``jaxell.data.colmap.run_sfm``).
+2. ``scene``: boxes around every object in ≥ 3 images → one ellipsoid each
+   (``jaxell.data.scene.build_scene_model``).
+3. ``label``: the ellipsoids projected into every calibrated image
+   (``jaxell.data.scene.annotate``).
+4. ``train``: one regressor per object instance on its labelled crops (``train_scene``: the
+   crop box is the label's box, the reference's choice; augmentation makes the network robust
+   to a detector's boxes).
+5. ``localize``: a detector's boxes in new images → predicted ellipses → RANSAC
+   (``localize_images``), written as poses and overlays by the CLI.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from jaxell.data import read_rgb
+from jaxell.data.views import label_views
+from jaxell.detections import Detections
+from jaxell.pose.ransac import LocalizeConfig
+
+__all__ = ["train_scene", "QueryImage", "localize_images"]
+
+
+def train_scene(
+    scene,
+    labels: Iterable,
+    cameras: Iterable,
+    config,
+    out_dir,
+    *,
+    objects: Sequence[int] | None = None,
+    seed: int = 0,
+    samples: int | None = None,
+    min_views: int = 8,
+    progress: bool = True,
+):
+    """Step 4: one network per instance of ``scene`` from the ellipse ``labels``
+    (``EllipseLabel``s) of the calibrated images ``cameras`` (with their files' ``path``).
+
+    ``objects``: only these object ids (default all); an object with fewer than ``min_views``
+    labelled views is left out (its record says ``"trained": false``). Runs go to
+    ``out_dir/obj_<id>`` (``train_networks``; resumable; ``seed``, ``samples`` as there).
+    **Returns:** ``(networks {object_id: Network}, records {object_id: dict})``. ``ValueError``
+    naming an unknown object or a camera without its image file.
+    """
+    from jaxell.pipeline.training import train_networks
+
+    cams = {}
+    for c in cameras:
+        if c.path is None:
+            raise ValueError(f"camera {c.name!r} has no image file (give the image folder)")
+        cams[c.name] = c
+    wanted = [int(o) for o in scene.object_ids] if objects is None else [int(o) for o in objects]
+    unknown = sorted(set(wanted) - {int(o) for o in scene.object_ids})
+    if unknown:
+        raise ValueError(f"objects {unknown} are not in the scene model")
+    views: dict[int, list] = {o: [] for o in wanted}
+    for v in label_views(labels, cams):
+        if v.object_id in views:
+            views[v.object_id].append(v)
+    few = {o: len(vs) for o, vs in views.items() if len(vs) < min_views}
+    nets, records = train_networks(
+        scene, {o: vs for o, vs in views.items() if o not in few}, config, out_dir,
+        seed=seed, samples=samples, progress=progress,
+    )  # fmt: skip
+    records = {o: {**r, "trained": True} for o, r in records.items()}
+    records.update({o: {"object_id": o, "trained": False, "views": n} for o, n in few.items()})
+    return nets, {o: records[o] for o in wanted}
+
+
+class QueryImage:
+    """An image to localise: its ``name`` (the detections' ``file_name``), its file ``path``
+    and its intrinsics ``K (3, 3)``."""
+
+    def __init__(self, name: str, path, K):
+        self.name, self.path = str(name), Path(path)
+        self.K = np.asarray(K, np.float64)
+        if self.K.shape != (3, 3) or not np.all(np.isfinite(self.K)):
+            raise ValueError(f"image {name!r}: K must be a finite 3x3 matrix, got {self.K.shape}")
+
+
+def localize_images(
+    images: Sequence[QueryImage],
+    detections: Mapping[str, Detections],
+    scene,
+    networks: Mapping | None = None,
+    config: LocalizeConfig | None = None,
+    *,
+    progress: bool = True,
+):
+    """Step 5: the camera pose of every image from its detections (``detections[name]``; an
+    image without an entry has none) and the scene model, with the ellipses predicted by the
+    candidate instances' ``networks`` (``{object_id: Network}``; None: inscribed ellipses).
+
+    **Returns:** ``(localizations, detections with their ellipses, timing)``, one per image
+    (``localize_frames``).
+    """
+    from tqdm import tqdm
+
+    from jaxell.pipeline.ellipses import with_predicted_ellipses
+    from jaxell.pipeline.localization import localize_frames
+
+    dets = []
+    empty = Detections(np.zeros((0, 4)), np.zeros(0, int), np.zeros(0))
+    for im in tqdm(images, desc="ellipses", unit="image", disable=not progress or not networks):
+        d = detections.get(im.name, empty)
+        if networks:
+            d = with_predicted_ellipses(read_rgb(im.path), d, scene, networks)
+        dets.append(d)
+    K = np.stack([im.K for im in images]) if images else np.zeros((0, 3, 3))
+    locs, timing = localize_frames(dets, scene, K, config, progress=progress)
+    return locs, dets, timing

@@ -1,0 +1,83 @@
+"""The paper's study of the sampling loss's embeddings (its Sec. "Comparison of different
+embedding functions"), part (c): does a loss rank predictions as the IoU does?
+
+Over random pairs of crop-normalised ellipses (``crop_ellipse_pairs``: half small
+perturbations of a label, the regime of a trained network, half independent pairs), the loss
+of each embedding form (``pair_losses``) and the Spearman rank correlation between the loss
+and the IoU (``pair_study``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["crop_ellipse_pairs", "pair_losses", "pair_study"]
+
+
+def crop_ellipse_pairs(rng: np.random.Generator, n: int):
+    """``n`` pairs (gt, other) of crop-normalised ellipses, as float64 arrays.
+
+    The gt looks like a label (centre near the crop's, major semi-axis 15–50 % of the crop,
+    aspect 0.2–1). The first half of the others perturb it (centre by N(0, σα), axes by
+    exp N(0, σ), angle by N(0, σ) rad, σ ~ U(0, 0.4) per pair): a trained network's errors.
+    The second half are independent ellipses of the same distribution.
+    **Returns:** ``((c, axes, angle) of gt, (c, axes, angle) of other, kind (n,))`` with
+    ``kind`` ``"near"`` or ``"independent"``.
+    """
+
+    def draw(k):
+        a = rng.uniform(0.15, 0.5, k)
+        axes = np.stack([a, a * rng.uniform(0.2, 1.0, k)], -1)
+        return rng.uniform(0.35, 0.65, (k, 2)), axes, rng.uniform(-np.pi / 2, np.pi / 2, k)
+
+    c, ax, th = draw(n)
+    near = n // 2
+    s = rng.uniform(0.0, 0.4, near)
+    c2, ax2, th2 = draw(n)
+    c2[:near] = c[:near] + rng.normal(size=(near, 2)) * (s * ax[:near, 0])[:, None]
+    ax2[:near] = ax[:near] * np.exp(rng.normal(size=(near, 2)) * s[:, None])
+    th2[:near] = th[:near] + rng.normal(size=near) * s
+    kind = np.array(["near"] * near + ["independent"] * (n - near))
+    return (c, ax, th), (c2, ax2, th2), kind
+
+
+def pair_losses(forms, n: int, seed: int):
+    """The ``n`` pairs of ``crop_ellipse_pairs`` (seeded by ``[seed, 7]``) scored in float32:
+    ``(iou (n,), {form: sampling loss (n,)}, kind (n,))``, float64 arrays."""
+    import jax
+
+    from jaxell.geometry import Ellipse, ellipse_iou
+    from jaxell.nn.losses import sampling_loss
+
+    gt, other, kind = crop_ellipse_pairs(np.random.default_rng([seed, 7]), n)
+    g = Ellipse.create(*gt, dtype=np.float32)
+    o = Ellipse.create(*other, dtype=np.float32)
+    iou = np.asarray(ellipse_iou(o, g), np.float64)
+    loss_fn = jax.jit(sampling_loss, static_argnames="form")
+    losses = {f: np.asarray(loss_fn(o, g, form=f), np.float64) for f in forms}
+    return iou, losses, kind
+
+
+def pair_study(forms, n: int, seed: int) -> dict:
+    """Per form: Spearman ρ between the loss and the IoU over all pairs, the perturbed
+    (``near``) ones, the perturbed ones with IoU > 0.5 and the independent ones; and the mean
+    IoU of each kind. ``{"n", "iou_mean": {kind}, "spearman": {form: {...}}}``."""
+    from scipy.stats import spearmanr
+
+    iou, losses, kind = pair_losses(forms, n, seed)
+    out = {"n": n, "iou_mean": {}, "spearman": {}}
+    for k in ("near", "independent"):
+        out["iou_mean"][k] = float(iou[kind == k].mean())
+    for form in forms:
+        loss = losses[form]
+        rho = {}
+        for name, sel in (("all", slice(None)), ("near", kind == "near")):
+            rho[name] = float(spearmanr(loss[sel], iou[sel]).statistic)
+        sel = kind == "near"
+        hi = iou[sel] > 0.5  # the regime that decides IoU > 0.8
+        rho["near_iou_gt_0.5"] = float(spearmanr(loss[sel][hi], iou[sel][hi]).statistic)
+        rho["independent"] = float(
+            spearmanr(loss[kind == "independent"], iou[kind == "independent"]).statistic
+        )
+        out["spearman"][form] = rho
+    return out

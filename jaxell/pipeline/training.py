@@ -1,0 +1,253 @@
+"""Training the per-instance ellipse regressors, and their predictions on views.
+
+One network per object instance, as in the paper: ``train_object`` trains one from its
+labelled views with the recipe of ``jaxell.nn.train`` (``validation_split``: a seeded sixth
+validates and picks the best checkpoint); ``train_networks`` trains every instance of a scene
+model (resumable: a finished run is reused, with its record); ``load_networks`` reads them
+back. ``ellipse_data`` turns views and labels into the regressor's data (``regressor_data``:
+one object of a BOP dataset as fit / validation / test data); ``predict_views``
+predicts the ellipse of each view's box image by image (as at test time), ``predict_boxes``
+in one network call for many images; ``crop_ious`` scores a network on unaugmented crops.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from jaxell.data import read_image, read_rgb
+from jaxell.data.views import ObjectView
+from jaxell.geometry import Ellipse, Ellipsoid, ellipse_iou
+from jaxell.io import write_json_atomic
+
+__all__ = [
+    "ellipse_data",
+    "train_object",
+    "train_networks",
+    "load_networks",
+    "predict_views",
+    "predict_boxes",
+    "crop_ious",
+    "RegressorData",
+    "regressor_data",
+    "RECORD",
+]
+
+#: The file of a run folder that records a finished network (``train_networks``).
+RECORD = "record.json"
+
+
+def ellipse_data(views: Sequence[ObjectView], labels: Ellipse, masks: bool = True):
+    """``jaxell.nn.EllipseData`` of ``views`` with ``labels (N,)``: RGB images read from disk,
+    the views' boxes, and (``masks`` and every view has one) the visible masks."""
+    from jaxell.nn.augment import EllipseData
+
+    images = [read_rgb(v.image_path) for v in views]
+    mk = None
+    if masks and all(v.mask_path is not None for v in views):
+        mk = [read_image(v.mask_path) > 0 for v in views]
+    boxes = np.stack([v.box for v in views])
+    return EllipseData(images, boxes, labels, mk)
+
+
+def train_object(
+    views: Sequence[ObjectView],
+    labels: Ellipse,
+    config,
+    run_dir,
+    *,
+    seed,
+    samples: int | None = None,
+    progress: bool = False,
+):
+    """One object's regressor trained on ``views`` with ``labels (N,)``, as the paper does.
+
+    **Arguments:** `config`: a ``jaxell.nn.train.TrainConfig``; `run_dir`: the run's folder
+    (resumed if it holds one); `seed`: of the validation split (``validation_split``);
+    `samples`: resample the fitting views to this many (with replacement when fewer, seeded
+    by ``seed``) so that every object has the same steps per epoch and shares one
+    compilation; `progress`: a progress bar per step.
+
+    **Returns:** ``(network of the best checkpoint, TrainResult, (fit, val) indices)``.
+    ``ValueError`` if the fitting views do not fill one batch.
+    """
+    from jaxell.nn.predict import load_network
+    from jaxell.nn.train import train, validation_split
+
+    data = ellipse_data(views, labels, masks=config.masking == "mask")
+    fit, val = validation_split(len(data), seed)
+    if samples is not None:
+        fit = np.random.default_rng(seed).choice(fit, samples, replace=len(fit) < samples)
+    if len(fit) < config.batch_size:
+        raise ValueError(
+            f"{len(fit)} training crops (of {len(data)} views, {len(val)} validating) are fewer "
+            f"than the batch size {config.batch_size}: use more images"
+        )
+    result = train(data.subset(fit), data.subset(val), config, run_dir, progress=progress)
+    return load_network(Path(run_dir) / "best"), result, (fit, val)
+
+
+def _labelled(ellipsoid: Ellipsoid, views: Sequence[ObjectView]):
+    from jaxell.pipeline.objects import labelled
+
+    return labelled(ellipsoid, views)
+
+
+def train_networks(
+    scene,
+    views: Mapping[int, Sequence[ObjectView]],
+    config,
+    out_dir,
+    *,
+    seed: int = 0,
+    samples: int | None = None,
+    progress: bool = True,
+) -> tuple[dict, dict]:
+    """One network per instance of ``scene`` (a ``SceneModel``) that has views.
+
+    **Arguments:** `views`: ``{object_id: [ObjectView]}``, each labelled by projecting the
+    object's ellipsoid (views where it is not in front of the camera are dropped); `config`:
+    the ``TrainConfig``; `out_dir`: runs go to ``out_dir/obj_<id>`` with ``record.json`` once
+    finished (a finished run with the same config is reused, not retrained); `seed`: the
+    validation split of object ``o`` is seeded by ``[seed, o]``; `samples`: see
+    ``train_object``.
+
+    **Returns:** ``(networks {object_id: Network}, records {object_id: dict})``; a record holds
+    ``object_id``, ``category_id``, ``train_crops``, ``val_crops``, ``epochs``,
+    ``best_val_iou`` and ``train_seconds``.
+    """
+    from tqdm import tqdm
+
+    from jaxell.nn.predict import load_network
+
+    out_dir = Path(out_dir)
+    nets, records = {}, {}
+    q = scene.ellipsoids
+    todo = [(i, int(o)) for i, o in enumerate(scene.object_ids) if int(o) in views]
+    for i, oid in tqdm(todo, desc="networks", unit="net", disable=not progress):
+        run = out_dir / f"obj_{oid}"
+        record = run / RECORD
+        if record.is_file():
+            rec = json.loads(record.read_text())
+            if rec.get("config") == config.to_json() and rec.get("samples") == samples:
+                records[oid] = rec["record"]
+                nets[oid] = load_network(run / "best")
+                continue
+        t0 = time.perf_counter()
+        ell = Ellipsoid(q.center[i], q.axes[i], q.rotation[i])
+        kept, labels = _labelled(ell, views[oid])
+        try:
+            nets[oid], res, (fit, val) = train_object(
+                kept, labels, config, run, seed=[seed, oid], samples=samples
+            )
+        except ValueError as e:
+            raise ValueError(f"object {oid}: {e}") from None
+        records[oid] = {
+            "object_id": oid,
+            "category_id": int(scene.category_ids[i]),
+            "train_crops": len(fit),
+            "val_crops": len(val),
+            "epochs": config.epochs,
+            "best_val_iou": float(res.best_iou),
+            "train_seconds": time.perf_counter() - t0,
+        }
+        write_json_atomic(
+            record, {"config": config.to_json(), "samples": samples, "record": records[oid]}
+        )
+    return nets, records
+
+
+def load_networks(folder, scene=None) -> dict:
+    """``{object_id: Network}`` of the runs ``folder/obj_<id>/best`` (``train_networks``' layout),
+    only the objects of ``scene`` when given. ``FileNotFoundError`` if the folder has none."""
+    from jaxell.nn.predict import load_network
+
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise FileNotFoundError(f"{folder}: networks folder not found")
+    wanted = None if scene is None else {int(o) for o in scene.object_ids}
+    nets = {}
+    for run in sorted(folder.glob("obj_*")):
+        oid = run.name[4:]
+        if not oid.isdigit() or not (run / "best" / "train.json").is_file():
+            continue
+        if wanted is None or int(oid) in wanted:
+            nets[int(oid)] = load_network(run / "best")
+    if not nets:
+        raise FileNotFoundError(f"{folder}: no trained network (obj_<id>/best) found")
+    return nets
+
+
+def predict_views(views: Sequence[ObjectView], network, images=None) -> Ellipse:
+    """The ellipse ``network`` predicts from each view's box crop, image pixels ``(N,)``.
+    ``images``: the views' RGB images if already in memory (else read from disk)."""
+    from jaxell.nn.predict import predict_ellipses
+
+    if images is None:
+        images = [read_rgb(v.image_path) for v in views]
+    parts = [
+        predict_ellipses(im, v.box[None], network) for im, v in zip(images, views, strict=True)
+    ]
+    return Ellipse(*(np.concatenate([np.asarray(getattr(p, k))[:, 0] for p in parts])
+                     for k in ("center", "axes", "angle")))  # fmt: skip
+
+
+def predict_boxes(network, images, boxes) -> Ellipse:
+    """Ellipses ``(N,)`` in image pixels that ``network`` predicts from one box per image
+    (``images``: N RGB uint8 images, ``boxes (N, 4)`` xyxy): every crop in one network call
+    (the batch changes the last bits of the outputs against ``predict_views``)."""
+    from jaxell.nn.crops import crop_images, from_crop
+
+    boxes = np.asarray(boxes, np.float64)
+    return from_crop(network(crop_images(images, boxes, network.config.input_size)), boxes)
+
+
+def crop_ious(predict, data, input_size: int) -> np.ndarray:
+    """IoU ``(N,)`` of the ellipses a network predicts on the unaugmented ``input_size`` crops
+    of ``data`` (``EllipseData``) with their labels, in crop coordinates (IoU is invariant to
+    the crop's similarity, so it is the image IoU). ``predict``: uint8 crops ``(N, S, S, 3)`` →
+    crop-normalised ``Ellipse (N,)`` (e.g. a ``Network``, or a trainer's outputs decoded)."""
+    from jaxell.nn.augment import NO_AUGMENT, make_batch
+
+    crops, labels, _, _ = make_batch(
+        data, np.arange(len(data)), input_size, np.random.default_rng(0), NO_AUGMENT
+    )
+    pred = predict(crops)
+    lab = Ellipse.create(labels.center, labels.axes, labels.angle, dtype=np.float32)
+    pred = Ellipse.create(pred.center, pred.axes, pred.angle, dtype=np.float32)
+    return np.asarray(ellipse_iou(pred, lab), np.float64)
+
+
+@dataclasses.dataclass
+class RegressorData:
+    """One object's regressor data: ``fit``, ``val`` and ``test`` ``EllipseData``."""
+
+    name: str
+    fit: object
+    val: object
+    test: object
+
+
+def regressor_data(
+    root, split: str, obj_id: int, name: str, seed, masks: bool = False, min_frames: int = 20
+) -> RegressorData:
+    """One object of the BOP dataset ``root/split`` as the loss experiments train it: the
+    preparation of ``jaxell.pipeline.split_object`` (seeded 50/50 split, ellipsoid from 3
+    spread training views' boxes), every view labelled by projection, and the training views
+    split by ``jaxell.nn.train.validation_split``."""
+    from jaxell.nn.train import validation_split
+    from jaxell.pipeline.objects import labelled, split_object
+
+    obj = split_object(root, split, obj_id, seed, min_frames=min_frames)
+    parts = []
+    for vs in (obj.train, obj.test):
+        vs, labels = labelled(obj.ellipsoid, vs)
+        parts.append(ellipse_data(vs, labels, masks=masks))
+    data, test = parts
+    fit, val = validation_split(len(data), seed)
+    return RegressorData(name, data.subset(fit), data.subset(val), test)

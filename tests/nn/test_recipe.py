@@ -1,0 +1,40 @@
+"""The one training recipe of jaxell (``jaxell.nn.train.training_config``,
+``validation_split``), against its definition."""
+
+import numpy as np
+import pytest
+
+from jaxell.nn.train import TRAIN_PRESETS, training_config, validation_split
+
+
+def test_training_config_moves_the_lr_halvings_in_proportion():
+    cpu = TRAIN_PRESETS["cpu"]
+    assert cpu.epochs == 150 and cpu.lr_halve_at == (60, 100, 130)
+    assert training_config("cpu") == cpu
+    c = training_config("cpu", epochs=60, seed=3, batch_size=8)
+    assert c.lr_halve_at == (24, 40, 52) and c.epochs == 60 and c.seed == 3 and c.batch_size == 8
+    # Rounded, at least 1, repeats merged; periods capped at the epochs.
+    c = training_config("cpu", epochs=2)
+    assert c.lr_halve_at == (1, 2) and c.eval_every == 2 and c.checkpoint_every == 2
+    assert training_config("paper", epochs=10).lr_halve_at == (5,)
+    m = training_config("cpu", model={"head": "multibin"}, masking="mask")
+    assert m.model.head == "multibin" and m.masking == "mask" and m.model.depth == cpu.model.depth
+    for kwargs, name in (({"preset": "gpu"}, "preset"), ({"epochs": 0}, "epochs"),
+                         ({"colour": 1}, "colour")):  # fmt: skip
+        with pytest.raises(ValueError, match=name):
+            training_config(**kwargs)
+
+
+@pytest.mark.parametrize("n", [2, 3, 5, 8, 23, 24, 100])
+def test_validation_split_is_a_seeded_sixth(n):
+    fit, val = validation_split(n, [0, 7])
+    assert len(val) == max(min(4, n // 2), n // 6) and len(fit) == n - len(val)
+    assert sorted(np.concatenate([fit, val]).tolist()) == list(range(n))
+    np.testing.assert_array_equal(validation_split(n, [0, 7])[1], val)
+    want = np.sort(np.random.default_rng([0, 7]).permutation(n)[: len(val)])
+    np.testing.assert_array_equal(val, want)
+
+
+def test_validation_split_rejects_too_few():
+    with pytest.raises(ValueError, match="n must be"):
+        validation_split(1, 0)
