@@ -56,11 +56,7 @@ def _generate_one(view, spec, writer, i, supersample, pool=None):
     layout, arrays, R, t = view
     rng = np.random.default_rng(i)
     out = gen.render_view(arrays, layout, spec, R, t, supersample)
-    objs = gen._frame_objects(layout, out, R, t)
-    px_all = [int(o["mask"].sum()) for o in objs]
-    if any(gen._truncated(o["mask"]) for o in objs):
-        area, _ = gen._silhouettes(arrays, layout, spec, R, t, len(objs))
-        px_all = [max(a, int(round(b))) for a, b in zip(px_all, area, strict=True)]
+    objs, px_all = gen._annotations(arrays, layout, spec, out, R, t)
     job = (writer, i, rng, out, objs, px_all, spec, R, t, True)
     return gen._write_image(*job) if pool is None else pool.submit(gen._write_image, *job)
 

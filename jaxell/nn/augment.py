@@ -64,12 +64,15 @@ class EllipseData:
       ellipsoid), image pixels.
     - `masks`: optional ``(N, H, W)`` bool array or sequence of ``(Hᵢ, Wᵢ)`` masks of the
       object, for the ``"mask"`` masking strategy.
+    - `objects`: optional ``(N,)`` int, the head of a shared network (``ModelConfig.objects``)
+      each sample belongs to; None: all 0 (one network per object).
     """
 
     images: np.ndarray | Sequence[np.ndarray]
     boxes: np.ndarray
     ellipses: Ellipse
     masks: np.ndarray | Sequence[np.ndarray] | None = None
+    objects: np.ndarray | None = None
 
     def __post_init__(self):
         n = len(self.images)
@@ -85,6 +88,11 @@ class EllipseData:
         )
         if self.ellipses.angle.shape != (n,):
             raise ValueError(f"ellipses must have batch shape ({n},), got {self.ellipses.shape}")
+        if self.objects is not None:
+            obj = np.asarray(self.objects)
+            if obj.shape != (n,) or not np.issubdtype(obj.dtype, np.integer) or np.any(obj < 0):
+                raise ValueError(f"objects must be ({n},) integers >= 0, got {self.objects!r}")
+            self.objects = obj.astype(np.int32)
         if self.masks is not None and len(self.masks) != n:
             raise ValueError(f"masks must hold {n} masks, got {len(self.masks)}")
         for i in (0, n - 1) if n else ():
@@ -95,6 +103,33 @@ class EllipseData:
     def __len__(self) -> int:
         return len(self.images)
 
+    def object_ids(self, idx=None) -> np.ndarray:
+        """The head index ``(len(idx),)`` int32 of the samples ``idx`` (default all)."""
+        idx = np.arange(len(self)) if idx is None else np.asarray(idx)
+        if self.objects is None:
+            return np.zeros(len(idx), np.int32)
+        return self.objects[idx]
+
+    @staticmethod
+    def concatenate(parts: Sequence[EllipseData]) -> EllipseData:
+        """One dataset of several objects' data, sample ``i`` of ``parts[k]`` with head ``k``."""
+        images, masks = [], []
+        for d in parts:
+            images.extend(list(d.images))
+            masks.extend(list(d.masks) if d.masks is not None else [])
+        return EllipseData(
+            images,
+            np.concatenate([d.boxes for d in parts]),
+            Ellipse(
+                *(
+                    np.concatenate([getattr(d.ellipses, f) for d in parts])
+                    for f in ("center", "axes", "angle")
+                )
+            ),  # fmt: skip
+            masks if all(d.masks is not None for d in parts) else None,
+            np.concatenate([np.full(len(d), k, np.int32) for k, d in enumerate(parts)]),
+        )
+
     def save(self, path: str | Path) -> Path:
         """Write to an ``.npz`` (frames of different sizes are stored one array each)."""
         arrays = {
@@ -103,6 +138,8 @@ class EllipseData:
             "axes": self.ellipses.axes,
             "angle": self.ellipses.angle,
         }
+        if self.objects is not None:
+            arrays["objects"] = self.objects
         for name, seq in (("images", self.images), ("masks", self.masks)):
             if seq is None:
                 continue
@@ -131,6 +168,7 @@ class EllipseData:
                 z["boxes"],
                 Ellipse(z["center"], z["axes"], z["angle"]),
                 seq("masks"),
+                z["objects"] if "objects" in keys else None,
             )
 
     def subset(self, idx) -> EllipseData:
@@ -141,6 +179,7 @@ class EllipseData:
             self.boxes[idx],
             self.ellipses[idx],
             None if self.masks is None else pick(self.masks),
+            None if self.objects is None else self.objects[idx],
         )
 
 

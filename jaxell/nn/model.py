@@ -64,6 +64,11 @@ class ModelConfig:
     - `norm`: normalisation after each hidden Linear: ``"batch"`` (the reference), ``"layer"``
       or ``"none"``.
     - `head`: ``"sampling"`` or ``"multibin"``; `bins`: orientation bins of the latter.
+    - `conv_norm`: ``"none"`` (the paper's VGG) or ``"batch"``: batch-norm after every
+      convolution, before its ReLU (torchvision's ``vgg*_bn``).
+    - `objects`: number of object instances sharing the network: one backbone and MLP, and a
+      last head layer per object (``model(x, obj)`` picks object ``obj[i]``'s outputs for image
+      ``i``); 1 is the paper's one network per instance.
     - `dtype`: computation dtype of the convolutions (``"float32"`` or ``"bfloat16"``, with
       float32 accumulation); parameters, the MLP, the heads and the loss stay float32.
     - `conv`: how a 3×3 convolution is computed: ``"xla"`` (``lax.conv_general_dilated``;
@@ -86,6 +91,8 @@ class ModelConfig:
     bins: int = 8
     dtype: str = "float32"
     conv: str = "auto"
+    objects: int = 1
+    conv_norm: str = "none"
 
     def __post_init__(self):
         if self.depth not in VGG_CONFIGS:
@@ -100,6 +107,10 @@ class ModelConfig:
             raise ValueError(f"head must be one of {HEADS}, got {self.head!r}")
         if not (isinstance(self.bins, int) and self.bins >= 2):
             raise ValueError(f"bins must be an integer >= 2, got {self.bins!r}")
+        if self.conv_norm not in ("none", "batch"):
+            raise ValueError(f"conv_norm must be 'none' or 'batch', got {self.conv_norm!r}")
+        if not (isinstance(self.objects, int) and self.objects >= 1):
+            raise ValueError(f"objects must be an integer >= 1, got {self.objects!r}")
         if self.dtype not in ("float32", "bfloat16"):
             raise ValueError(f"dtype must be 'float32' or 'bfloat16', got {self.dtype!r}")
         if self.conv not in ("auto", "im2col", "xla"):
@@ -379,6 +390,16 @@ class EllipseRegressor(nnx.Module):
                 convs.append(Conv3x3(cin, c, rng, config.conv))
                 cin = c
         self.convs = nnx.List(convs)
+        n_conv = len(convs)
+        if config.conv_norm == "batch":
+            rngs = nnx.Rngs(0)  # unused: the norms' parameters start at ones and zeros
+            widths = [c for c in config.channels if c != "M"]
+            self.conv_norms = nnx.List(
+                [nnx.BatchNorm(c, momentum=0.9, epsilon=1e-5, rngs=rngs) for c in widths]
+            )
+        else:
+            self.conv_norms = nnx.List([])
+        assert len(self.conv_norms) in (0, n_conv)
         self.mlp = nnx.List(
             [
                 Dense(4 * cin, 256, config.norm, rng),
@@ -387,8 +408,9 @@ class EllipseRegressor(nnx.Module):
             ]
         )
         n_angle = 1 if config.head == "sampling" else 2 * config.bins
-        self.shape_head = nnx.List([Linear(64, 32, rng), Linear(32, 4, rng)])
-        self.angle_head = nnx.List([Linear(64, 32, rng), Linear(32, n_angle, rng)])
+        k = config.objects
+        self.shape_head = nnx.List([Linear(64, 32, rng), Linear(32, 4 * k, rng)])
+        self.angle_head = nnx.List([Linear(64, 32, rng), Linear(32, n_angle * k, rng)])
 
     def features(self, x):
         """VGG features ``(B, S/32, S/32, C)`` of images ``(B, S, S, 3)`` in [0, 1]."""
@@ -398,11 +420,16 @@ class EllipseRegressor(nnx.Module):
             if c == "M":
                 x = _max_pool2(x)
             else:
-                x = jax.nn.relu(self.convs[i](x))
+                y = self.convs[i](x)
+                if len(self.conv_norms):
+                    y = self.conv_norms[i](y.astype(jnp.float32)).astype(x.dtype)
+                x = jax.nn.relu(y)
                 i += 1
         return x.astype(jnp.float32)
 
-    def __call__(self, x):
+    def __call__(self, x, obj=None):
+        """Outputs ``(B, k)`` of images ``x (B, S, S, 3)`` in [0, 1]; ``obj (B,)`` int: the object
+        head of each image (required when ``config.objects > 1``)."""
         f = _adaptive_avg_pool(self.features(x), 2)
         # Flatten in torch's (C, H, W) order so that torchvision-shaped weights line up.
         h = jnp.transpose(f, (0, 3, 1, 2)).reshape(f.shape[0], -1)
@@ -410,6 +437,15 @@ class EllipseRegressor(nnx.Module):
             h = layer(h)
         shape = self.shape_head[1](jax.nn.relu(self.shape_head[0](h)))
         angle = self.angle_head[1](jax.nn.relu(self.angle_head[0](h)))
+        if self.config.objects > 1:
+            if obj is None:
+                raise ValueError(f"obj is required: the network has {self.config.objects} heads")
+            pick = lambda v: jnp.take_along_axis(
+                v.reshape(v.shape[0], self.config.objects, -1),
+                jnp.asarray(obj, jnp.int32).reshape(-1, 1, 1),
+                axis=1,
+            )[:, 0]
+            shape, angle = pick(shape), pick(angle)
         shape = jax.nn.sigmoid(shape)
         if self.config.head == "sampling":
             return jnp.concatenate([shape, jnp.tanh(angle)], axis=-1)

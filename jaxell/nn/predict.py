@@ -3,6 +3,11 @@
 ``predict_ellipses(image, boxes, networks)`` returns one ellipse per (box, network) in image
 pixels: the pose solvers try each detection against every object of a compatible category,
 so every candidate object's network is run on every box (paper, "Data association").
+
+Test-time augmentation (``tta=n``): each box is also cropped through ``n − 1`` fixed in-plane
+rotations and shifts of the crop (``tta_homographies``, magnitudes inside the training
+augmentation's), every prediction is mapped back to the image exactly (a conic maps to a
+conic) and the ``n`` ellipses are averaged as Gaussians (mean centre, mean shape matrix Σ).
 """
 
 from __future__ import annotations
@@ -16,11 +21,53 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from jaxell.geometry import Ellipse
-from jaxell.nn.crops import crop_images, from_crop
+from jaxell.geometry import Ellipse, shape_matrix, transform_ellipse
+from jaxell.nn.crops import (
+    crop_homography,
+    crop_images,
+    from_crop,
+    normalise_homography,
+    square_boxes,
+    warp,
+)
 from jaxell.nn.model import EllipseRegressor, ModelConfig, decode
 
-__all__ = ["Network", "load_network", "predict_ellipses"]
+__all__ = ["Network", "load_network", "predict_ellipses", "tta_homographies"]
+
+#: In-plane rotations (degrees) and shifts (fractions of the crop side) of the test-time
+#: views after the identity, in order: inside the training augmentation's ±30° and ±20/256.
+_TTA_VIEWS = (
+    (8.0, 0.0, 0.0), (-8.0, 0.0, 0.0), (0.0, 0.03, 0.03), (0.0, -0.03, -0.03),
+    (0.0, 0.03, -0.03), (0.0, -0.03, 0.03), (16.0, 0.0, 0.0), (-16.0, 0.0, 0.0),
+)  # fmt: skip
+
+
+def tta_homographies(size: int, n: int) -> np.ndarray:
+    """``(n, 3, 3)`` crop-pixel → crop-pixel maps of the test-time views: the identity, then
+    ``_TTA_VIEWS`` (rotation about the crop centre, then shift), ``1 ≤ n ≤ 9``."""
+    if not (isinstance(n, int | np.integer) and 1 <= n <= 1 + len(_TTA_VIEWS)):
+        raise ValueError(f"tta must be an integer in [1, {1 + len(_TTA_VIEWS)}], got {n!r}")
+    c = (size - 1) / 2
+    out = [np.eye(3)]
+    for deg, dx, dy in _TTA_VIEWS[: n - 1]:
+        t = np.radians(deg)
+        ct, st = np.cos(t), np.sin(t)
+        R = np.array([[ct, -st, c - ct * c + st * c], [st, ct, c - st * c - ct * c], [0, 0, 1]])
+        T = np.array([[1, 0, dx * size], [0, 1, dy * size], [0, 0, 1.0]])
+        out.append(T @ R)
+    return np.stack(out)
+
+
+def _mean_gaussian(e: Ellipse, axis: int) -> Ellipse:
+    """The ellipse of the mean centre and mean shape matrix along ``axis`` (NumPy float64)."""
+    c = np.asarray(e.center, np.float64).mean(axis)
+    S = np.asarray(shape_matrix(e), np.float64).mean(axis)
+    w, v = np.linalg.eigh(S)  # ascending
+    axes = np.sqrt(np.maximum(w[..., ::-1], 0.0))
+    major = v[..., :, 1]
+    angle = np.arctan2(major[..., 1], major[..., 0])
+    angle = (angle + np.pi / 2) % np.pi - np.pi / 2
+    return Ellipse(c, axes, angle)
 
 
 @functools.lru_cache(maxsize=32)
@@ -30,24 +77,35 @@ def _forward(config: ModelConfig):
     abstract.eval()
     graphdef = nnx.graphdef(abstract)
 
-    def fwd(params, stats, images):
+    def fwd(params, stats, images, obj):
         model = nnx.merge(graphdef, params, stats, copy=True)
-        return model(images.astype(jnp.float32) / 255.0)
+        return model(images.astype(jnp.float32) / 255.0, obj)
 
     return jax.jit(fwd)
 
 
 class Network:
-    """A trained regressor in evaluation mode: ``net(crops (N, S, S, 3) uint8) -> Ellipse``."""
+    """A trained regressor in evaluation mode: ``net(crops (N, S, S, 3) uint8) -> Ellipse``.
 
-    def __init__(self, config: ModelConfig, params, stats):
+    ``head``: the object this network predicts for, when ``config.objects > 1`` (a shared
+    backbone); ``for_object(k)`` gives the same weights with another head.
+    """
+
+    def __init__(self, config: ModelConfig, params, stats, head: int = 0):
+        if not (isinstance(head, int | np.integer) and 0 <= head < config.objects):
+            raise ValueError(f"head must be in [0, {config.objects}), got {head!r}")
         self.config = config
         self.params, self.stats = params, stats
+        self.head = int(head)
         self._fwd = _forward(config)
 
     @staticmethod
-    def from_trainer(trainer) -> Network:
-        return Network(trainer.cfg.model, trainer.state["params"], trainer.state["stats"])
+    def from_trainer(trainer, head: int = 0) -> Network:
+        return Network(trainer.cfg.model, trainer.state["params"], trainer.state["stats"], head)
+
+    def for_object(self, head: int) -> Network:
+        """This network's weights, predicting for object head ``head``."""
+        return Network(self.config, self.params, self.stats, head)
 
     def outputs(self, crops: np.ndarray) -> np.ndarray:
         """Raw outputs ``(N, k)``; batches are padded to a power of two to bound recompiles."""
@@ -55,7 +113,8 @@ class Network:
         m = 1 << max(0, (n - 1).bit_length())
         if m > n:
             crops = np.concatenate([crops, np.zeros((m - n, *crops.shape[1:]), crops.dtype)])
-        return np.asarray(self._fwd(self.params, self.stats, jnp.asarray(crops)))[:n]
+        obj = jnp.full((len(crops),), self.head, jnp.int32)
+        return np.asarray(self._fwd(self.params, self.stats, jnp.asarray(crops), obj))[:n]
 
     def __call__(self, crops: np.ndarray) -> Ellipse:
         """Crop-normalised ellipses ``(N,)`` for uint8 crops ``(N, S, S, 3)``."""
@@ -98,16 +157,21 @@ def load_network(path: str | Path) -> Network:
     return Network(cfg.model, state["params"], state["stats"])
 
 
-def predict_ellipses(image: np.ndarray, boxes, networks: Network | Sequence[Network]) -> Ellipse:
+def predict_ellipses(
+    image: np.ndarray, boxes, networks: Network | Sequence[Network], tta: int = 1
+) -> Ellipse:
     """Ellipses ``(n_boxes, n_networks)`` in image pixels (float64 NumPy fields).
 
     **Arguments:**
     - `image`: ``(H, W, 3)`` uint8, in the channel order the networks were trained on.
     - `boxes`: ``(n_boxes, 4)`` detections, xyxy pixels.
     - `networks`: one ``Network`` or a sequence of them (the candidate objects).
+    - `tta`: views per box (1: the crop alone; see the module docstring).
 
     Crops are made once per input size and each network runs once on all boxes.
     """
+    if tta != 1:
+        return _predict_tta(image, boxes, networks, tta)
     nets = [networks] if isinstance(networks, Network) else list(networks)
     boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
     if image.ndim != 3 or image.shape[-1] != 3 or image.dtype != np.uint8:
@@ -129,3 +193,34 @@ def predict_ellipses(image: np.ndarray, boxes, networks: Network | Sequence[Netw
         *(np.stack([getattr(p, f) for p in parts], axis=1) for f in ("center", "axes", "angle"))
     )
     return from_crop(crop_e, boxes[:, None, :])
+
+
+def _predict_tta(image, boxes, networks, n: int) -> Ellipse:
+    nets = [networks] if isinstance(networks, Network) else list(networks)
+    boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
+    if image.ndim != 3 or image.shape[-1] != 3 or image.dtype != np.uint8:
+        raise ValueError(f"image must be (H, W, 3) uint8, got {image.shape} {image.dtype}")
+    if not nets:
+        raise ValueError("networks must hold at least one network")
+    B = len(boxes)
+    if B == 0:
+        return Ellipse(*(np.zeros((0, len(nets)) + t) for t in ((2,), (2,), ())))
+    parts = []
+    views: dict[int, tuple] = {}
+    for net in nets:
+        s = net.config.input_size
+        if s not in views:
+            A = tta_homographies(s, n)
+            M = crop_homography(square_boxes(boxes), s)  # (B, 3, 3)
+            H = A[None] @ M[:, None]  # (B, n, 3, 3) image → crop pixels
+            crops = np.stack([warp(image, H[b, k], s) for b in range(B) for k in range(n)])
+            back = np.linalg.inv(normalise_homography(s) @ H)  # crop-normalised → image
+            views[s] = (crops, back)
+        crops, back = views[s]
+        e = net(crops)  # (B·n,) crop-normalised
+        e = Ellipse(*(np.asarray(v, np.float64).reshape((B, n) + v.shape[1:]) for v in e))
+        img, _ = transform_ellipse(e, back)
+        parts.append(_mean_gaussian(Ellipse(*(np.asarray(v) for v in img)), axis=1))
+    return Ellipse(
+        *(np.stack([getattr(p, f) for p in parts], axis=1) for f in ("center", "axes", "angle"))
+    )

@@ -203,12 +203,12 @@ def _compiled(cfg: TrainConfig, steps_per_epoch: int, devices: tuple):
     schedule = optax.piecewise_constant_schedule(cfg.lr, boundaries)
     tx = optax.adam(schedule)
 
-    def train_step(state, images, labels: Ellipse, valid):
+    def train_step(state, images, labels: Ellipse, valid, obj):
         x = images.astype(jnp.float32) / 255.0
 
         def loss_fn(params, stats):
             model = nnx.merge(graph_train, params, stats, copy=True)
-            out = model(x)
+            out = model(x, obj)
             loss = _masked_mean(_loss_values(out, labels, cfg), valid)
             return loss, (nnx.split(model, nnx.Param, ...)[2], out)
 
@@ -234,9 +234,9 @@ def _compiled(cfg: TrainConfig, steps_per_epoch: int, devices: tuple):
             params = optax.apply_updates(state["params"], updates)
         return {"params": params, "stats": stats, "opt": opt}, loss, diag
 
-    def predict(state, images):
+    def predict(state, images, obj):
         model = nnx.merge(graph_eval, state["params"], state["stats"], copy=True)
-        return model(images.astype(jnp.float32) / 255.0)
+        return model(images.astype(jnp.float32) / 255.0, obj)
 
     step = jax.jit(train_step, donate_argnums=0, out_shardings=replicated)
 
@@ -294,8 +294,9 @@ class Trainer:
 
     # -- host-side wrappers ----------------------------------------------------------------
 
-    def step(self, images, labels: Ellipse, valid):
-        """One optimisation step on a host batch; returns the loss (a device scalar).
+    def step(self, images, labels: Ellipse, valid, obj=None):
+        """One optimisation step on a host batch; returns the loss (a device scalar). ``obj``:
+        the head of each sample (``ModelConfig.objects``; default 0).
 
         The step's diagnostics (device scalars ``grad_norm``: global norm of the parameter
         gradient; ``out_grad_norm``: mean norm of each sample's loss gradient with respect to
@@ -303,25 +304,31 @@ class Trainer:
         """
         put = lambda a: jax.device_put(a, self.sharded)
         labels = jax.tree.map(lambda a: put(np.asarray(a, np.float32)), labels)
+        obj = np.zeros(len(images), np.int32) if obj is None else np.asarray(obj, np.int32)
         self.state, loss, self.last_diagnostics = self._step(
-            self.state, put(images), labels, put(valid)
+            self.state, put(images), labels, put(valid), put(obj)
         )
         return loss
 
-    def predict(self, images: np.ndarray, chunk: int | None = None) -> np.ndarray:
-        """Raw network outputs ``(N, k)`` for uint8 crops ``(N, S, S, 3)``, in eval mode.
+    def predict(self, images: np.ndarray, chunk: int | None = None, obj=None) -> np.ndarray:
+        """Raw network outputs ``(N, k)`` for uint8 crops ``(N, S, S, 3)``, in eval mode;
+        ``obj (N,)``: the head of each crop (default 0).
 
         Runs in fixed-size chunks (padded), so that any ``N`` reuses one compiled program.
         """
         chunk = chunk or self.cfg.batch_size
         n = len(images)
+        obj = np.zeros(n, np.int32) if obj is None else np.asarray(obj, np.int32)
         outs = []
         for i in range(0, n, chunk):
             part = images[i : i + chunk]
+            po = obj[i : i + chunk]
             pad = chunk - len(part)
             if pad:
                 part = np.concatenate([part, np.zeros((pad, *part.shape[1:]), part.dtype)])
-            out = self._predict(self.state, jax.device_put(part, self.sharded))
+                po = np.concatenate([po, np.zeros(pad, np.int32)])
+            put = lambda a: jax.device_put(a, self.sharded)
+            out = self._predict(self.state, put(part), put(po))
             outs.append(np.asarray(out)[: chunk - pad])
         return np.concatenate(outs) if outs else np.zeros((0, self.cfg.model.outputs))
 
@@ -495,9 +502,10 @@ def _read_metrics(path: Path, upto: int) -> list[dict]:
     return out
 
 
-def evaluate(trainer: Trainer, crops: np.ndarray, labels: Ellipse) -> dict:
-    """Mean IoU and fraction of IoU > 0.8 of the network's ellipses on prepared crops."""
-    out = trainer.predict(crops)
+def evaluate(trainer: Trainer, crops: np.ndarray, labels: Ellipse, obj=None) -> dict:
+    """Mean IoU and fraction of IoU > 0.8 of the network's ellipses on prepared crops
+    (``obj``: the head of each crop)."""
+    out = trainer.predict(crops, obj=obj)
     pred = decode(jnp.asarray(out), trainer.cfg.model)
     lab = Ellipse.create(labels.center, labels.axes, labels.angle, dtype=jnp.float32)
     iou = np.asarray(ellipse_iou(pred, lab), np.float64)
@@ -641,7 +649,7 @@ def train(
         crops, labels, _, _ = make_batch(
             val_data, np.arange(len(val_data)), size, np.random.default_rng(0), NO_AUGMENT
         )
-        val = (crops, labels)
+        val = (crops, labels, val_data.object_ids())
 
     def make(epoch):
         order = _epoch_order(cfg.seed, epoch, n)
@@ -657,7 +665,7 @@ def train(
                 cfg.masking,
                 backgrounds,
             )
-            return imgs, lab, valid
+            return imgs, lab, valid, train_data.object_ids(idx)
 
         return f
 
@@ -682,8 +690,8 @@ def train(
             try:
                 pending = None
                 for _ in range(steps):
-                    imgs, lab, valid = pre.get()
-                    loss = trainer.step(imgs, lab, valid), trainer.last_diagnostics
+                    imgs, lab, valid, obj = pre.get()
+                    loss = trainer.step(imgs, lab, valid, obj), trainer.last_diagnostics
                     if pending is not None:  # read the previous loss: the device stays busy
                         epoch_losses.append(_read(pending, epoch_diag))
                         bar.update(1)

@@ -226,3 +226,37 @@ def test_im2col_and_xla_convolutions_agree_with_gradients(dtype, chunk_rows, rng
     )
     got = np.asarray(r["im2col"][0], np.float64)
     assert np.abs(got - ref).max() <= (1e-5 if dtype == "float32" else 1e-2) * np.abs(ref).max()
+
+
+def test_shared_network_heads_are_slices_of_the_last_layers(rng):
+    """With ``objects=3``, image i's outputs are head obj[i]'s: computed by hand from the MLP's
+    64 features and the slices of the last two head layers that belong to that object."""
+    cfg = ModelConfig(**TINY, objects=3)
+    model = EllipseRegressor(cfg, seed=2)
+    model.eval()
+    x = _images(rng, 4, 32)
+    obj = jnp.asarray([2, 0, 1, 2], jnp.int32)
+    out = np.asarray(nnx.jit(lambda m, x, o: m(x, o))(model, x, obj))
+
+    def hidden(m, x):
+        f = _adaptive_avg_pool(m.features(x), 2)
+        h = jnp.transpose(f, (0, 3, 1, 2)).reshape(f.shape[0], -1)
+        for layer in m.mlp:
+            h = layer(h)
+        return h
+
+    h = np.asarray(nnx.jit(hidden)(model, x), np.float64)
+
+    def head(layers, width, k):
+        a = np.maximum(h @ np.asarray(layers[0].kernel[...]) + np.asarray(layers[0].bias[...]), 0)
+        w = np.asarray(layers[1].kernel[...])[:, k * width : (k + 1) * width]
+        return a @ w + np.asarray(layers[1].bias[...])[k * width : (k + 1) * width]
+
+    for i, k in enumerate(np.asarray(obj)):
+        shape = 1 / (1 + np.exp(-head(model.shape_head, 4, k)[i]))
+        np.testing.assert_allclose(out[i, :4], shape, atol=1e-5)
+        np.testing.assert_allclose(out[i, 4], np.tanh(head(model.angle_head, 1, k)[i]), atol=1e-5)
+    with pytest.raises(ValueError, match="obj is required"):
+        model(x)
+    with pytest.raises(ValueError, match="objects"):
+        ModelConfig(**TINY, objects=0)

@@ -172,3 +172,28 @@ def test_prefetch_keeps_order_and_hands_over_errors():
     pre = _Prefetch(lambda b: b, 100, depth=1)
     pre.close()
     assert not pre.thread.is_alive()
+
+
+def test_shared_backbone_learns_each_objects_labels(tmp_path):
+    """One network, two object heads, the same 8 frames: object 1's label is object 0's with
+    its semi-axes × 0.6 (same centre and angle). Each head must learn its own object's label
+    (one full batch of both objects per step, as the overfitting test)."""
+    from jaxell.nn.augment import EllipseData
+
+    data = toy(8)
+    small = Ellipse(data.ellipses.center, data.ellipses.axes * 0.6, data.ellipses.angle)
+    both = EllipseData.concatenate([data, EllipseData(data.images, data.boxes, small)])
+    np.testing.assert_array_equal(both.object_ids(), [0] * 8 + [1] * 8)
+    assert both.subset([3, 12]).object_ids().tolist() == [0, 1]
+    cfg = dataclasses.replace(OVERFIT, model=dataclasses.replace(OVERFIT.model, objects=2))
+    train(both, None, cfg, tmp_path / "shared", progress=False)
+    net = load_network(tmp_path / "shared" / "last")
+    assert net.config.objects == 2
+    heads = [net.for_object(0), net.for_object(1)]
+    for i in range(8):
+        pred = predict_ellipses(data.images[i], data.boxes[i : i + 1], heads)
+        for k, lab in enumerate((data.ellipses[i], small[i])):
+            e = Ellipse.create(pred.center[0, k], pred.axes[0, k], pred.angle[0, k])
+            assert float(ellipse_iou(e, Ellipse.create(lab.center, lab.axes, lab.angle))) > 0.9
+    with pytest.raises(ValueError, match="head"):
+        net.for_object(2)

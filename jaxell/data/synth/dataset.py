@@ -6,9 +6,11 @@ rerun (or a resumed run) writes the same bytes. Resumable: images already record
 scene's JSON files are skipped.
 
 Per image: ``rgb`` (PNG), ``depth`` (uint16 PNG, mm, ``depth_scale`` 1), ``mask`` and
-``mask_visib`` per instance, ``scene_camera`` (with ``cam_R_w2c``/``cam_t_w2c``),
-``scene_gt`` (every instance, in a fixed order, so the gt index is the instance id across a
-scene) and ``scene_gt_info``. For instances cut by the image border, ``px_count_all`` and
+``mask_visib`` per annotated instance, ``scene_camera`` (with ``cam_R_w2c``/``cam_t_w2c``),
+``scene_gt`` and ``scene_gt_info``. Annotated: the target alone for ``linemod`` (as BOP's
+``lm``, whose scenes annotate only their own object; the clutter is still rendered and
+occludes it), every instance for ``room``, in a fixed order, so the gt index is the instance id
+across a scene. For instances cut by the image border, ``px_count_all`` and
 ``bbox_obj`` come from a coarser render (¼ resolution) of a 3× larger field of view, as BOP's
 own ``calc_gt_info`` renders beyond the image; so ``visib_fract`` counts truncation.
 """
@@ -89,8 +91,8 @@ def sensor(rng: np.random.Generator, rgb_linear: np.ndarray, noise: bool = True)
     return np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8)
 
 
-def _silhouettes(arrays, layout, view: ViewSpec, R, t, n_inst: int):
-    """Full silhouette area (px) and xyxy box of every instance, beyond the image border."""
+def _silhouettes(arrays, layout, view: ViewSpec, R, t, instances):
+    """Full silhouette area (px) and xyxy box of the given instances, beyond the image border."""
     s, W, H = _SIL_SCALE, view.width, view.height
     Wv, Hv = int(round(_SIL_SPAN * W * s)), int(round(_SIL_SPAN * H * s))
     Kv = view.K.copy()
@@ -106,17 +108,17 @@ def _silhouettes(arrays, layout, view: ViewSpec, R, t, n_inst: int):
         K = min(2 * K, len(arrays.solids))
     _, _, hits = raycast._nearest(arrays, tt, idx)
     hits = np.asarray(raycast.to_image(hits, **geo))
-    area, boxes = np.zeros(n_inst), np.full((n_inst, 4), np.nan)
-    for k in range(n_inst):
+    area, boxes = np.zeros(len(instances)), np.full((len(instances), 4), np.nan)
+    for j, k in enumerate(instances):
         m = (hits >> k) & 1 > 0
         if not m.any():
             continue
-        area[k] = m.sum() / (s * s)
+        area[j] = m.sum() / (s * s)
         ys, xs = np.nonzero(m)
         # Virtual pixel centres back to real pixel coordinates, edges half a pixel out.
         to_x = lambda x: (x + 0.5) / s - 0.5 - off[0]
         to_y = lambda y: (y + 0.5) / s - 0.5 - off[1]
-        boxes[k] = [
+        boxes[j] = [
             to_x(xs.min() - 0.5),
             to_y(ys.min() - 0.5),
             to_x(xs.max() + 0.5),
@@ -142,15 +144,24 @@ def _truncated(mask: np.ndarray) -> bool:
     return bool(mask[0].any() or mask[-1].any() or mask[:, 0].any() or mask[:, -1].any())
 
 
+def _annotated(layout) -> list[int]:
+    """The instances a frame annotates: the target alone for ``linemod``, else all."""
+    if layout.preset == "linemod":
+        return [layout.target]
+    return list(range(len(layout.instances)))
+
+
 def _frame_objects(layout, out, R, t):
-    """Per instance: pose (model→camera), masks."""
+    """Per annotated instance: its index in the layout, pose (model→camera), masks."""
     inst, hits = out["instance"], out["hits"]
     objs = []
-    for k, it in enumerate(layout.instances):
+    for k in _annotated(layout):
+        it = layout.instances[k]
         R_m2c = R @ it.R
         t_m2c = R @ it.t + t
         objs.append(
             {
+                "index": k,
                 "obj_id": it.obj_id,
                 "R": R_m2c,
                 "t": t_m2c,
@@ -159,6 +170,22 @@ def _frame_objects(layout, out, R, t):
             }
         )
     return objs
+
+
+def _annotations(arrays, layout, view: ViewSpec, rendered, R, t):
+    """The annotated instances of a rendered view (``_frame_objects``) and their full
+    silhouette areas ``px_all``; an instance cut by the image border gets its area and
+    ``bbox_obj`` from ``_silhouettes``."""
+    objs = _frame_objects(layout, rendered, R, t)
+    px_all = [int(o["mask"].sum()) for o in objs]
+    cut = [j for j, o in enumerate(objs) if _truncated(o["mask"])]
+    if cut:
+        area, boxes = _silhouettes(arrays, layout, view, R, t, [objs[j]["index"] for j in cut])
+        for a, b, j in zip(area, boxes, cut, strict=True):
+            if np.isfinite(b[0]):
+                px_all[j] = max(px_all[j], int(round(a)))
+                objs[j]["bbox_obj_xywh"] = bop.xyxy_to_xywh(b)
+    return objs, px_all
 
 
 def _scene_list(preset: str, objects: Sequence[str] | None, n_scenes: int):
@@ -252,14 +279,7 @@ def generate(
                 else:
                     R, t = scenes.camera_room(irng, layout, i)
                 rendered = render_view(arrays, layout, view, R, t, supersample)
-                objs = _frame_objects(layout, rendered, R, t)
-                px_all = [int(o["mask"].sum()) for o in objs]
-                if any(_truncated(o["mask"]) for o in objs):
-                    area, boxes = _silhouettes(arrays, layout, view, R, t, len(objs))
-                    for k, o in enumerate(objs):
-                        if _truncated(o["mask"]) and np.isfinite(boxes[k, 0]):
-                            px_all[k] = max(px_all[k], int(round(area[k])))
-                            o["bbox_obj_xywh"] = bop.xyxy_to_xywh(boxes[k])
+                objs, px_all = _annotations(arrays, layout, view, rendered, R, t)
                 while len(pending) >= 2:
                     pending.popleft().result()
                 pending.append(
