@@ -7,6 +7,10 @@
   and is indifferent to the angle of a circle. Besides the four quadratic forms of the paper
   (``EMBEDDING_FORMS``), ``form="distance"`` samples ``radial_distance``, a signed-distance
   approximation (the classical level-set embedding the paper mentions but did not train).
+- ``gaussian_loss``: not in the paper: the Bhattacharyya distance between the ellipses read as
+  Gaussians (centre, Σ = R diag(a², b²) Rᵀ). Invariant to the crop's scale, so a 1 % error of
+  a semi-axis costs the same for every ellipse size, as it does in the IoU and in the depth
+  that P1E derives from the ellipse's size.
 - ``multibin_loss``: the conference version's loss, kept as a baseline. The orientation is
   classified into bins over [−π/2, π/2) (cross-entropy) and a residual inside the true bin is
   regressed; centre and semi-axes are regressed with an L1 loss.
@@ -29,10 +33,15 @@ from jaxell.geometry import (
     embedding,
     radial_distance,
     sampling_grid,
+    shape_matrix,
 )
+from jaxell.geometry.overlap import bhattacharyya_gaussian
 
 __all__ = [
     "sampling_loss",
+    "gaussian_loss",
+    "ellipse_loss",
+    "LOSS_FORMS",
     "multibin_loss",
     "multibin_targets",
     "GRID_N",
@@ -42,6 +51,9 @@ __all__ = [
 
 #: The ``form`` values of ``sampling_loss``: the quadratic embeddings, then the distance one.
 SAMPLING_FORMS = EMBEDDING_FORMS + ("distance",)
+
+#: Every ``form`` of ``ellipse_loss``: the sampling forms, then the Gaussian one.
+LOSS_FORMS = SAMPLING_FORMS + ("bhattacharyya",)
 
 #: The reference's grid: linspace(-2, 12, 25) on a crop scaled to 10, i.e. 25 points over
 #: [-0.2, 1.2] in crop-normalised coordinates.
@@ -73,6 +85,26 @@ def sampling_loss(
     phi = radial_distance if form == "distance" else functools.partial(embedding, form=form)
     diff = phi(pred, points) - phi(gt, points.astype(gt.dtype)).astype(pred.dtype)
     return jnp.sum(diff * diff, axis=-1)
+
+
+def gaussian_loss(pred: Ellipse, gt: Ellipse) -> Float[Array, "*batch"]:
+    """Bhattacharyya distance ``⅛ Δᵀ Σ⁻¹ Δ + ½ ln(det Σ / √(det Σ_p det Σ_g))`` of the
+    ellipses' Gaussians (``Σ = (Σ_p + Σ_g) / 2``), one value per pair, in the dtype of `pred`.
+    0 iff the ellipses are equal; near it, ``≈ ⅛ |Δ|²_Σ + ¼ Σ_i (δ_i)²`` for small relative
+    errors δ of the semi-axes: scale-free, like the IoU."""
+    if pred.shape != gt.shape:
+        raise ValueError(
+            f"pred and gt must have the same batch shape, got {pred.shape} and {gt.shape}"
+        )
+    g = Ellipse(*(jnp.asarray(v).astype(pred.center.dtype) for v in (gt.center, gt.axes, gt.angle)))
+    return bhattacharyya_gaussian(pred.center, shape_matrix(pred), g.center, shape_matrix(g))
+
+
+def ellipse_loss(pred: Ellipse, gt: Ellipse, form: str = "ab") -> Float[Array, "*batch"]:
+    """The loss of a ``form`` of ``LOSS_FORMS``: ``sampling_loss`` or ``gaussian_loss``."""
+    if form == "bhattacharyya":
+        return gaussian_loss(pred, gt)
+    return sampling_loss(pred, gt, form)
 
 
 def multibin_targets(gt: Ellipse, bins: int):

@@ -58,6 +58,10 @@ def tta_homographies(size: int, n: int) -> np.ndarray:
     return np.stack(out)
 
 
+def _fields(e: Ellipse) -> tuple:
+    return e.center, e.axes, e.angle
+
+
 def _mean_gaussian(e: Ellipse, axis: int) -> Ellipse:
     """The ellipse of the mean centre and mean shape matrix along ``axis`` (NumPy float64)."""
     c = np.asarray(e.center, np.float64).mean(axis)
@@ -218,9 +222,9 @@ def _predict_tta(image, boxes, networks, n: int) -> Ellipse:
             views[s] = (crops, back)
         crops, back = views[s]
         e = net(crops)  # (B·n,) crop-normalised
-        e = Ellipse(*(np.asarray(v, np.float64).reshape((B, n) + v.shape[1:]) for v in e))
+        e = Ellipse(*(np.asarray(v, np.float64).reshape((B, n) + v.shape[1:]) for v in _fields(e)))
         img, _ = transform_ellipse(e, back)
-        parts.append(_mean_gaussian(Ellipse(*(np.asarray(v) for v in img)), axis=1))
+        parts.append(_mean_gaussian(Ellipse(*(np.asarray(v) for v in _fields(img))), axis=1))
     return Ellipse(
         *(np.stack([getattr(p, f) for p in parts], axis=1) for f in ("center", "axes", "angle"))
     )

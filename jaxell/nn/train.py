@@ -51,7 +51,7 @@ from jaxell.nn.augment import (
     EllipseData,
     make_batch,
 )
-from jaxell.nn.losses import SAMPLING_FORMS, multibin_loss, sampling_loss
+from jaxell.nn.losses import LOSS_FORMS, ellipse_loss, multibin_loss
 from jaxell.nn.model import PRESETS, EllipseRegressor, ModelConfig, decode, load_torchvision_vgg
 
 __all__ = [
@@ -78,7 +78,8 @@ class TrainConfig:
       reference's ``drop_last``), `lr` (Adam), `lr_halve_at` (epoch, or epochs, after which
       the rate is halved; None for a constant rate).
     - `eval_every`: validation period in epochs (the last epoch is always evaluated).
-    - `form`: embedding of the sampling loss (``jaxell.nn.losses.SAMPLING_FORMS``); the
+    - `form`: the loss (``jaxell.nn.losses.LOSS_FORMS``: an embedding of the sampling loss,
+      or ``"bhattacharyya"``); the
       multibin head uses ``multibin_loss`` instead.
     - `augment`, `masking` (``"none"``, ``"ellipse"``, ``"mask"``): see ``jaxell.nn.augment``.
     - `checkpoint_every`: period of the ``last`` checkpoint in epochs (the last epoch is
@@ -101,6 +102,8 @@ class TrainConfig:
     def __post_init__(self):
         if self.masking not in MASKINGS:
             raise ValueError(f"masking must be one of {MASKINGS}, got {self.masking!r}")
+        if self.form not in LOSS_FORMS:
+            raise ValueError(f"form must be one of {LOSS_FORMS}, got {self.form!r}")
         for name in ("epochs", "batch_size", "eval_every", "checkpoint_every"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
@@ -178,7 +181,7 @@ def _masked_mean(values, valid):
 
 def _loss_values(out, labels: Ellipse, cfg: TrainConfig):
     if cfg.model.head == "sampling":
-        return sampling_loss(decode(out, cfg.model), labels, cfg.form)
+        return ellipse_loss(decode(out, cfg.model), labels, cfg.form)
     return multibin_loss(out, labels, cfg.model.bins)
 
 
@@ -836,7 +839,7 @@ def _parser():
     p.add_argument("--input-size", type=int)
     p.add_argument("--dtype", choices=("float32", "bfloat16"), help="convolution precision")
     p.add_argument("--eval-every", type=int)
-    p.add_argument("--form", choices=SAMPLING_FORMS)
+    p.add_argument("--form", choices=LOSS_FORMS)
     p.add_argument("--head", choices=("sampling", "multibin"))
     p.add_argument("--masking", choices=MASKINGS)
     p.add_argument("--backgrounds", help="folder of background images (default: procedural)")

@@ -193,3 +193,43 @@ def test_distance_form_samples_the_radial_distance(rng):
         np.testing.assert_allclose(loss(pred, v, form="distance"), want, rtol=1e-9)
     with pytest.raises(ValueError, match="form must be one of"):
         sampling_loss(pred, gt, "sdf")
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_gaussian_loss_is_the_bhattacharyya_distance_and_scale_free(dtype, rng):
+    """Against a NumPy evaluation of ⅛ Δᵀ Σ⁻¹ Δ + ½ ln(det Σ / √(det Σ₁ det Σ₂)); zero for equal
+    ellipses and for a circle at any angle; unchanged when both ellipses are scaled about the
+    origin (so a 1 % axis error costs the same at every size); finite gradients."""
+    from jaxell.nn.losses import LOSS_FORMS, ellipse_loss, gaussian_loss
+
+    p, g = random_crop_ellipses(rng, 64, dtype), random_crop_ellipses(rng, 64, dtype)
+    got = np.asarray(jax.jit(gaussian_loss)(p, g), np.float64)
+
+    def sigma(e):
+        a = np.asarray(e.axes, np.float64)
+        t = np.asarray(e.angle, np.float64)
+        R = np.stack([np.cos(t), -np.sin(t), np.sin(t), np.cos(t)], -1).reshape(-1, 2, 2)
+        return R @ (a[:, :, None] ** 2 * np.eye(2)) @ np.swapaxes(R, 1, 2)
+
+    S1, S2 = sigma(p), sigma(g)
+    S = (S1 + S2) / 2
+    d = np.asarray(p.center, np.float64) - np.asarray(g.center, np.float64)
+    maha = np.einsum("ni,nij,nj->n", d, np.linalg.inv(S), d)
+    ref = maha / 8 + 0.5 * np.log(np.linalg.det(S) / np.sqrt(np.linalg.det(S1) * np.linalg.det(S2)))
+    tol = 1e-4 if dtype == np.float32 else 1e-10
+    np.testing.assert_allclose(got, ref, rtol=tol, atol=tol)
+    k = 0.37
+    scaled = jax.jit(gaussian_loss)(
+        Ellipse(p.center * k, p.axes * k, p.angle), Ellipse(g.center * k, g.axes * k, g.angle)
+    )
+    np.testing.assert_allclose(np.asarray(scaled, np.float64), ref, rtol=10 * tol, atol=tol)
+    assert float(jnp.max(gaussian_loss(p, p))) <= tol
+    circle = Ellipse.create([0.5, 0.5], [0.2, 0.2], 0.0, dtype=dtype)
+    turned = Ellipse(circle.center, circle.axes, circle.angle + 1)
+    assert float(gaussian_loss(circle, turned)) <= tol
+    grads = jax.grad(lambda c, a, t: jnp.sum(gaussian_loss(Ellipse(c, a, t), g)), (0, 1, 2))(
+        p.center, p.axes, p.angle
+    )
+    assert all(bool(jnp.all(jnp.isfinite(x))) for x in grads)
+    assert LOSS_FORMS[-1] == "bhattacharyya"
+    np.testing.assert_allclose(np.asarray(ellipse_loss(p, g, "bhattacharyya")), got, rtol=tol)
