@@ -76,7 +76,8 @@ class TrainConfig:
     - `model`: the network (``jaxell.nn.model.ModelConfig``).
     - `epochs`, `batch_size` (the last incomplete batch of an epoch is dropped, as the
       reference's ``drop_last``), `lr` (Adam), `lr_halve_at` (epoch, or epochs, after which
-      the rate is halved; None for a constant rate).
+      the rate is halved; None for a constant rate), `lr_decay`: ``"halve"`` (at
+      `lr_halve_at`) or ``"cosine"`` (from `lr` to 0 over the run; `lr_halve_at` unused).
     - `eval_every`: validation period in epochs (the last epoch is always evaluated).
     - `form`: the loss (``jaxell.nn.losses.LOSS_FORMS``: an embedding of the sampling loss,
       or ``"bhattacharyya"``); the
@@ -92,6 +93,7 @@ class TrainConfig:
     batch_size: int = 16
     lr: float = 5e-5
     lr_halve_at: int | tuple[int, ...] | None = None
+    lr_decay: str = "halve"
     eval_every: int = 1
     form: str = "ab"
     augment: AugmentConfig = AugmentConfig()
@@ -102,6 +104,8 @@ class TrainConfig:
     def __post_init__(self):
         if self.masking not in MASKINGS:
             raise ValueError(f"masking must be one of {MASKINGS}, got {self.masking!r}")
+        if self.lr_decay not in ("halve", "cosine"):
+            raise ValueError(f"lr_decay must be 'halve' or 'cosine', got {self.lr_decay!r}")
         if self.form not in LOSS_FORMS:
             raise ValueError(f"form must be one of {LOSS_FORMS}, got {self.form!r}")
         for name in ("epochs", "batch_size", "eval_every", "checkpoint_every"):
@@ -202,8 +206,11 @@ def _compiled(cfg: TrainConfig, steps_per_epoch: int, devices: tuple):
     graph_train = nnx.graphdef(abstract)
     halve = cfg.lr_halve_at
     halve = () if halve is None else (halve,) if isinstance(halve, int) else tuple(halve)
-    boundaries = {e * steps_per_epoch: 0.5 for e in halve}
-    schedule = optax.piecewise_constant_schedule(cfg.lr, boundaries)
+    if cfg.lr_decay == "cosine":
+        schedule = optax.cosine_decay_schedule(cfg.lr, cfg.epochs * steps_per_epoch)
+    else:
+        boundaries = {e * steps_per_epoch: 0.5 for e in halve}
+        schedule = optax.piecewise_constant_schedule(cfg.lr, boundaries)
     tx = optax.adam(schedule)
 
     def train_step(state, images, labels: Ellipse, valid, obj):

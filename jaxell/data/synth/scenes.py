@@ -10,10 +10,14 @@ half-space) with 3–6 clutter objects from the library around it, a wall behind
 lights. Cameras lie on a sphere cap 0.5–1.3 m from the target, elevation 15°–75°, looking at
 it (±2 cm), with a random roll of ±30°; intrinsics are LINEMOD's (``LINEMOD_K``, 640×480).
 
-``room``: a 12 × 10 m room (floor, 4 walls, ceiling) with 8–12 objects: three chairs around a
-table, 1–3 small library objects on the table and furniture on a ring 2.2–2.8 m around it
-(categories may repeat). Cameras move on a loop 3.5–4.9 m around the table at 1.2–1.8 m
-height, looking at the scene (objects 2–6 m away).
+``room``: an 18 × 15 m room (floor, 4 walls, ceiling) with 8–12 objects: three chairs around
+a table, 1–3 small library objects on the table and furniture on a ring 2.2–2.8 m around it
+(categories may repeat). Cameras move on trajectories around the table, looking at the scene,
+``ROOM_LOOP`` views each (``room_trajectory``): every fifth one is *far* (5.6–6.9 m from the
+centre), the others *near* (3.6–4.9 m, 1.2–1.8 m high, objects 1–7 m away). Each trajectory is
+its own closed curve (phase, direction, radial and height wobble), so two near trajectories
+cover the same band of space without repeating each other's views, as the train and test
+sequences of 7-Scenes do.
 """
 
 from __future__ import annotations
@@ -37,6 +41,8 @@ __all__ = [
     "layout_room",
     "camera_linemod",
     "camera_room",
+    "room_trajectory",
+    "ROOM_LOOP",
     "PRESETS",
 ]
 
@@ -236,7 +242,7 @@ def camera_linemod(rng: np.random.Generator, layout: Layout, max_tries: int = 50
 
 # ---------------------------------------------------------------------- room
 
-_ROOM = (12.0, 10.0, 3.0)  # x, y, height (m)
+_ROOM = (18.0, 15.0, 3.0)  # x, y, height (m)
 
 
 def layout_room(rng: np.random.Generator, pool=None) -> Layout:
@@ -314,18 +320,46 @@ def layout_room(rng: np.random.Generator, pool=None) -> Layout:
     )
 
 
-#: Views per loop of the ``room`` trajectory; a view's pose depends only on its index, so a
+#: Views per trajectory of the ``room`` preset; a view's pose depends only on its index, so a
 #: dataset extended with more images keeps the poses of the ones it has.
 ROOM_LOOP = 120
+#: Every ``ROOM_FAR_EVERY``-th trajectory (the 5th, 10th, …) is a far one.
+ROOM_FAR_EVERY = 5
+_NEAR_R, _FAR_R = (4.25, 0.6), (6.25, 0.6)  # mean radius and wobble amplitude (m)
+
+
+def room_trajectory(i: int) -> tuple[int, str]:
+    """The trajectory of ``room`` view ``i``: its index ``i // ROOM_LOOP`` and its kind,
+    ``"near"`` or ``"far"`` (module docstring)."""
+    k = int(i) // ROOM_LOOP
+    return k, "far" if k % ROOM_FAR_EVERY == ROOM_FAR_EVERY - 1 else "near"
+
+
+def _trajectory_shape(k: int) -> dict:
+    """The curve of trajectory ``k``: fixed per index (not per room), so that every room has the
+    same set of distinct trajectories."""
+    g = np.random.default_rng([20261216, k])
+    return {
+        "phase": g.uniform(0, 2 * np.pi),
+        "direction": 1.0 if g.random() < 0.5 else -1.0,
+        "r_freq": int(g.integers(2, 5)),
+        "r_phase": g.uniform(0, 2 * np.pi),
+        "h_freq": int(g.integers(1, 4)),
+        "h_phase": g.uniform(0, 2 * np.pi),
+    }
 
 
 def camera_room(rng: np.random.Generator, layout: Layout, i: int):
-    """View ``i`` on the loop around the room's centre (module docstring); the loop repeats
-    every `ROOM_LOOP` views with fresh jitter.
-    """
-    a = 2 * np.pi * i / ROOM_LOOP + rng.normal(0, 0.03)
-    r = 4.25 + 0.6 * np.sin(3 * a) + rng.normal(0, 0.05)
+    """View ``i``: position ``i % ROOM_LOOP`` along trajectory ``room_trajectory(i)`` around the
+    room's centre (module docstring), with jitter from ``rng``."""
+    k, kind = room_trajectory(i)
+    q = _trajectory_shape(k)
+    r0, amp = _FAR_R if kind == "far" else _NEAR_R
+    a = q["phase"] + q["direction"] * 2 * np.pi * (i % ROOM_LOOP) / ROOM_LOOP
+    a += rng.normal(0, 0.03)
+    r = r0 + amp * np.sin(q["r_freq"] * a + q["r_phase"]) + rng.normal(0, 0.05)
     c = layout.center
-    eye = np.array([c[0] + r * np.cos(a), c[1] + 0.85 * r * np.sin(a), 1.5 + 0.3 * np.sin(2 * a)])
+    h = 1.5 + 0.3 * np.sin(q["h_freq"] * a + q["h_phase"])
+    eye = np.array([c[0] + r * np.cos(a), c[1] + 0.85 * r * np.sin(a), h])
     look = c + rng.normal(0, 0.4, 3) * np.array([1.0, 1.0, 0.3])
     return look_at(eye, look, roll=np.deg2rad(rng.normal(0, 3.0)))
