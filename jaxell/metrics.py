@@ -14,6 +14,12 @@ Tables of them (NumPy, per-frame errors where a failed frame counts as an infini
 ``PositionResult`` and ``summarise_positions``, the paper's camera-position table (Tables 2–4,
 ``POSITION_METRICS``); ``summarise_poses``, medians and fractions within (metres, degrees)
 thresholds of 6-DoF poses.
+
+Intervals (95 % percentile bootstrap over training seeds × test frames): ``bootstrap``
+resamples a ``(seeds, frames)`` table of per-frame values; ``interval`` reduces replicates to
+``{"mean", "lo", "hi"}``; ``position_frames`` turns a ``PositionResult`` into the per-frame values
+behind each ``POSITION_METRICS`` entry; ``within_noise`` says whether an interval of a
+difference holds 0.
 """
 
 from __future__ import annotations
@@ -37,6 +43,11 @@ __all__ = [
     "PositionResult",
     "summarise_positions",
     "summarise_poses",
+    "BOOTSTRAP_REPLICATES",
+    "bootstrap",
+    "interval",
+    "position_frames",
+    "within_noise",
 ]
 
 
@@ -143,3 +154,61 @@ def summarise_poses(
         "median_rotation_error_deg": float(np.median(re)) if len(re) else float("nan"),
         "within": [float(np.mean((pe < m) & (re < d))) if len(pe) else 0.0 for m, d in within],
     }
+
+
+# ----------------------------------------------------------------------------- intervals
+
+#: Bootstrap replicates of every interval (at 95 %, the percentile method's Monte-Carlo error
+#: is then ~1 % of the interval's width).
+BOOTSTRAP_REPLICATES = 2000
+
+
+def bootstrap(values, statistic=None, n: int = BOOTSTRAP_REPLICATES, seed: int = 0) -> np.ndarray:
+    """``n`` bootstrap replicates ``(n,)`` of ``statistic`` over ``values (S, N)``: ``S``
+    training seeds × ``N`` test frames (``(N,)``: one seed).
+
+    Two-stage resampling: seeds with replacement, then frames with replacement, the same frame
+    indices for every seed of a replicate (the seeds are evaluated on the same frames). The
+    frame indices depend on ``(seed, N)`` only, not on ``S``: two methods evaluated on the same
+    frames (one trained with several seeds, one without training) get the same frames in
+    replicate ``i``, so the difference of their replicates is a paired bootstrap.
+    ``statistic(x (n, S·N)) → (n,)``; default ``np.mean`` over axis 1. Infinite values (a
+    frame without a pose) are kept: fractions and medians handle them.
+    """
+    v = np.asarray(values, np.float64)
+    v = v[None] if v.ndim == 1 else v
+    if v.ndim != 2 or v.shape[1] == 0 or v.shape[0] == 0:
+        raise ValueError(f"values must be (seeds, frames) with both >= 1, got {v.shape}")
+    if not (isinstance(n, int) and n >= 1):
+        raise ValueError(f"n must be an integer >= 1, got {n!r}")
+    S, N = v.shape
+    frames = np.random.default_rng([seed, 0]).integers(0, N, (n, N))
+    seeds = np.random.default_rng([seed, 1]).integers(0, S, (n, S))
+    sample = v[seeds[:, :, None], frames[:, None, :]].reshape(n, S * N)
+    stat = (lambda x: np.mean(x, axis=1)) if statistic is None else statistic
+    return np.asarray(stat(sample), np.float64)
+
+
+def interval(replicates, estimate: float, level: float = 0.95) -> dict[str, float]:
+    """``{"mean", "lo", "hi"}``: ``estimate`` and the percentile interval of its
+    ``replicates (n,)`` at ``level``."""
+    if not 0.0 < level < 1.0:
+        raise ValueError(f"level must be in (0, 1), got {level}")
+    lo, hi = np.percentile(np.asarray(replicates, np.float64), [50 * (1 - level), 50 * (1 + level)])
+    return {"mean": float(estimate), "lo": float(lo), "hi": float(hi)}
+
+
+def within_noise(diff: dict[str, float]) -> bool:
+    """Whether the interval ``{"lo", "hi"}`` of a difference of two methods holds 0 (a tie)."""
+    return bool(diff["lo"] <= 0.0 <= diff["hi"])
+
+
+def position_frames(r: PositionResult, diameter: float) -> dict[str, tuple[np.ndarray, str]]:
+    """Per ``POSITION_METRICS`` entry, the per-frame values ``(N,)`` and the statistic
+    (``"mean"`` or ``"median"``) whose value over the frames is ``summarise_positions``'s."""
+    out = {f"proj_{k}": (np.asarray(r.proj_2d) < k, "mean") for k in (5, 10, 15, 20)}
+    out.update({f"add_{k}": (np.asarray(r.add) < k / 100 * diameter, "mean")
+                for k in (10, 15, 25)})  # fmt: skip
+    out["median_position_error_m"] = (np.asarray(r.position_error, np.float64), "median")
+    out["mean_iou"] = (np.asarray(r.iou, np.float64), "mean")
+    return {k: (v.astype(np.float64), stat) for k, (v, stat) in out.items()}

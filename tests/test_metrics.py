@@ -2,6 +2,7 @@
 
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from jaxell.metrics import add, adds, position_error, proj_2d, rotation_error_deg
 
@@ -46,3 +47,53 @@ def test_add_adds_proj2d_known_answers():
     Rb = np.broadcast_to(R, (3, 3, 3))
     tb = np.broadcast_to(t, (3, 3))
     assert add(Rb, tb, Rb, tb, np.broadcast_to(pts, (3, 4, 3))).shape == (3,)
+
+
+# ----------------------------------------------------------------------------- intervals
+
+
+def test_bootstrap_interval_of_a_mean_matches_the_normal_theory():
+    from jaxell.metrics import bootstrap, interval
+
+    x = np.random.default_rng(0).normal(size=400)
+    rep = bootstrap(x)
+    iv = interval(rep, x.mean())
+    half = 1.96 * x.std() / np.sqrt(len(x))  # the textbook 95 % half-width
+    assert iv["lo"] < x.mean() < iv["hi"]
+    np.testing.assert_allclose(iv["hi"] - iv["lo"], 2 * half, rtol=0.1)
+    np.testing.assert_allclose(0.5 * (iv["hi"] + iv["lo"]), x.mean(), atol=0.1 * half)
+
+
+def test_bootstrap_resamples_seeds_and_frames_paired():
+    from jaxell.metrics import bootstrap, within_noise
+
+    # Constant per seed: only the seed stage varies the replicates, over the seeds' values.
+    per_seed = np.array([[0.0] * 5, [1.0] * 5, [2.0] * 5])
+    rep = bootstrap(per_seed, n=500)
+    assert set(np.unique(np.round(rep * 3)).tolist()) <= set(range(7))  # means of 3 draws
+    assert rep.min() >= 0.0 and rep.max() <= 2.0 and rep.std() > 0.2
+    # The same frames in every replicate for tables with the same frame count: a method and a
+    # copy of it shifted by 0.1 differ by exactly 0.1 in every replicate (a paired bootstrap),
+    # whatever their seed counts.
+    c = np.random.default_rng(1).normal(size=50)
+    a, b = np.repeat(c[None] - 0.1, 3, axis=0), c  # three identical seeds; one seed
+    diff = bootstrap(b) - bootstrap(a)
+    np.testing.assert_allclose(diff, 0.1, atol=1e-12)
+    assert not within_noise({"lo": 0.05, "hi": 0.2}) and within_noise({"lo": -0.1, "hi": 0.2})
+    med = bootstrap(np.arange(11.0), lambda x: np.median(x, axis=1), n=200)
+    assert med.min() >= 0 and med.max() <= 10 and np.all(med == np.round(med))
+    with pytest.raises(ValueError, match="values"):
+        bootstrap(np.zeros((2, 0)))
+
+
+def test_position_frames_reproduce_the_table():
+    from jaxell.metrics import PositionResult, position_frames, summarise_positions
+
+    rng = np.random.default_rng(2)
+    n = 37
+    r = PositionResult(rng.uniform(0, 0.2, n), rng.uniform(0, 25, n), rng.uniform(0, 0.05, n),
+                       rng.uniform(0.5, 1, n), np.ones(n, bool))  # fmt: skip
+    r.position_error[3] = np.inf
+    table = summarise_positions(r, 0.2)
+    for k, (v, stat) in position_frames(r, 0.2).items():
+        assert (np.median(v) if stat == "median" else np.mean(v)) == pytest.approx(table[k])

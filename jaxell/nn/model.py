@@ -132,7 +132,7 @@ PRESETS = {
     # The paper's network: VGG-19 on 256×256 crops. For a GPU.
     "paper": ModelConfig(depth=19, width=1.0, input_size=256, norm="batch"),
     # Chosen by measurement on the 2-core CPU (see jaxell.nn.train.TRAIN_PRESETS).
-    "cpu": ModelConfig(depth=11, width=0.25, input_size=64, norm="batch"),
+    "cpu": ModelConfig(depth=11, width=0.25, input_size=64, norm="batch", conv_norm="batch"),
 }
 
 

@@ -137,23 +137,25 @@ class TrainConfig:
 
 #: Training schedules. ``paper``: the reference's (VGG-19, 256 px, batch 16, Adam 5e-5 halved
 #: after 50 of 100 epochs), for a GPU. ``cpu``: chosen by measurement on this project's 2-core
-#: CPU (shared, load average ≈ 4 during the runs) with ``python -m jaxell.nn.train --preset cpu
-#: --toy 200`` (200 augmented training frames of the toy object, 60 validation frames):
-#: VGG-11 ×0.25 on 64-pixel crops at ~200 images/s; best validation mean IoU 0.915 (100 % of
-#: IoU > 0.8) at epoch 100, 122 s after the start (compilation included), 181 s for all 150
-#: epochs. Tried and rejected: 40 epochs at a constant-then-halved rate (0.869 in 73 s, still
-#: rising); 120 and 200 epochs with one halving (plateau at 0.89–0.907); width ×0.5 (4× the
-#: cost per image for the same curve: 0.896 after 263 s).
+#: CPU for the main job (issue 12; 5 synthetic LINEMOD objects, 200 training / 200 test views
+#: each, one network per object, mean over objects, test-time augmentation 9): VGG-11 ×0.25 on
+#: 64-pixel crops with batch-norm after every convolution (``PRESETS["cpu"]``), Adam 1e-3 on a
+#: cosine decay over 180 epochs: mean IoU 0.942, ADD-10 % 0.765, proj-5 px 0.968. Rows it beat
+#: (shared-backbone variant, same data): no conv batch-norm 0.875 / 0.463 at 60 epochs (with it
+#: 0.900 / 0.610); 120 epochs halved 0.917 / 0.629; 180 epochs halved 0.929 / 0.706; batch 32,
+#: 96-pixel crops (2.2× the time), the distance and Bhattacharyya losses, no rotation
+#: augmentation: within ±0.05 ADD-10 of their controls or worse. The commands are in
+#: docs/results.md. ~267 training images/s on one quiet core pair.
 TRAIN_PRESETS = {
     "paper": TrainConfig(
         model=PRESETS["paper"], epochs=100, batch_size=16, lr=5e-5, lr_halve_at=50, eval_every=1
     ),
     "cpu": TrainConfig(
         model=PRESETS["cpu"],
-        epochs=150,
+        epochs=180,
         batch_size=16,
         lr=1e-3,
-        lr_halve_at=(60, 100, 130),
+        lr_decay="cosine",
         eval_every=4,
         checkpoint_every=4,
     ),

@@ -183,15 +183,17 @@ def load_networks(folder, scene=None) -> dict:
     return nets
 
 
-def predict_views(views: Sequence[ObjectView], network, images=None) -> Ellipse:
+def predict_views(views: Sequence[ObjectView], network, images=None, tta: int = 1) -> Ellipse:
     """The ellipse ``network`` predicts from each view's box crop, image pixels ``(N,)``.
-    ``images``: the views' RGB images if already in memory (else read from disk)."""
+    ``images``: the views' RGB images if already in memory (else read from disk); ``tta``:
+    test-time views per box (``jaxell.nn.predict.predict_ellipses``)."""
     from jaxell.nn.predict import predict_ellipses
 
     if images is None:
         images = [read_rgb(v.image_path) for v in views]
     parts = [
-        predict_ellipses(im, v.box[None], network) for im, v in zip(images, views, strict=True)
+        predict_ellipses(im, v.box[None], network, tta=tta)
+        for im, v in zip(images, views, strict=True)
     ]
     return Ellipse(*(np.concatenate([np.asarray(getattr(p, k))[:, 0] for p in parts])
                      for k in ("center", "axes", "angle")))  # fmt: skip

@@ -12,25 +12,39 @@ def test_linemod_position_tiny_run_and_resume(tmp_path):
     out = tmp_path / "out"
     data = str(tmp_path / "data")
     argv = ["--objects", "duck", "--images", "24", "--epochs", "2", "--batch-size", "4",
-            "--noise-deg", "0", "--out", str(out), "--synthetic-root", data]  # fmt: skip
+            "--noise-deg", "0", "--out", str(out), "--synthetic-root", data, "--seeds", "2",
+            "--tta", "2"]  # fmt: skip
     res = linemod_position.main(argv)
     on_disk = json.loads((out / "results.json").read_text())
-    assert set(on_disk) >= {"objects", "mean", "seconds"}
-    assert set(on_disk["objects"]) == {"duck"}
+    assert set(on_disk) >= {"objects", "mean", "difference", "seconds", "seeds", "views"}
+    assert set(on_disk["objects"]) == {"duck"} and on_disk["seeds"] == 2
     for method in linemod_position.METHODS:
         m = on_disk["objects"]["duck"][method]
         assert set(m) == set(POSITION_METRICS)
         for k in POSITION_METRICS:
+            v = m[k]
+            assert v["lo"] <= v["mean"] <= v["hi"], (method, k, v)
             if k != "median_position_error_m":
-                assert 0.0 <= m[k] <= 1.0, (method, k, m[k])
+                assert 0.0 <= v["lo"] and v["hi"] <= 1.0, (method, k, v)
+        # One object: the mean over objects is that object.
+        assert on_disk["mean"][method] == m
     # Without orientation noise, P1E on the projected ellipsoid is exact: an independent check
-    # of the whole chain (reconstruction, labels, P1E, metrics).
+    # of the whole chain (reconstruction, labels, P1E, metrics) and of the intervals.
     oracle = on_disk["objects"]["duck"]["projected"]
-    assert oracle["median_position_error_m"] < 1e-4
-    assert oracle["proj_5"] == 1.0 and oracle["add_10"] == 1.0
-    assert oracle["mean_iou"] > 0.999
+    assert oracle["median_position_error_m"]["hi"] < 1e-4
+    assert oracle["proj_5"] == oracle["add_10"] == {"mean": 1.0, "lo": 1.0, "hi": 1.0}
+    assert oracle["mean_iou"]["lo"] > 0.999
     # The inscribed ellipse differs from the projected ellipsoid.
-    assert on_disk["objects"]["duck"]["inscribed"]["mean_iou"] < 0.99
+    assert on_disk["objects"]["duck"]["inscribed"]["mean_iou"]["hi"] < 0.99
+    # Two seeds of per-frame predictions were kept; the difference is predicted − inscribed.
+    entry = json.loads((out / "objects" / "duck.json").read_text())
+    assert len(entry["frames"]["predicted"]) == 2 and len(entry["frames"]["inscribed"]) == 1
+    d = on_disk["difference"]["duck"]["mean_iou"]
+    m_iou = on_disk["objects"]["duck"]["predicted"]["mean_iou"]["mean"]
+    want = m_iou - on_disk["objects"]["duck"]["inscribed"]["mean_iou"]["mean"]
+    assert abs(d["mean"] - want) < 1e-12 and d["lo"] <= d["mean"] <= d["hi"]
+    report = (out / "report.md").read_text()
+    assert "**duck**" in report and ("tie (within noise)" in report or "better" in report)
     for name in ("report.md", "position_error.png", "crops_duck.png"):
         assert (out / name).stat().st_size > 0
     # Resume: the finished object is reused, the results are the same.

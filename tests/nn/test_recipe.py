@@ -8,15 +8,17 @@ from jaxell.nn.train import TRAIN_PRESETS, training_config, validation_split
 
 
 def test_training_config_moves_the_lr_halvings_in_proportion():
-    cpu = TRAIN_PRESETS["cpu"]
-    assert cpu.epochs == 150 and cpu.lr_halve_at == (60, 100, 130)
+    cpu, paper = TRAIN_PRESETS["cpu"], TRAIN_PRESETS["paper"]
+    assert cpu.lr_decay == "cosine" and cpu.lr_halve_at is None
     assert training_config("cpu") == cpu
     c = training_config("cpu", epochs=60, seed=3, batch_size=8)
-    assert c.lr_halve_at == (24, 40, 52) and c.epochs == 60 and c.seed == 3 and c.batch_size == 8
+    assert c.lr_halve_at is None and c.epochs == 60 and c.seed == 3 and c.batch_size == 8
+    assert paper.epochs == 100 and paper.lr_halve_at == 50
+    assert training_config("paper", epochs=10).lr_halve_at == (5,)
+    assert training_config("paper", epochs=1).lr_halve_at == (1,)
     # Rounded, at least 1, repeats merged; periods capped at the epochs.
     c = training_config("cpu", epochs=2)
-    assert c.lr_halve_at == (1, 2) and c.eval_every == 2 and c.checkpoint_every == 2
-    assert training_config("paper", epochs=10).lr_halve_at == (5,)
+    assert c.eval_every == 2 and c.checkpoint_every == 2
     m = training_config("cpu", model={"head": "multibin"}, masking="mask")
     assert m.model.head == "multibin" and m.masking == "mask" and m.model.depth == cpu.model.depth
     for kwargs, name in (({"preset": "gpu"}, "preset"), ({"epochs": 0}, "epochs"),
