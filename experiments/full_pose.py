@@ -7,16 +7,15 @@ inscribed ellipses inside the same RANSAC.
         --detections dets.json                              # 7-Scenes (train / test splits)
 
 **Data (default).** One synthetic ``room`` scene (``jaxell.data.synth``, seed ``--seed``):
-8–12 objects, categories repeating (three chairs), cameras on a loop of ``ROOM_LOOP`` = 120
-views at 3.65–4.85 m from the scene centre, the loop repeating with fresh jitter; ``--images``
-= 360 views are three loops. The generator has no separate trajectories, so the split is by
-loop and by distance: the last loop (the last ``min(120, images // 2)`` views) is the test
-trajectory, the loops before it (two, like the paper's three training trajectories) the
-training ones, of which only the *nearer* half is used (horizontal distance to the cameras'
-centroid ≤ its median; 120 views). Test frames are reported as ``near`` (≤ that median) and
-``far`` (farther than every training view; default scene: training views at 3.06–3.92 m, test
-views at 3.03–4.77 m, as the report prints). The room's walls bound the distance: the paper's
-test 3 went to 8 m, this one to < 5 m.
+8–12 objects, categories repeating (three chairs), cameras on distinct trajectories of
+``ROOM_LOOP`` = 120 views each (``jaxell.data.synth.scenes.room_trajectory``): each its own
+closed curve around the table, the near ones 3.6–4.9 m from the scene centre, every fifth a
+far one (5.6–6.9 m). ``--images`` = 600 views are five trajectories: as in 7-Scenes, three
+near trajectories train, a fourth near one is the **in-distribution** test (it covers the same
+band of space as the training ones without repeating their views), and the far fifth is the
+**far** test (the paper's virtual-scene test 3: farther than every training view). With fewer
+than two trajectories (small test runs), the first trajectory's first half trains and its
+second half tests.
 
 **Scene model.** One ellipsoid per object instance, reconstructed (``build_scene_model``) from
 the ellipses inscribed in its visible boxes in ``--recon-views`` = 3 training views
@@ -26,11 +25,11 @@ views if there are too few).
 
 **Networks.** One regressor per instance (the paper's choice; each of the three chairs has its
 own), trained on its training crops (visible ≥ 50 %) labelled by projecting its ellipsoid,
-preset ``--preset`` (``jaxell.pipeline.train_networks``); the default ``cpu`` preset's 150
-epochs are reduced to ``--epochs`` = 40 (its learning-rate halvings moved in proportion,
-``jaxell.nn.train.training_config``) so that the 8 networks of the default scene
-train in a few minutes on the 2-core CPU: the whole default run, rendering included, took
-375 s on the shared CPU (``docs/results/full_pose.md``).
+preset ``--preset`` (``jaxell.pipeline.train_networks``); the default ``cpu`` preset's 180
+epochs are reduced to ``--epochs`` = 40 (its cosine decay over those,
+``jaxell.nn.train.training_config``) so that the networks of the default scene train in a few
+minutes on the 2-core CPU. ``--seeds N`` trains N sets of networks (training seeds
+``seed … seed+N−1``); predictions average ``--tta`` test-time views.
 
 **Detections.** Simulated per test frame (seeded by frame) from the true visible boxes of the
 instances ≥ ``--min-visib`` visible: each box corner coordinate moves by N(0, ``--jitter``²) px,
@@ -45,9 +44,11 @@ minimal sets; no refinement, as in the paper, unless ``--refine``): frames with 
 in one ``localize_batch`` call (run twice, the second timed: compilation excluded), the others
 with ``localize`` (P2E for two detections). (a) With the ellipses predicted by every candidate
 instance's network from the detection's crop, (b) with the ellipses inscribed in the boxes.
-Reported: median position / orientation errors, the fraction valid (< 20 cm and < 20°; a frame
-without a pose counts as invalid and as an infinite error), per group, ms per frame
-(prediction and localisation separately), training time.
+Reported per group: median position / orientation errors and the fraction valid (< 20 cm and
+< 20°; a frame without a pose counts as invalid and as an infinite error), each with a 95 %
+bootstrap interval over training seeds × test frames (``jaxell.metrics.bootstrap``), the paired
+difference predicted − inscribed (a tie when its interval holds 0), ms per frame (prediction
+and localisation separately), training time.
 Writes ``results.json``, ``report.md``, ``frame_errors.png``, ``scene_model.json`` and
 ``detections.json`` to ``--out``; resumable (finished networks and localisations are reused).
 """
@@ -67,8 +68,9 @@ import numpy as np
 from jaxell.io import write_json_atomic, write_text_atomic
 
 DEFAULT_DATA = Path("data/synth_room")
-DEFAULT_IMAGES = 360
+DEFAULT_IMAGES = 600  # five trajectories: three train, one in-distribution test, one far test
 DEFAULT_EPOCHS = 40
+DEFAULT_TTA = 9
 VALID_M, VALID_DEG = 0.20, 20.0
 METHODS = ("predicted", "inscribed")
 
@@ -97,14 +99,17 @@ def _parser():
     p.add_argument("--refine", action="store_true", help="refine the best pose (not in paper)")
     p.add_argument("--max-test", type=int, help="use at most this many test frames")
     p.add_argument("--out", type=Path, default=Path("results/full_pose"))
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="scene, detections, first training seed")
+    p.add_argument("--seeds", type=int, default=1, help="sets of networks (training seeds)")
+    p.add_argument("--tta", type=int, default=DEFAULT_TTA, help="test-time views per box")
     return p
 
 
 def _check(args, p):
     bounds = (("images", 8, None), ("recon_views", 3, None), ("epochs", 1, None),
               ("batch_size", 1, None), ("jitter", 0, None), ("miss", 0, 1), ("fp", 0, None),
-              ("min_visib", 0, 1), ("budget", 1, None), ("max_test", 1, None))  # fmt: skip
+              ("min_visib", 0, 1), ("budget", 1, None), ("max_test", 1, None),
+              ("seeds", 1, None), ("tta", 1, None))  # fmt: skip
     for name, lo, hi in bounds:
         v = getattr(args, name)
         if v is not None and not (v >= lo and (hi is None or v <= hi)):
@@ -139,24 +144,40 @@ class Setup:
     info: dict
 
 
+def _room_split(im_ids) -> tuple[list[str], dict]:
+    """Each view's role: ``"train"``, ``"in_distribution"`` or ``"far"`` (module docstring),
+    and the trajectories of each role."""
+    from jaxell.data.synth.scenes import room_trajectory
+
+    traj = [room_trajectory(i) for i in im_ids]
+    near = sorted({k for k, kind in traj if kind == "near"})
+    if len({k for k, _ in traj}) < 2:
+        half = len(im_ids) // 2
+        roles = ["train" if n < half else "in_distribution" for n in range(len(im_ids))]
+        return roles, {"train": [0], "in_distribution": [0], "far": []}
+    test_near = near[-1] if len(near) > 1 else None
+    roles = [
+        "far" if kind == "far" else "in_distribution" if k == test_near else "train"
+        for k, kind in traj
+    ]
+    ks = lambda role: sorted({k for (k, _), r in zip(traj, roles, strict=True) if r == role})
+    return roles, {r: ks(r) for r in ("train", "in_distribution", "far")}
+
+
 def _room_setup(args) -> Setup:
     from jaxell.data import BopDataset, frame_views
     from jaxell.data.synth import generate
     from jaxell.data.synth.objects import by_id
-    from jaxell.data.synth.scenes import ROOM_LOOP
     from jaxell.pipeline import scene_from_views
 
     generate("room", args.room, images=args.images, seed=args.seed, scale=args.scale)
     frames = sorted(BopDataset(args.room, "test", scenes=[1]), key=lambda f: f.im_id)
     frames = [f for f in frames if f.im_id < args.images]
-    # The last loop is the test trajectory, the loops before it the training trajectories.
-    n_traj = len(frames) - min(ROOM_LOOP, len(frames) // 2)
+    roles, trajectories = _room_split([f.im_id for f in frames])
+    train_frames = [f for f, r in zip(frames, roles, strict=True) if r == "train"]
+    test = [(f, r) for f, r in zip(frames, roles, strict=True) if r != "train"]
     centres = np.stack([-f.R_w2c.T @ f.t_w2c for f in frames])
     dist = np.linalg.norm(centres[:, :2] - centres[:, :2].mean(0), axis=1)
-    threshold = float(np.median(dist[:n_traj]))
-    train_frames = [
-        f for f, d in zip(frames[:n_traj], dist[:n_traj], strict=True) if d <= threshold
-    ]
     ids = sorted({o.gt_index for f in frames for o in f.objects})
     if args.objects is not None:
         unknown = set(args.objects) - set(ids)
@@ -175,20 +196,22 @@ def _room_setup(args) -> Setup:
             f"objects {skipped}: visible in too few training views for {args.recon_views} "
             "annotations (use more --images or drop them with --objects)"
         )
-    test = frames[n_traj:]
+    role_of = np.array(roles)
+
+    def span(role):
+        d = dist[role_of == role]
+        return [float(d.min()), float(d.max())] if len(d) else None
+
     info = {
         "data": f"synthetic room ({args.room}, seed {args.seed}, {len(frames)} views)",
         "train_views": len(train_frames),
-        "distance_threshold_m": threshold,
-        "train_distance_m": [float(dist[:n_traj].min()), threshold],
-        "test_distance_m": [float(dist[n_traj:].min()), float(dist[n_traj:].max())]
-        if len(frames) > n_traj
-        else None,
+        "trajectories": trajectories,
+        "distance_m": {r: span(r) for r in ("train", "in_distribution", "far")},
     }
     return Setup(
-        scene, train, [f.calibrated() for f in test],
-        [[v for v in frame_views(f, args.min_visib) if v.object_id in train] for f in test],
-        ["far" if d > threshold else "near" for d in dist[n_traj:]], info,
+        scene, train, [f.calibrated() for f, _ in test],
+        [[v for v in frame_views(f, args.min_visib) if v.object_id in train] for f, _ in test],
+        [r for _, r in test], info,
     )  # fmt: skip
 
 
@@ -255,7 +278,7 @@ def localize_method(setup: Setup, dets, nets, args, method: str) -> tuple[list[d
     for c, d in tqdm(list(zip(setup.test, dets, strict=True)), desc=method, unit="frame"):
         t0 = time.perf_counter()
         if method == "predicted" and len(d):
-            d = with_predicted_ellipses(read_rgb(c.path), d, setup.scene, nets)
+            d = with_predicted_ellipses(read_rgb(c.path), d, setup.scene, nets, args.tta)
         predict_ms.append(1000 * (time.perf_counter() - t0))
         inputs.append(d)
     config = LocalizeConfig(budget=args.budget, seed=args.seed, refine=args.refine)
@@ -276,45 +299,129 @@ def localize_method(setup: Setup, dets, nets, args, method: str) -> tuple[list[d
     return rows, timing
 
 
-def summarise(rows: list[dict]) -> dict:
-    """Medians (a failed frame counts as an infinite error), fraction valid, timings."""
-    from jaxell.metrics import summarise_poses
+#: The per-frame values behind each headline metric, and their statistic over frames.
+_HEADLINE = (
+    ("valid_20cm_20deg", "valid", "mean"),
+    ("median_position_error_m", "position_error_m", "median"),
+    ("median_rotation_error_deg", "rotation_error_deg", "median"),
+)
+_STATS = {"mean": lambda x: np.mean(x, axis=1), "median": lambda x: np.median(x, axis=1)}
 
+
+def _frame_table(runs: list[list[dict]], key: str) -> np.ndarray:
+    """``(seeds, frames)`` of one per-frame value (a failed frame: infinite error)."""
+    conv = (lambda r: float(r["valid"])) if key == "valid" else (
+        lambda r: np.inf if r[key] is None else r[key])  # fmt: skip
+    return np.array([[conv(r) for r in rows] for rows in runs], np.float64)
+
+
+def _replicates(runs: list[list[dict]]) -> tuple[dict, dict]:
+    """Estimates and bootstrap replicates of the headline metrics over seeds × frames (the
+    bootstrap's frame draws depend only on the frame count: methods on the same frames are
+    paired)."""
+    from jaxell.metrics import bootstrap
+
+    est, rep = {}, {}
+    for name, key, stat in _HEADLINE:
+        table = _frame_table(runs, key)
+        est[name] = float(_STATS[stat](table.reshape(1, -1))[0])
+        rep[name] = bootstrap(table, _STATS[stat])
+    return est, rep
+
+
+def summarise(runs: list[list[dict]]) -> dict:
+    """One method on one group of frames, ``runs``: the frames' rows of each training seed.
+    Headline metrics (valid fraction, median errors; a failed frame counts as an infinite
+    error) as ``{"mean", "lo", "hi"}`` (``mean``: the value over all seeds' frames; a median
+    that is infinite, over half the frames failed, is None), fraction localised, timings."""
+    from jaxell.metrics import interval
+
+    rows = [r for rs in runs for r in rs]
     if not rows:
         return {"frames": 0}
-    inf = lambda v: np.inf if v is None else v
-    s = summarise_poses([inf(r["position_error_m"]) for r in rows],
-                        [inf(r["rotation_error_deg"]) for r in rows])  # fmt: skip
-    med = lambda x: x if np.isfinite(x) else None
-    return {
-        "frames": len(rows),
-        "localized": float(np.mean([r["ok"] for r in rows])),
-        "median_position_error_m": med(s["median_position_error_m"]),
-        "median_rotation_error_deg": med(s["median_rotation_error_deg"]),
-        "valid_20cm_20deg": float(np.mean([r["valid"] for r in rows])),
+    est, rep = _replicates(runs)
+    fin = lambda v: float(v) if np.isfinite(v) else None
+    out = {"frames": len(runs[0]), "seeds": len(runs),
+           "localized": float(np.mean([r["ok"] for r in rows]))}  # fmt: skip
+    for name, _, _ in _HEADLINE:
+        out[name] = {k: fin(v) for k, v in interval(rep[name], est[name]).items()}
+    out.update({
         # Batched frames share one timed call (compiled before); single frames include
         # their compilation, which the median mostly excludes.
         "localize_ms_median": float(np.median([r["localize_ms"] for r in rows])),
         "localize_ms_mean": float(np.mean([r["localize_ms"] for r in rows])),
         "predict_ms_median": float(np.median([r["predict_ms"] for r in rows])),
-    }
+    })  # fmt: skip
+    return out
+
+
+def difference(runs_a: list[list[dict]], runs_b: list[list[dict]]) -> dict:
+    """Paired difference a − b of the headline metrics on the same frames, ``{"mean", "lo",
+    "hi"}`` each (None where a median is infinite), and the ratio of the median position
+    errors (a / b, None if either is infinite)."""
+    from jaxell.metrics import interval
+
+    ea, ra = _replicates(runs_a)
+    eb, rb = _replicates(runs_b)
+    out = {}
+    for name, _, _ in _HEADLINE:
+        d, est = ra[name] - rb[name], ea[name] - eb[name]
+        # A replicate where both medians are infinite has no difference: no interval then.
+        out[name] = interval(d, est) if np.all(np.isfinite(d)) and np.isfinite(est) else None
+    pa, pb = ea["median_position_error_m"], eb["median_position_error_m"]
+    out["position_error_ratio"] = (
+        float(pa / pb) if np.isfinite(pa) and np.isfinite(pb) and pb > 0 else None
+    )
+    return out
+
+
+def _words(diff: dict) -> str:
+    from jaxell.metrics import within_noise
+
+    parts = []
+    compared = (
+        ("valid_20cm_20deg", "valid", True),
+        ("median_position_error_m", "median position error", False),
+    )
+    for name, label, higher in compared:
+        d = diff[name]
+        if d is None:
+            parts.append(f"{label}: no interval (a median is infinite)")
+            continue
+        if within_noise(d):
+            verdict = "tie (within noise)"
+        else:
+            verdict = "predicted better" if (d["mean"] > 0) == higher else "inscribed better"
+        parts.append(f"{label} {d['mean']:+.3f} [{d['lo']:+.3f}, {d['hi']:+.3f}]: {verdict}")
+    r = diff["position_error_ratio"]
+    if r is not None:
+        parts.append(f"median position error ratio predicted / inscribed {r:.2f}")
+    return "; ".join(parts)
 
 
 def _distances(info: dict) -> list[str]:
-    if "distance_threshold_m" not in info:
+    if "distance_m" not in info:
         return []
-    a, b = info["train_distance_m"]
-    test = info.get("test_distance_m") or [float("nan")] * 2
+    d, t = info["distance_m"], info["trajectories"]
+    part = lambda r: (f"{r.replace('_', '-')} trajectories {t[r]} at {d[r][0]:.2f}–{d[r][1]:.2f} m"
+                      if d.get(r) else None)  # fmt: skip
+    said = [p for p in map(part, ("train", "in_distribution", "far")) if p]
     return [
-        f"Split: {info['train_views']} training views at {a:.2f}–{b:.2f} m, test views at "
-        f"{test[0]:.2f}–{test[1]:.2f} m (horizontal distance to the cameras' centroid; "
-        f"far: > {info['distance_threshold_m']:.2f} m, beyond every training view).",
+        "Split: " + "; ".join(said) + " (horizontal distance to the cameras' centroid).",
         "",
     ]
 
 
 def _fmt(v, spec):
     return "—" if v is None else format(v, spec)
+
+
+def _iv(v, spec):
+    if v is None or v.get("mean") is None:
+        return "—"
+    lo, hi = (_fmt(v[k], spec) if v[k] is not None and np.isfinite(v[k]) else "∞"
+              for k in ("lo", "hi"))  # fmt: skip
+    return f"{format(v['mean'], spec)} [{lo}, {hi}]"
 
 
 def _table(summary: dict) -> list[str]:
@@ -329,9 +436,9 @@ def _table(summary: dict) -> list[str]:
                 continue
             lines.append(
                 f"| {group} | {m} | {s['frames']} | {s['localized']:.2f} "
-                f"| {_fmt(s['median_position_error_m'], '.3f')} "
-                f"| {_fmt(s['median_rotation_error_deg'], '.2f')} "
-                f"| {s['valid_20cm_20deg']:.2f} | {s['localize_ms_median']:.1f} "
+                f"| {_iv(s['median_position_error_m'], '.3f')} "
+                f"| {_iv(s['median_rotation_error_deg'], '.2f')} "
+                f"| {_iv(s['valid_20cm_20deg'], '.2f')} | {s['localize_ms_median']:.1f} "
                 f"| {s['predict_ms_median']:.1f} |"
             )
     return lines
@@ -359,39 +466,55 @@ def main(argv=None) -> dict:
     dets, source = _detections(setup, args)
     t_train = time.perf_counter()
     epochs = args.epochs or (DEFAULT_EPOCHS if args.preset == "cpu" else None)
-    cfg = training_config(args.preset, epochs=epochs, batch_size=args.batch_size, seed=args.seed)
-    try:
-        nets, records = train_networks(setup.scene, setup.train, cfg, out / "runs", seed=args.seed)
-    except ValueError as e:
-        raise SystemExit(f"{e} (or drop the object with --objects)") from None
+    seeds = [args.seed + k for k in range(args.seeds)]
+    nets, records = {}, {}
+    for k, seed in enumerate(seeds):
+        cfg = training_config(args.preset, epochs=epochs, batch_size=args.batch_size, seed=seed)
+        try:
+            nets[seed], records[seed] = train_networks(
+                setup.scene, setup.train, cfg, out / ("runs" if k == 0 else f"runs-seed{seed}"),
+                seed=args.seed,
+            )  # fmt: skip
+        except ValueError as e:
+            raise SystemExit(f"{e} (or drop the object with --objects)") from None
     t_train = time.perf_counter() - t_train
-    per_method, timings = {}, {}
     key = {
         "detections": detections_json([(c.name, d) for c, d in zip(setup.test, dets, strict=True)]),
         "budget": args.budget,
         "refine": args.refine,
+        "tta": args.tta,
     }
+    # Rows per method and training seed (the inscribed ellipses need no network: one run).
+    per_method, timings = {m: [] for m in METHODS}, {}
     for method in METHODS:
-        cache = out / f"localization_{method}.json"
-        if cache.is_file():
-            got = json.loads(cache.read_text())
-            if got.get("key") == key:
-                per_method[method], timings[method] = got["frames"], got["timing"]
-                continue
-        per_method[method], timings[method] = localize_method(setup, dets, nets, args, method)
-        write_json_atomic(
-            cache, {"key": key, "frames": per_method[method], "timing": timings[method]}
-        )
+        for k, seed in enumerate(seeds if method == "predicted" else seeds[:1]):
+            cache = out / (f"localization_{method}.json" if k == 0
+                           else f"localization_{method}-seed{seed}.json")  # fmt: skip
+            if cache.is_file():
+                got = json.loads(cache.read_text())
+                if got.get("key") == key:
+                    per_method[method].append(got["frames"])
+                    timings.setdefault(method, got["timing"])
+                    continue
+            rows, timing = localize_method(setup, dets, nets[seed], args, method)
+            write_json_atomic(cache, {"key": key, "frames": rows, "timing": timing})
+            per_method[method].append(rows)
+            timings.setdefault(method, timing)
     groups = sorted(set(setup.groups))
-    summary = {"all": {m: summarise(r) for m, r in per_method.items()}}
-    if len(groups) > 1:
-        for g in groups:
-            summary[g] = {
-                m: summarise([x for x in r if x["group"] == g]) for m, r in per_method.items()
-            }
+    select = lambda runs, g: [[x for x in rows if g is None or x["group"] == g] for rows in runs]
+    summary, differences = {}, {}
+    for g in [None, *groups] if len(groups) > 1 else [None]:
+        name = "all" if g is None else g
+        summary[name] = {m: summarise(select(r, g)) for m, r in per_method.items()}
+        if select(per_method["inscribed"], g)[0]:
+            differences[name] = difference(
+                select(per_method["predicted"], g), select(per_method["inscribed"], g)
+            )
+    records = records[seeds[0]]
     title = f"{setup.info['data']}; detections {source}"
     frame_error_plot(
-        per_method, out / "frame_errors.png", textwrap.fill(title, 110), (VALID_M, VALID_DEG),
+        {m: r[0] for m, r in per_method.items()}, out / "frame_errors.png",
+        textwrap.fill(title, 110), (VALID_M, VALID_DEG),
         shaded=[g == "far" for g in setup.groups],
     )  # fmt: skip
     seconds = time.perf_counter() - t0
@@ -402,6 +525,9 @@ def main(argv=None) -> dict:
         "networks": records,
         "detections": source,
         "summary": summary,
+        "difference": differences,
+        "seeds": args.seeds,
+        "tta": args.tta,
         "localize_timing": timings,
         "train_seconds_total": train_s,
         "train_seconds_this_run": t_train,
@@ -418,7 +544,15 @@ def main(argv=None) -> dict:
         f"{len(setup.test)} test frames; detections {source}; preset `{args.preset}`, "
         f"{results['epochs']} epochs; {seconds / 60:.1f} min.",
         "",
+        f"Every interval: 95 % bootstrap over "
+        f"{'training seeds × ' if args.seeds > 1 else ''}test frames"
+        f"{'' if args.seeds > 1 else ' (one training seed)'}.",
+        "",
         *_table(summary),
+        "",
+        "Predicted − inscribed (paired; a tie when the interval holds 0):",
+        "",
+        *(f"- **{g}**: {_words(d)}." for g, d in differences.items()),
         "",
         *_distances(setup.info),
         f"Training: {len(records)} networks, {train_s:.0f} s in all "

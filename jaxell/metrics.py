@@ -191,10 +191,16 @@ def bootstrap(values, statistic=None, n: int = BOOTSTRAP_REPLICATES, seed: int =
 
 def interval(replicates, estimate: float, level: float = 0.95) -> dict[str, float]:
     """``{"mean", "lo", "hi"}``: ``estimate`` and the percentile interval of its
-    ``replicates (n,)`` at ``level``."""
+    ``replicates (n,)`` at ``level``, as order statistics (so that infinite replicates, a
+    median over frames that mostly failed, give an infinite bound rather than NaN)."""
     if not 0.0 < level < 1.0:
         raise ValueError(f"level must be in (0, 1), got {level}")
-    lo, hi = np.percentile(np.asarray(replicates, np.float64), [50 * (1 - level), 50 * (1 + level)])
+    r = np.sort(np.asarray(replicates, np.float64).reshape(-1))
+    if not len(r) or np.isnan(r).any():
+        raise ValueError(f"replicates must be non-empty and not NaN, got {len(r)} values")
+    n = len(r)
+    lo = r[int(np.floor(n * (1 - level) / 2))]
+    hi = r[max(int(np.ceil(n * (1 + level) / 2)) - 1, 0)]
     return {"mean": float(estimate), "lo": float(lo), "hi": float(hi)}
 
 

@@ -20,10 +20,13 @@ from jaxell.geometry import Ellipse, ellipse_from_box
 __all__ = ["predicted_ellipses", "with_predicted_ellipses", "candidate_column"]
 
 
-def predicted_ellipses(image: np.ndarray, detections: Detections, scene, networks: Mapping):
+def predicted_ellipses(
+    image: np.ndarray, detections: Detections, scene, networks: Mapping, tta: int = 1
+):
     """``Ellipse (D, M)``, image pixels: detection ``d`` through the network of each candidate
     instance of its category (``networks``: ``{object_id: Network}``; ``scene``: a
-    ``SceneModel``; ``image``: ``(H, W, 3)`` uint8 RGB)."""
+    ``SceneModel``; ``image``: ``(H, W, 3)`` uint8 RGB; ``tta``: test-time views per box,
+    ``jaxell.nn.predict.predict_ellipses``)."""
     from jaxell.nn.predict import predict_ellipses
 
     index, valid = scene.candidates(detections.categories)
@@ -39,7 +42,7 @@ def predicted_ellipses(image: np.ndarray, detections: Detections, scene, network
         cols = [(h, networks[int(o)]) for h, o in enumerate(cand) if int(o) in networks]
         if not cols or D == 0:
             continue
-        e = predict_ellipses(image, detections.boxes[rows], [n for _, n in cols])
+        e = predict_ellipses(image, detections.boxes[rows], [n for _, n in cols], tta=tta)
         for j, (h, _) in enumerate(cols):
             center[rows, h] = e.center[:, j]
             axes[rows, h] = e.axes[:, j]
@@ -48,7 +51,7 @@ def predicted_ellipses(image: np.ndarray, detections: Detections, scene, network
 
 
 def with_predicted_ellipses(
-    image: np.ndarray, detections: Detections, scene, networks: Mapping
+    image: np.ndarray, detections: Detections, scene, networks: Mapping, tta: int = 1
 ) -> Detections:
     """``detections`` with ``ellipses = predicted_ellipses(...)`` (unchanged if empty)."""
     if not len(detections):
@@ -57,7 +60,7 @@ def with_predicted_ellipses(
         detections.boxes,
         detections.categories,
         detections.scores,
-        predicted_ellipses(image, detections, scene, networks),
+        predicted_ellipses(image, detections, scene, networks, tta),
     )
 
 

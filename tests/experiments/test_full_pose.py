@@ -13,7 +13,7 @@ def run(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("full_pose")
     argv = [
         "--room", str(tmp / "room"), "--images", "16", "--scale", "0.5",
-        "--objects", "0", "2", "7", "--epochs", "1", "--batch-size", "2",
+        "--objects", "1", "2", "6", "--epochs", "1", "--batch-size", "2",
         "--jitter", "0", "--miss", "0", "--fp", "0", "--budget", "64", "--max-test", "4",
         "--out", str(tmp / "out"),
     ]  # fmt: skip
@@ -30,7 +30,13 @@ def test_files_and_schema(run):
     for method in full_pose.METHODS:
         s = res["summary"]["all"][method]
         assert s["frames"] == 4
-        assert 0.0 <= s["valid_20cm_20deg"] <= s["localized"] <= 1.0
+        v = s["valid_20cm_20deg"]
+        assert 0.0 <= v["lo"] <= v["mean"] <= v["hi"] <= 1.0 and v["mean"] <= s["localized"]
+    # The paired difference is the difference of the two methods' values.
+    d = res["difference"]["all"]["valid_20cm_20deg"]
+    want = (res["summary"]["all"]["predicted"]["valid_20cm_20deg"]["mean"]
+            - res["summary"]["all"]["inscribed"]["valid_20cm_20deg"]["mean"])  # fmt: skip
+    assert abs(d["mean"] - want) < 1e-12 and d["lo"] <= d["mean"] <= d["hi"]
     assert res["objects"] == 3 and len(res["networks"]) == 3
 
 
@@ -49,7 +55,7 @@ def test_noiseless_detections_are_the_true_boxes(run):
         want = sorted(
             [x - 0.5, y - 0.5, x + w + 0.5, y + h + 0.5]
             for k, (e, g) in enumerate(zip(info[im], gt[im], strict=True))
-            if k in (0, 2, 7) and e["visib_fract"] >= 0.3
+            if k in (1, 2, 6) and e["visib_fract"] >= 0.3
             for x, y, w, h in [e["bbox_visib"]]
         )
         got = sorted(d["bbox"] for d in item["detections"])
@@ -58,7 +64,7 @@ def test_noiseless_detections_are_the_true_boxes(run):
         assert cats == sorted(
             g["obj_id"]
             for k, (e, g) in enumerate(zip(info[im], gt[im], strict=True))
-            if k in (0, 2, 7) and e["visib_fract"] >= 0.3
+            if k in (1, 2, 6) and e["visib_fract"] >= 0.3
         )
 
 
@@ -88,3 +94,18 @@ def test_bad_arguments_name_the_flag(capsys):
     with pytest.raises(SystemExit):
         full_pose.main(["--data", "somewhere"])
     assert "--scene-model" in capsys.readouterr().err
+
+
+def test_room_split_by_trajectory():
+    """Three near trajectories train, the fourth near one is the in-distribution test, the far
+    one (every fifth) the far test; one trajectory alone is split in halves."""
+    from jaxell.data.synth.scenes import ROOM_LOOP, room_trajectory
+
+    ids = list(range(5 * ROOM_LOOP))
+    roles, traj = full_pose._room_split(ids)
+    assert traj == {"train": [0, 1, 2], "in_distribution": [3], "far": [4]}
+    for i, r in zip(ids, roles, strict=True):
+        k, kind = room_trajectory(i)
+        assert r == ("far" if kind == "far" else "in_distribution" if k == 3 else "train")
+    roles, traj = full_pose._room_split(list(range(10)))
+    assert roles == ["train"] * 5 + ["in_distribution"] * 5 and traj["far"] == []
