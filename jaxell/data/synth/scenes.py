@@ -337,7 +337,11 @@ def room_trajectory(i: int) -> tuple[int, str]:
 
 def _trajectory_shape(k: int) -> dict:
     """The curve of trajectory ``k``: fixed per index (not per room), so that every room has the
-    same set of distinct trajectories."""
+    same set of distinct trajectories. Trajectory 0 is the loop of the earlier, single-loop
+    room (``r = 4.25 + 0.6 sin 3a``, ``h = 1.5 + 0.3 sin 2a``): short datasets keep its views."""
+    if k == 0:
+        return {"phase": 0.0, "direction": 1.0, "r_freq": 3, "r_phase": 0.0, "h_freq": 2,
+                "h_phase": 0.0}  # fmt: skip
     g = np.random.default_rng([20261216, k])
     return {
         "phase": g.uniform(0, 2 * np.pi),
