@@ -218,3 +218,62 @@ def position_frames(r: PositionResult, diameter: float) -> dict[str, tuple[np.nd
     out["median_position_error_m"] = (np.asarray(r.position_error, np.float64), "median")
     out["mean_iou"] = (np.asarray(r.iou, np.float64), "mean")
     return {k: (v.astype(np.float64), stat) for k, (v, stat) in out.items()}
+
+
+#: The statistics over frames of the headline metrics, applied to each bootstrap replicate
+#: ``(n, S·N) → (n,)``.
+STATISTICS = {"mean": lambda x: np.mean(x, axis=1), "median": lambda x: np.median(x, axis=1)}
+
+
+def with_interval(values, statistic: str = "mean", seed: int = 0) -> tuple[dict, np.ndarray]:
+    """A headline metric of per-frame ``values (S, N)`` (``S`` training seeds × ``N`` test
+    frames; ``(N,)``: one seed): ``(interval, replicates)``, the ``statistic`` (``"mean"`` or
+    ``"median"``) over all ``S·N`` values with its 95 % bootstrap interval ``{"mean", "lo",
+    "hi"}`` (``"mean"`` holds the estimate, whatever the statistic), and its ``bootstrap``
+    replicates ``(n,)``. Two methods given the same ``seed`` and ``N`` are paired
+    (``paired_difference``)."""
+    if statistic not in STATISTICS:
+        raise ValueError(f"statistic must be one of {list(STATISTICS)}, got {statistic!r}")
+    v = np.asarray(values, np.float64)
+    f = STATISTICS[statistic]
+    rep = bootstrap(v, f, seed=seed)
+    return interval(rep, float(f(v.reshape(1, -1))[0])), rep
+
+
+def paired_difference(a: tuple[dict, np.ndarray], b: tuple[dict, np.ndarray]) -> dict | None:
+    """``a − b`` of two ``with_interval`` results on the same frames and bootstrap seed:
+    ``{"mean", "lo", "hi"}`` from the differences of their replicates; None where it has no
+    interval (an estimate or replicate not finite: two infinite medians)."""
+    (ia, ra), (ib, rb) = a, b
+    if len(ra) != len(rb):
+        raise ValueError(f"replicates differ in number: {len(ra)} and {len(rb)}")
+    with np.errstate(invalid="ignore"):
+        d, est = ra - rb, ia["mean"] - ib["mean"]
+    return interval(d, est) if np.all(np.isfinite(d)) and np.isfinite(est) else None
+
+
+def verdict(label: str, diff: dict | None, a: str, b: str, higher_is_better: bool = True) -> str:
+    """``diff`` (``a − b``, ``paired_difference``) in words: ``"<label> +0.100 [+0.050,
+    +0.150]: <a> better"``, ``"…: <b> better"`` or ``"…: tie (within noise)"`` when its
+    interval holds 0."""
+    if diff is None:
+        return f"{label}: no interval (a median is infinite)"
+    if within_noise(diff):
+        words = "tie (within noise)"
+    else:
+        words = f"{a} better" if (diff["mean"] > 0) == higher_is_better else f"{b} better"
+    return f"{label} {diff['mean']:+.3f} [{diff['lo']:+.3f}, {diff['hi']:+.3f}]: {words}"
+
+
+def interval_scope(seeds: int, frames: str = "test frames") -> str:
+    """What an interval is over, for a report: ``"training seeds × test frames"`` when
+    ``seeds > 1``, else ``"test frames (one training seed)"``."""
+    return f"training seeds × {frames}" if seeds > 1 else f"{frames} (one training seed)"
+
+
+def strict(d: dict | None) -> dict | None:
+    """An interval for strict JSON: an infinite or NaN value (a median over mostly failed
+    frames) becomes None."""
+    if d is None:
+        return None
+    return {k: (float(v) if np.isfinite(v) else None) for k, v in d.items()}

@@ -97,3 +97,39 @@ def test_position_frames_reproduce_the_table():
     table = summarise_positions(r, 0.2)
     for k, (v, stat) in position_frames(r, 0.2).items():
         assert (np.median(v) if stat == "median" else np.mean(v)) == pytest.approx(table[k])
+
+
+def test_paired_difference_matches_the_paired_normal_theory_and_words():
+    from jaxell.metrics import interval_scope, paired_difference, strict, verdict, with_interval
+
+    rng = np.random.default_rng(3)
+    c = rng.normal(size=300)
+    a, b = c + 0.3 + 0.2 * rng.normal(size=300), c  # paired: a shared per-frame part
+    ia, ib = with_interval(a), with_interval(b)
+    assert ia[0]["lo"] <= ia[0]["mean"] <= ia[0]["hi"]
+    assert ia[0]["mean"] == pytest.approx(a.mean())
+    d = paired_difference(ia, ib)
+    assert d["mean"] == pytest.approx(a.mean() - b.mean())
+    # Independent truth: the textbook paired interval, mean(a − b) ± 1.96 sd(a − b) / √N,
+    # far narrower than the unpaired one (the shared part cancels).
+    half = 1.96 * np.std(a - b) / np.sqrt(len(a))
+    np.testing.assert_allclose(d["hi"] - d["lo"], 2 * half, rtol=0.1)
+    assert verdict("x", d, "a", "b") == (
+        f"x {d['mean']:+.3f} [{d['lo']:+.3f}, {d['hi']:+.3f}]: a better"
+    )
+    assert verdict("x", d, "a", "b", higher_is_better=False).endswith(": b better")
+    tie = paired_difference(with_interval(c + 0.01 * rng.normal(size=300)), ib)
+    assert tie["lo"] <= 0 <= tie["hi"] and verdict("x", tie, "a", "b").endswith(
+        "tie (within noise)"
+    )
+    # Medians: over S seeds × N frames; two medians infinite in some replicate have no interval.
+    m, _ = with_interval(np.array([[1.0, 2, 3], [4, 5, 6]]), "median", seed=1)
+    assert m["mean"] == 3.5 and m["lo"] <= 3.5 <= m["hi"]
+    inf = np.array([np.inf, np.inf, 1.0])
+    assert paired_difference(with_interval(inf, "median"), with_interval(inf, "median")) is None
+    assert verdict("x", None, "a", "b") == "x: no interval (a median is infinite)"
+    assert strict({"mean": 1.0, "lo": 0.5, "hi": np.inf}) == {"mean": 1.0, "lo": 0.5, "hi": None}
+    assert interval_scope(1) == "test frames (one training seed)"
+    assert interval_scope(3, "test crops") == "training seeds × test crops"
+    with pytest.raises(ValueError, match="statistic"):
+        with_interval(c, "mode")
