@@ -7,6 +7,13 @@ in ``experiments.linemod_position``: a seeded 50/50 split, the ellipsoid from th
 well-spread training views, labels by projection, a sixth of the training images validating)
 and ``jaxell.pipeline.crop_ious`` (the exact IoU of the best checkpoint's ellipse on the
 unaugmented test crop with the projected ellipsoid).
+
+Seeds and intervals: ``--seeds N`` trains every configuration with the training seeds
+``seed … seed+N−1`` on the same split (the first seed's run and unit keep their names, the
+others get ``-seed<k>``); ``summarise`` gives each headline (mean IoU, fraction of IoU > 0.8)
+with a 95 % bootstrap interval over training seeds × test crops (``jaxell.metrics``), their
+mean over objects, and the paired differences the experiment compares (the same crops:
+``paired_difference``), which ``verdicts`` puts in words (a tie when the interval holds 0).
 """
 
 from __future__ import annotations
@@ -51,7 +58,10 @@ def add_arguments(p: argparse.ArgumentParser, default_out: str) -> None:
         "own with paper); the lr halvings are scaled to them",
     )
     p.add_argument("--out", type=Path, default=Path(default_out))
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="split and first training seed")
+    p.add_argument(
+        "--seeds", type=int, default=1, help="training runs per configuration (default 1)"
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -61,18 +71,27 @@ def check_arguments(p: argparse.ArgumentParser, args) -> None:
         p.error(f"--images must be >= 20, got {args.images}")
     if args.epochs is not None and args.epochs < 1:
         p.error(f"--epochs must be >= 1, got {args.epochs}")
+    if args.seeds < 1:
+        p.error(f"--seeds must be >= 1, got {args.seeds}")
     if args.data is not None and not (args.data / "models" / "models_info.json").is_file():
         p.error(f"--data {args.data}: no models/models_info.json (not a BOP dataset root)")
 
 
-def train_config(args, **over):
+def train_config(args, seed: int | None = None, **over):
     """The preset at the experiment's epochs (default ``DEFAULT_CPU_EPOCHS`` with ``cpu``) and
-    seed, then ``over`` (``model={...}`` replaces network fields)."""
+    training ``seed`` (default ``args.seed``), then ``over`` (``model={...}`` replaces network
+    fields)."""
     from jaxell.nn.train import TRAIN_PRESETS, training_config
 
     epochs = args.epochs or (DEFAULT_CPU_EPOCHS if args.preset == "cpu" else None)
     epochs = epochs or TRAIN_PRESETS[args.preset].epochs
-    return training_config(args.preset, epochs=epochs, seed=args.seed, **over)
+    seed = args.seed if seed is None else seed
+    return training_config(args.preset, epochs=epochs, seed=seed, **over)
+
+
+def training_seeds(args) -> list[int]:
+    """The training seeds ``seed … seed+N−1`` of ``--seed`` and ``--seeds N``."""
+    return [args.seed + k for k in range(args.seeds)]
 
 
 def dataset_root(args) -> tuple[Path, list[tuple[int, str]]]:
@@ -139,6 +158,76 @@ def run_unit(obj, cfg, run_dir: Path, cache: Path, progress: bool = True) -> dic
     return entry
 
 
+def run_seeds(data, over: dict, tag: str, out: Path, args) -> list[dict]:
+    """``run_unit`` of one configuration (``train_config`` overrides ``over``) for every
+    training seed: ``out/units/<tag>.json`` for the first seed (``<tag>-seed<k>.json`` for the
+    others, runs alike). ``data``: a callable giving the object's data, called only when a
+    unit must be trained."""
+    units = []
+    for k, seed in enumerate(training_seeds(args)):
+        name = tag if k == 0 else f"{tag}-seed{seed}"
+        cache = out / "units" / f"{name}.json"
+        obj = None if cache.is_file() else data()
+        cfg = train_config(args, seed, **over)
+        units.append(run_unit(obj, cfg, out / "runs" / name, cache, not args.no_progress))
+    return units
+
+
+#: The headline metrics of a unit's test crops, from their IoUs.
+HEADLINE = {"mean_iou": lambda iou: iou, "frac_iou_gt_0.8": lambda iou: iou > 0.8}
+_HEADLINE_LABELS = {"mean_iou": "mean IoU", "frac_iou_gt_0.8": "IoU > 0.8"}
+
+
+def summarise(units: dict, obj_ids: dict, compared: list[tuple[str, str]]) -> dict:
+    """Intervals of the headline metrics, from ``units[name][method]``: the units of one
+    object and method, one per training seed (same test crops).
+
+    **Returns:** ``{"objects": {name: {method: {metric: {"mean", "lo", "hi"}}}}, "mean":
+    {method: {metric: …}}, "difference": {name or "mean": {"a-b": {metric: …}}}}``: 95 %
+    bootstrap over training seeds × test crops (one bootstrap seed per object, its
+    ``obj_ids[name]``, so methods are paired); the mean over objects averages the objects'
+    replicates; ``difference`` holds ``a − b`` for each ``(a, b)`` of ``compared``.
+    """
+    from jaxell.metrics import interval, paired_difference, with_interval
+
+    got = {}
+    for n, per in units.items():
+        for m, us in per.items():
+            iou = np.array([u["test_iou"] for u in us], np.float64)
+            for k, f in HEADLINE.items():
+                got[n, m, k] = with_interval(f(iou).astype(np.float64), seed=obj_ids[n])
+    names = list(units)
+    methods = list(units[names[0]])
+    objects = {n: {m: {k: got[n, m, k][0] for k in HEADLINE} for m in methods} for n in names}
+
+    for m in methods:  # the mean over objects: the objects' replicates averaged
+        for k in HEADLINE:
+            est = float(np.mean([got[n, m, k][0]["mean"] for n in names]))
+            rep = np.mean([got[n, m, k][1] for n in names], axis=0)
+            got["mean", m, k] = interval(rep, est), rep
+    mean = {m: {k: got["mean", m, k][0] for k in HEADLINE} for m in methods}
+    diff = {
+        n: {f"{a}-{b}": {k: paired_difference(got[n, a, k], got[n, b, k]) for k in HEADLINE}
+            for a, b in compared}
+        for n in [*names, "mean"]
+    }  # fmt: skip
+    return {"objects": objects, "mean": mean, "difference": diff}
+
+
+def verdicts(difference: dict, labels: dict) -> list[str]:
+    """One line per object (and the mean) and compared pair, in words."""
+    from jaxell.metrics import verdict
+
+    lines = []
+    for n, pairs in difference.items():
+        for pair, d in pairs.items():
+            a, b = pair.split("-", 1)
+            la, lb = labels.get(a, a), labels.get(b, b)
+            words = [verdict(label, d[k], la, lb) for k, label in _HEADLINE_LABELS.items()]
+            lines.append(f"- **{n}**, {la} − {lb}: " + "; ".join(words) + ".")
+    return lines
+
+
 def describe(cfg) -> str:
     """The training run's network and schedule, for a report."""
     m = cfg.model
@@ -155,12 +244,9 @@ def describe(cfg) -> str:
     )
 
 
-def iou_cell(unit: dict) -> str:
-    """ "mean ± standard error over the test crops" of a unit's IoU (crop sampling only: the
-    run-to-run spread of training is not in it)."""
-    iou = np.asarray(unit["test_iou"], np.float64)
-    se = iou.std(ddof=1) / np.sqrt(len(iou)) if len(iou) > 1 else float("nan")
-    return f"{iou.mean():.3f} ± {se:.3f}"
+def cell(v: dict) -> str:
+    """An interval ``{"mean", "lo", "hi"}`` as a table cell: ``"0.870 [0.850, 0.890]"``."""
+    return f"{v['mean']:.3f} [{v['lo']:.3f}, {v['hi']:.3f}]"
 
 
 def markdown_table(head: list[str], rows: list[list]) -> str:

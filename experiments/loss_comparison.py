@@ -3,15 +3,18 @@ loss" and its Table), on the synthetic LINEMOD-like data.
 
     python -m experiments.loss_comparison                          # default: driller and cat
     python -m experiments.loss_comparison --objects driller duck ape --epochs 150
+    python -m experiments.loss_comparison --seeds 3                # intervals over seeds too
     python -m experiments.loss_comparison --data PATH/lm --objects 15 --preset paper
 
 Per object, two regressors with the same network, data, augmentation, schedule and seed: one
 with the multi-bin head and loss of the conference version (``jaxell.nn.losses.multibin_loss``:
 8 orientation bins, cross-entropy + residual, L1 on centre and axes), one with the sampling
 loss (``sampling_loss``, the paper's diag(α, β) embedding). The best checkpoint of each
-(validation mean IoU) is scored on the test crops: mean IoU and fraction of IoU > 0.8.
-The training and evaluation code is ``experiments._regressor``, shared with
-``experiments.embedding_ablation``.
+(validation mean IoU) is scored on the test crops: mean IoU and fraction of IoU > 0.8, each
+with a 95 % bootstrap interval over training seeds (``--seeds N``: seeds ``seed … seed+N−1``,
+default 1) × test crops, their mean over objects, and the paired difference sampling −
+multi-bin (same crops) stated in words: a tie when its interval holds 0. The training and
+evaluation code is ``experiments._regressor``, shared with ``experiments.embedding_ablation``.
 
 Default (by measurement, see ``docs/results/loss_comparison.md``): driller and cat, 160 synthetic
 images each (80 train of which 13 validate, 80 test), the ``cpu`` preset's network at 60 epochs:
@@ -69,27 +72,30 @@ def main(argv=None) -> dict:
     root, objects = reg.dataset_root(args)
     from tqdm import tqdm
 
-    configs = {
-        "multibin": reg.train_config(args, model={"head": "multibin", "bins": args.bins}),
-        "sampling": reg.train_config(args, form="ab"),
-    }
-    units: dict[str, dict[str, dict]] = {}
+    overrides = {"multibin": {"model": {"head": "multibin", "bins": args.bins}},
+                 "sampling": {"form": "ab"}}  # fmt: skip
+    configs = {loss: reg.train_config(args, **over) for loss, over in overrides.items()}
+    # units[name][loss]: one unit per training seed.
+    units: dict[str, dict[str, list[dict]]] = {}
     data = {}
+
+    def loader(obj_id, name):
+        if name not in data:
+            data[name] = reg.object_data(root, args.split, obj_id, name, args.seed)
+        return data[name]
+
     todo = [(o, loss) for o in objects for loss in LOSSES]
     for (obj_id, name), loss in tqdm(todo, desc="runs", unit="run", disable=args.no_progress):
         tag = f"{name}_{loss}" + (f"{args.bins}" if loss == "multibin" else "")
-        cache = out / "units" / f"{tag}.json"
-        if not cache.is_file() and name not in data:
-            data[name] = reg.object_data(root, args.split, obj_id, name, args.seed)
-        units.setdefault(name, {})[loss] = reg.run_unit(
-            data.get(name), configs[loss], out / "runs" / tag, cache, not args.no_progress
+        units.setdefault(name, {})[loss] = reg.run_seeds(
+            lambda o=obj_id, n=name: loader(o, n), overrides[loss], tag, out, args
         )
     from jaxell.viz import cumulative_plot
 
     names = [n for _, n in objects]
     cumulative_plot(
         {
-            f"{n} {loss}": 1.0 - np.asarray(units[n][loss]["test_iou"])
+            f"{n} {loss}": 1.0 - np.asarray(units[n][loss][0]["test_iou"])
             for n in names
             for loss in LOSSES
         },
@@ -98,23 +104,30 @@ def main(argv=None) -> dict:
         xmax=0.5,
         title="test crops: fraction with 1 − IoU below x",
     )
-    mean = {
-        loss: {
-            k: float(np.mean([units[n][loss][k] for n in names]))
-            for k in ("mean_iou", "frac_iou_gt_0.8")
-        }
-        for loss in LOSSES
-    }
-    beats = all(units[n]["sampling"]["mean_iou"] > units[n]["multibin"]["mean_iou"] for n in names)
+    table = reg.summarise(units, {n: i for i, n in objects}, [("sampling", "multibin")])
+    mean, diff = table["mean"], table["difference"]
+    beats = all(diff[n]["sampling-multibin"]["mean_iou"]["mean"] > 0 for n in names)
+    beyond = all(diff[n]["sampling-multibin"]["mean_iou"]["lo"] > 0 for n in names)
     seconds = time.perf_counter() - t0
-    unit_s = sum(units[n][loss]["seconds"] for n in names for loss in LOSSES)
-    keys = ("mean_iou", "frac_iou_gt_0.8", "test_n", "best_epoch", "best_val_iou", "train_s")
+    unit_s = sum(u["seconds"] for n in names for loss in LOSSES for u in units[n][loss])
+    per_seed = ("best_epoch", "best_val_iou", "train_s")  # lists, one per training seed
     results = {
         "objects": {
-            n: {loss: {k: units[n][loss][k] for k in keys} for loss in LOSSES} for n in names
+            n: {
+                loss: {
+                    **table["objects"][n][loss],
+                    **{k: [u[k] for u in units[n][loss]] for k in per_seed},
+                    "test_n": units[n][loss][0]["test_n"],
+                }
+                for loss in LOSSES
+            }
+            for n in names
         },
         "mean": mean,
+        "difference": diff,
         "sampling_beats_multibin_on_every_object": beats,
+        "sampling_beats_multibin_beyond_noise_on_every_object": beyond,
+        "seeds": args.seeds,
         "bins": args.bins,
         "epochs": configs["sampling"].epochs,
         "preset": args.preset,
@@ -131,14 +144,13 @@ def main(argv=None) -> dict:
         "sampling IoU>0.8",
     ]
     stats = ("mean_iou", "frac_iou_gt_0.8")
-    rows = [
-        [n]
-        + [v for loss in LOSSES for v in (reg.iou_cell(units[n][loss]), units[n][loss][stats[1]])]
-        for n in names
-    ]
-    rows.append(["mean"] + [mean[loss][k] for loss in LOSSES for k in stats])
+    rows = [[n] + [reg.cell(table["objects"][n][loss][k]) for loss in LOSSES for k in stats]
+            for n in names]  # fmt: skip
+    rows.append(["mean"] + [reg.cell(mean[loss][k]) for loss in LOSSES for k in stats])
     paper = np.array(list(PAPER_TABLE.values()))
-    u0 = units[names[0]]["sampling"]
+    u0 = units[names[0]]["sampling"][0]
+    from jaxell.metrics import interval_scope
+
     report = [
         "# Multi-bin loss vs sampling loss (the paper's loss comparison)",
         "",
@@ -151,9 +163,15 @@ def main(argv=None) -> dict:
         "",
         reg.markdown_table(head, rows),
         "",
-        "Mean IoU ± its standard error over the test crops (one training run per cell).",
+        f"Every cell: value [95 % bootstrap interval over "
+        f"{interval_scope(args.seeds, 'test crops')}]; {args.seeds} training run(s) per cell.",
         "",
-        f"Sampling loss beats multi-bin in mean IoU on every object: {'yes' if beats else 'no'}.",
+        "Sampling − multi-bin (paired, the same crops; a tie when the interval holds 0):",
+        "",
+        *reg.verdicts(diff, {"sampling": "sampling", "multibin": "multi-bin"}),
+        "",
+        f"Sampling loss ahead of multi-bin in mean IoU on every object: {'yes' if beats else 'no'}"
+        f"; beyond noise on every object: {'yes' if beyond else 'no'}.",
         "",
         f"The paper's Table (7-Scenes, {len(paper)} objects, VGG-19 at 256 px): mean IoU over "
         f"its objects {paper[:, 0].mean():.3f} (multi-bin) vs {paper[:, 1].mean():.3f} "

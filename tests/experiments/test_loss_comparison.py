@@ -23,17 +23,37 @@ def test_runs_writes_its_files_and_scores_as_the_image_pipeline(tiny_root, tmp_p
 
     out = tmp_path / "lc"
     argv = ["--data", str(tiny_root), "--objects", str(DRILLER), "--epochs", "1", "--out", str(out)]
+    argv += ["--seeds", "2"]
     res = main(argv + ["--no-progress"])
     for f in ("results.json", "report.md", "iou.png"):
         assert (out / f).is_file(), f
     saved = json.loads((out / "results.json").read_text())
     assert saved["mean"] == res["mean"] and saved["epochs"] == 1
     assert set(saved["objects"]) == {"obj_08"}
-    for loss in ("multibin", "sampling"):
+    # Intervals over 2 training seeds × 20 test crops: the estimate is the value over all of
+    # them (recomputed from the units), inside its interval; the difference is paired.
+    for loss, tag in (("multibin", "obj_08_multibin8"), ("sampling", "obj_08_sampling")):
         m = saved["objects"]["obj_08"][loss]
-        assert 0 <= m["frac_iou_gt_0.8"] <= 1 and 0 <= m["mean_iou"] <= 1
-        assert m["test_n"] == 20
-    assert "| obj_08 |" in (out / "report.md").read_text()
+        iou = [json.loads((out / "units" / f"{t}.json").read_text())["test_iou"]
+               for t in (tag, f"{tag}-seed1")]  # fmt: skip
+        assert np.shape(iou) == (2, 20) and m["test_n"] == 20 and len(m["best_val_iou"]) == 2
+        for k, want in (
+            ("mean_iou", np.mean(iou)),
+            ("frac_iou_gt_0.8", np.mean(np.array(iou) > 0.8)),
+        ):
+            assert 0 <= m[k]["lo"] <= m[k]["mean"] <= m[k]["hi"] <= 1
+            assert m[k]["mean"] == pytest.approx(want)
+            assert saved["mean"][loss][k]["mean"] == pytest.approx(want)  # one object
+    for k in ("mean_iou", "frac_iou_gt_0.8"):
+        d = saved["difference"]["obj_08"]["sampling-multibin"][k]
+        o = saved["objects"]["obj_08"]
+        assert d["mean"] == pytest.approx(o["sampling"][k]["mean"] - o["multibin"][k]["mean"])
+        assert d["lo"] <= d["mean"] <= d["hi"]
+    report = (out / "report.md").read_text()
+    assert "| obj_08 |" in report and "training seeds × test crops" in report
+    assert "sampling − multi-bin" in report and (
+        "tie (within noise)" in report or " better" in report
+    )
 
     # Independent truth: the best multi-bin checkpoint's ellipses predicted from the whole test
     # images (jaxell.nn.predict, image pixels) have the IoUs the experiment scored on crops.
@@ -62,6 +82,7 @@ def test_bad_arguments_name_the_argument(tmp_path, capsys):
         (["--data", str(tmp_path)], "--data"),
         (["--bins", "1"], "--bins"),
         (["--images", "5"], "--images"),
+        (["--seeds", "0"], "--seeds"),
     ):
         with pytest.raises(SystemExit):
             main(argv + ["--out", str(tmp_path / "o")])
