@@ -3,19 +3,25 @@ functions", its Table and gradient figure), on the synthetic LINEMOD-like data.
 
     python -m experiments.embedding_ablation                      # default: 2 objects, 5 forms
     python -m experiments.embedding_ablation --forms ab inv_ab2 --epochs 150
+    python -m experiments.embedding_ablation --seeds 3            # intervals over seeds too
     python -m experiments.embedding_ablation --data PATH/lm --objects 15 --preset paper
 
 (a) Per object and form, a regressor is trained with the sampling loss whose embedding is
 Φ(x) = (x−c)ᵀ R M Rᵀ (x−c) with M = diag(1/α², 1/β²) (``inv_ab2``, the ellipse's own
 quadratic form), diag(1/α, 1/β), diag(α², β²), diag(α, β) (``ab``, the paper's), or the
 signed-distance approximation ``jaxell.geometry.radial_distance`` (``distance``); the best
-checkpoint (validation mean IoU) is scored on the test crops: mean IoU and fraction of IoU > 0.8.
-(b) Every run records per-step losses and gradient norms (``jaxell.nn.train`` diagnostics):
-``gradients.png`` plots them for the first object (the paper's figure, inv_ab2 vs ab).
+checkpoint (validation mean IoU) is scored on the test crops: mean IoU and fraction of IoU > 0.8,
+each with a 95 % bootstrap interval over training seeds (``--seeds N``: seeds ``seed …
+seed+N−1``, default 1) × test crops, and the paired difference of every form against ``ab``
+(the paper's choice; the first form if ``ab`` is not run) on the same crops, in words (a tie
+when the interval holds 0). (b) Every run records per-step losses and gradient norms
+(``jaxell.nn.train`` diagnostics): ``gradients.png`` plots them for the first object and seed
+(the paper's figure, inv_ab2 vs ab).
 (c) Over random pairs of crop ellipses (``--pairs``: half small perturbations of one ellipse,
 the regime of a trained network, half independent pairs), the Spearman rank correlation
 between each form's loss and the IoU: how faithfully a form ranks predictions by what the
-task scores. (d) The report says whether the paper's ordering of the four forms holds.
+task scores. (d) The report says whether the paper's ordering of the four forms holds (by the
+estimates; the differences say which steps of it are beyond noise).
 
 Default (by measurement, see ``docs/results/embedding_ablation.md``): driller and cat, 160
 synthetic images each (80 train of which 13 validate, 80 test), the ``cpu`` preset's network at
@@ -112,16 +118,19 @@ def main(argv=None) -> dict:
     root, objects = reg.dataset_root(args)
     from tqdm import tqdm
 
-    units: dict[str, dict[str, dict]] = {}
+    # units[name][form]: one unit per training seed.
+    units: dict[str, dict[str, list[dict]]] = {}
     todo = [(o, f) for o in objects for f in args.forms]
     data = {}
-    for (obj_id, name), form in tqdm(todo, desc="runs", unit="run", disable=args.no_progress):
-        cache = out / "units" / f"{name}_{form}.json"
-        if not cache.is_file() and name not in data:
+
+    def loader(obj_id, name):
+        if name not in data:
             data[name] = reg.object_data(root, args.split, obj_id, name, args.seed)
-        cfg = reg.train_config(args, form=form)
-        units.setdefault(name, {})[form] = reg.run_unit(
-            data.get(name), cfg, out / "runs" / f"{name}_{form}", cache, not args.no_progress
+        return data[name]
+
+    for (obj_id, name), form in tqdm(todo, desc="runs", unit="run", disable=args.no_progress):
+        units.setdefault(name, {})[form] = reg.run_seeds(
+            lambda o=obj_id, n=name: loader(o, n), {"form": form}, f"{name}_{form}", out, args
         )
     pairs_path = out / "pairs.json"
     pairs = None
@@ -137,7 +146,7 @@ def main(argv=None) -> dict:
     shown = [f for f in ("inv_ab2", "ab") if f in args.forms]
     shown = shown if len(shown) == 2 else list(args.forms)[:2]
     step_curves(
-        {LABELS.get(f, f): units[first][f] for f in shown},
+        {LABELS.get(f, f): units[first][f][0] for f in shown},
         (
             ("step_out_grad_norm", "‖∂ℓ/∂ellipse outputs‖ (mean over batch)"),
             ("step_grad_norm", "‖∂L/∂weights‖"),
@@ -153,48 +162,45 @@ def main(argv=None) -> dict:
     )  # fmt: skip
 
     names = [n for _, n in objects]
-    mean = {
-        f: {
-            k: float(np.mean([units[n][f][k] for n in names]))
-            for k in ("mean_iou", "frac_iou_gt_0.8")
-        }
-        for f in args.forms
-    }
-    grads = {f: _gradient_stats(units[first][f]) for f in args.forms}
+    reference = "ab" if "ab" in args.forms else args.forms[0]
+    compared = [(f, reference) for f in args.forms if f != reference]
+    table = reg.summarise(units, {n: i for i, n in objects}, compared)
+    mean = table["mean"]
+    grads = {f: _gradient_stats(units[first][f][0]) for f in args.forms}
     paper_forms = [f for f in PAPER_ORDER if f in args.forms]
-    ours = _ranking({f: mean[f]["mean_iou"] for f in paper_forms}, paper_forms)
+    ours = _ranking({f: mean[f]["mean_iou"]["mean"] for f in paper_forms}, paper_forms)
     per_object_order = {
-        n: _ranking({f: units[n][f]["mean_iou"] for f in paper_forms}, paper_forms) for n in names
-    }
+        n: _ranking({f: table["objects"][n][f]["mean_iou"]["mean"] for f in paper_forms},
+                    paper_forms)
+        for n in names
+    }  # fmt: skip
     holds = ours == list(paper_forms)
     seconds = time.perf_counter() - t0
-    unit_s = sum(units[n][f]["seconds"] for n in names for f in args.forms)
+    unit_s = sum(u["seconds"] for n in names for f in args.forms for u in units[n][f])
+    per_seed = ("best_epoch", "best_val_iou", "train_s")  # lists, one per training seed
     results = {
         "objects": {
             n: {
                 f: {
-                    k: units[n][f][k]
-                    for k in (
-                        "mean_iou",
-                        "frac_iou_gt_0.8",
-                        "test_n",
-                        "best_epoch",
-                        "best_val_iou",
-                        "train_s",
-                    )
+                    **table["objects"][n][f],
+                    "test_n": units[n][f][0]["test_n"],
+                    **{k: [u[k] for u in units[n][f]] for k in per_seed},
                 }
                 for f in args.forms
             }
             for n in names
-        },
+        },  # fmt: skip
         "mean": mean,
+        "difference": table["difference"],
+        "reference_form": reference,
+        "seeds": args.seeds,
         "gradients": {"object": first, **grads},
         "pairs": pairs,
         "order_worst_to_best": ours,
         "order_per_object": per_object_order,
         "paper_order_worst_to_best": list(paper_forms),
         "paper_order_holds": holds,
-        "epochs": units[first][args.forms[0]]["epochs"],
+        "epochs": units[first][args.forms[0]][0]["epochs"],
         "preset": args.preset,
         "synthetic": args.data is None,
         "seconds": seconds,
@@ -204,10 +210,11 @@ def main(argv=None) -> dict:
 
     head = ["form"] + [f"{n} {k}" for n in names for k in ("mean IoU", "IoU>0.8")]
     head += ["mean IoU", "IoU>0.8"]
+    stats = ("mean_iou", "frac_iou_gt_0.8")
     rows = [
         [LABELS.get(f, f)]
-        + [v for n in names for v in (reg.iou_cell(units[n][f]), units[n][f]["frac_iou_gt_0.8"])]
-        + [mean[f]["mean_iou"], mean[f]["frac_iou_gt_0.8"]]
+        + [reg.cell(table["objects"][n][f][k]) for n in names for k in stats]
+        + [reg.cell(mean[f][k]) for k in stats]
         for f in args.forms
     ]
     grad_rows = [
@@ -237,7 +244,9 @@ def main(argv=None) -> dict:
         for f in args.forms
     ]
     by_rho = sorted(args.forms, key=lambda f: -rho[f]["near_iou_gt_0.5"], reverse=True)
-    u0 = units[first][args.forms[0]]
+    u0 = units[first][args.forms[0]][0]
+    from jaxell.metrics import interval_scope
+
     report = [
         "# Embedding functions of the sampling loss (the paper's embedding ablation)",
         "",
@@ -251,8 +260,13 @@ def main(argv=None) -> dict:
         "",
         reg.markdown_table(head, rows),
         "",
-        "Per object: mean IoU ± its standard error over the test crops (one training run per "
-        "cell, so the run-to-run spread of training comes on top).",
+        f"Every cell: value [95 % bootstrap interval over "
+        f"{interval_scope(args.seeds, 'test crops')}]; {args.seeds} training run(s) per cell.",
+        "",
+        f"Each form − {LABELS.get(reference, reference)} (paired, the same crops; a tie when "
+        "the interval holds 0):",
+        "",
+        *reg.verdicts(table["difference"], LABELS),
         "",
         "The paper's Table, for reference (synthetic driller, LINEMOD driller; VGG-19 at 256 px,"
         " 100 epochs):",

@@ -46,6 +46,22 @@ def test_runs_writes_its_files_and_ranks_pairs_as_an_independent_computation(tmp
     assert sorted(saved["order_worst_to_best"]) == ["ab", "inv_ab2"]
     report = (out / "report.md").read_text()
     assert "diag(α, β)" in report and "does" in report
+    assert "test crops (one training seed)" in report
+    # Intervals: the estimate is the units' own value, inside its interval; the difference
+    # against the reference form ab is the difference of the two estimates.
+    assert saved["reference_form"] == "ab" and saved["seeds"] == 1
+    o = saved["objects"]["obj_08"]
+    for f in ("ab", "inv_ab2"):
+        iou = np.asarray(json.loads((out / "units" / f"obj_08_{f}.json").read_text())["test_iou"])
+        for k, want in (("mean_iou", iou.mean()), ("frac_iou_gt_0.8", np.mean(iou > 0.8))):
+            assert o[f][k]["lo"] <= o[f][k]["mean"] <= o[f][k]["hi"]
+            assert o[f][k]["mean"] == pytest.approx(want)
+    d = saved["difference"]["obj_08"]["inv_ab2-ab"]["mean_iou"]
+    assert d["mean"] == pytest.approx(
+        o["inv_ab2"]["mean_iou"]["mean"] - o["ab"]["mean_iou"]["mean"]
+    )
+    assert d["lo"] <= d["mean"] <= d["hi"]
+    assert "diag(1/α², 1/β²) − diag(α, β)" in report
     # (b): every step of the run has finite, positive gradient norms.
     unit = json.loads((out / "units" / "obj_08_inv_ab2.json").read_text())
     steps = unit["epochs"] * unit["steps_per_epoch"]
