@@ -5,6 +5,7 @@ with noisy boxes, predicted vs inscribed ellipses.
     python -m experiments.detection_noise --data data/synth_linemod \\
         --networks results/linemod_position/runs               # reuse trained networks
     python -m experiments.detection_noise --noise 0 5 10 20 --objects driller cat duck
+    python -m experiments.detection_noise --seeds 3             # intervals over seeds too
 
 The single-object setting of ``experiments.linemod_position`` (same frames, same 50/50 split,
 same ellipsoid reconstruction from 3 spread training views, same networks): on the test images
@@ -14,12 +15,19 @@ nested); the ellipse is predicted from the crop of the *perturbed* box, or inscr
 and the camera position computed by P1E from the true orientation perturbed by U(−2°, 2°) per
 Euler angle (the same rotations at every level). Reported per object and level: median
 position error (a frame where P1E has no solution counts as infinite), ADD-10 %, the mean IoU
-of the ellipse with the projected ellipsoid, and the fraction of frames P1E solved.
+of the ellipse with the projected ellipsoid, and the fraction of frames P1E solved, each as
+``{"mean", "lo", "hi"}``: the value and its 95 % bootstrap interval over training seeds
+(``--seeds N``: networks of seeds ``seed … seed+N−1``, default 1) × test frames
+(``jaxell.metrics``; None where a median is infinite), and ``difference``, the paired
+predicted − inscribed on the same frames, put in words in the report (a tie when its interval
+holds 0).
 
-Networks: ``--networks DIR`` reuses ``DIR/<object>/best`` where present (e.g. the runs of
+Networks: ``--networks DIR`` reuses ``DIR/<object>/best`` where present (and
+``DIR/<object>-seed<k>/best`` for the further seeds: e.g. the runs of
 ``experiments.linemod_position``; they are only valid with the data they were trained on, so
 pass that data with ``--data``); otherwise each object's network is trained into
-``--out/runs/<object>`` with ``--preset`` (``cpu``: 150 epochs, ~1 min per object here).
+``--out/runs/<object>`` (``<object>-seed<k>``) with ``--preset`` (``cpu``: 150 epochs, ~1 min
+per object here).
 Default: objects driller and cat, 160 synthetic images each (measured: ≤ 10 min on the
 2-core CPU from a fresh clone, rendering and training included). Writes ``results.json``,
 ``report.md`` and ``noise.png`` to ``--out``; resumable (finished objects are cached in
@@ -43,6 +51,12 @@ DEFAULT_IMAGES = 160
 DEFAULT_NOISE = (0.0, 2.0, 4.0, 8.0, 16.0)
 METRICS = ("median_position_error_m", "add_10", "mean_iou")
 METHODS = ("predicted", "inscribed")
+#: The differences the report puts in words (metric, name, higher is better).
+_COMPARED = (
+    ("median_position_error_m", "median error", False),
+    ("add_10", "ADD-10 %", True),
+    ("mean_iou", "mean IoU", True),
+)
 
 
 def _parser():
@@ -66,7 +80,10 @@ def _parser():
     p.add_argument("--batch-size", type=int, help="override the preset's batch size")
     p.add_argument("--noise-deg", type=float, default=2.0, help="orientation noise per Euler angle")
     p.add_argument("--out", type=Path, default=Path("results/detection_noise"))
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="split, noise and first training seed")
+    p.add_argument(
+        "--seeds", type=int, default=1, help="networks per object (training seeds; default 1)"
+    )
     return p
 
 
@@ -81,6 +98,8 @@ def _check(args, p):
         p.error(f"--epochs must be >= 1, got {args.epochs}")
     if args.batch_size is not None and args.batch_size < 1:
         p.error(f"--batch-size must be >= 1, got {args.batch_size}")
+    if args.seeds < 1:
+        p.error(f"--seeds must be >= 1, got {args.seeds}")
     if args.noise_deg < 0:
         p.error(f"--noise-deg must be >= 0, got {args.noise_deg}")
     if args.networks is not None and not args.networks.is_dir():
@@ -89,18 +108,21 @@ def _check(args, p):
         p.error(f"--data: not a folder: {args.data}")
 
 
-def _network(name, args, out, train_v, labels_tr):
-    """The object's network: reused from ``--networks`` when there, else trained (cached)."""
+def _network(name, args, out, train_v, labels_tr, k: int):
+    """The object's network of training seed ``args.seed + k``: reused from ``--networks``
+    when there, else trained (cached); the first seed's run is ``<object>``, the others'
+    ``<object>-seed<s>`` (as ``experiments.linemod_position`` names them)."""
     from jaxell.nn.predict import load_network
     from jaxell.nn.train import training_config
     from jaxell.pipeline import train_object
 
-    if args.networks is not None and (args.networks / name / "best" / "train.json").is_file():
-        return load_network(args.networks / name / "best"), str(args.networks / name / "best")
-    run = out / "runs" / name
-    cfg = training_config(
-        args.preset, epochs=args.epochs, batch_size=args.batch_size, seed=args.seed
-    )
+    seed = args.seed + k
+    run_name = name if k == 0 else f"{name}-seed{seed}"
+    given = None if args.networks is None else args.networks / run_name / "best"
+    if given is not None and (given / "train.json").is_file():
+        return load_network(given), str(given)
+    run = out / "runs" / run_name
+    cfg = training_config(args.preset, epochs=args.epochs, batch_size=args.batch_size, seed=seed)
     # A sixth of the training images validates (best checkpoint), as linemod_position does.
     try:
         net, _, _ = train_object(train_v, labels_tr, cfg, run, seed=args.seed)
@@ -113,18 +135,21 @@ def run_object(root: Path, split: str, obj_id: int, name: str, args, out: Path) 
     """One object at every noise level; cached in ``out/objects/<name>.json``."""
     from jaxell.data import read_rgb
     from jaxell.geometry import ellipse_from_box
+    from jaxell.metrics import paired_difference, position_frames, strict, with_interval
     from jaxell.pipeline import (
+        evaluate_positions,
         labelled,
         model_sample,
         noisy_orientations,
         perturb_boxes,
-        position_tables,
         predict_boxes,
         split_object,
     )
 
     cache = out / "objects" / f"{name}.json"
-    key = {"noise": list(args.noise), "networks": str(args.networks), "seed": args.seed, "v": 2}
+    # v3: every metric an interval, per-seed networks, the paired difference.
+    key = {"noise": list(args.noise), "networks": str(args.networks), "seed": args.seed,
+           "seeds": args.seeds, "v": 3}  # fmt: skip
     if cache.is_file():
         got = json.loads(cache.read_text())
         if got.get("key") == key:
@@ -139,7 +164,7 @@ def run_object(root: Path, split: str, obj_id: int, name: str, args, out: Path) 
     ellipsoid = obj.ellipsoid
     train_v, labels_tr = labelled(ellipsoid, obj.train)
     test_v, labels_te = labelled(ellipsoid, obj.test)
-    net, net_path = _network(name, args, out, train_v, labels_tr)
+    nets = [_network(name, args, out, train_v, labels_tr, k) for k in range(args.seeds)]
     t_net = time.perf_counter() - t0
     images = [read_rgb(v.image_path) for v in test_v]
     h, w = images[0].shape[:2]
@@ -148,19 +173,33 @@ def run_object(root: Path, split: str, obj_id: int, name: str, args, out: Path) 
     unit = rng.uniform(-1.0, 1.0, boxes.shape)
     R_noisy = noisy_orientations(test_v, [args.seed, obj_id], args.noise_deg)
     pts, diameter = model_sample(root, obj_id)
+
+    def frames(r):  # per metric: per-frame values (N,) and the statistic over frames
+        f = position_frames(r, diameter)
+        return {**{k: f[k] for k in METRICS}, "p1e_solved": (r.valid.astype(np.float64), "mean")}
+
     levels = []
     for half in args.noise:
         noisy = perturb_boxes(boxes, unit, half, w, h)
         ells = {
-            "predicted": predict_boxes(net, images, noisy),
-            "inscribed": ellipse_from_box(noisy),
-        }
+            "predicted": [predict_boxes(net, images, noisy) for net, _ in nets],
+            "inscribed": [ellipse_from_box(noisy)],
+        }  # the baseline needs no seeds
         row = {"half_range_px": half, "mean_box_shift_px": float(np.abs(noisy - boxes).mean())}
-        tables, per = position_tables(ells, ellipsoid, test_v, R_noisy, pts, diameter, labels_te)
-        for method, s in tables.items():
+        got = {}
+        for method, per_seed in ells.items():
+            runs = [frames(evaluate_positions(e, ellipsoid, test_v, R_noisy, pts, labels_te))
+                    for e in per_seed]  # fmt: skip
+            for k, (_, stat) in runs[0].items():
+                table = np.stack([r[k][0] for r in runs])  # (seeds, frames)
+                # One bootstrap seed per object: both methods get the same frames (paired).
+                got[method, k] = with_interval(table, stat, seed=obj_id)
             # Strict JSON: a median that is infinite (P1E failed on over half the frames) is null.
-            row[method] = {k: (s[k] if np.isfinite(s[k]) else None) for k in METRICS}
-            row[method]["p1e_solved"] = float(np.mean(per[method].valid))
+            row[method] = {k: strict(got[method, k][0]) for k in runs[0]}
+        row["difference"] = {
+            k: strict(paired_difference(got["predicted", k], got["inscribed", k]))
+            for k in row["inscribed"]
+        }
         levels.append(row)
     entry = {
         "key": key,
@@ -174,7 +213,7 @@ def run_object(root: Path, split: str, obj_id: int, name: str, args, out: Path) 
             "axes": np.asarray(ellipsoid.axes).tolist(),
             "rotation": np.asarray(ellipsoid.rotation).tolist(),
         },
-        "network": net_path,
+        "networks": [path for _, path in nets],
         "network_seconds": t_net,
         "levels": levels,
         "seconds": time.perf_counter() - t0,
@@ -192,11 +231,11 @@ def noise_plot(per_obj: dict, path: Path, title: str) -> None:
     for k, (name, e) in enumerate(per_obj.items()):
         x = [lv["half_range_px"] for lv in e["levels"]]
         for m in METHODS:
-            med = [lv[m]["median_position_error_m"] for lv in e["levels"]]
+            med = [lv[m]["median_position_error_m"]["mean"] for lv in e["levels"]]
             # An infinite median (P1E failed on over half the frames) is left out of the curve.
             pe = [np.nan if v is None else 100 * v for v in med]
-            ad = [100 * lv[m]["add_10"] for lv in e["levels"]]
-            ok = [100 * lv[m]["p1e_solved"] for lv in e["levels"]]
+            ad = [100 * lv[m]["add_10"]["mean"] for lv in e["levels"]]
+            ok = [100 * lv[m]["p1e_solved"]["mean"] for lv in e["levels"]]
             label = f"{name}, {m}" + (" (median ∞ at some h)" if None in med else "")
             kw = dict(ls=styles[m], marker="o", ms=3, color=f"C{k}", label=label)
             axs[0].plot(x, pe, **kw)
@@ -248,37 +287,49 @@ def main(argv=None) -> dict:
         "noise_half_ranges_px": list(args.noise),
         "seconds": seconds,
         "preset": args.preset,
+        "seeds": args.seeds,
         "synthetic": synthetic,
     }
     write_json_atomic(out / "results.json", results)
+    from jaxell.metrics import interval_scope, verdict
+
     lines = [
         "# Robustness to detection noise (camera position from one object)",
         "",
         f"Data: {'synthetic LINEMOD-like (jaxell.data.synth)' if synthetic else root}; "
         f"box corners shifted by U(−h, h) px; P1E with U(−{args.noise_deg:g}°, "
-        f"{args.noise_deg:g}°) orientation noise; {seconds / 60:.1f} min.",
+        f"{args.noise_deg:g}°) orientation noise; {args.seeds} network(s) per object; "
+        f"{seconds / 60:.1f} min. Every cell: value [95 % bootstrap interval over "
+        f"{interval_scope(args.seeds)}].",
         "",
         "| object | h (px) | pred. median pos. err. (m) | insc. median pos. err. (m) "
         "| pred. ADD-10 % | insc. ADD-10 % | pred. IoU | insc. IoU | pred. P1E solved "
         "| insc. P1E solved |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
-    med = lambda v: "∞" if v is None else f"{v:.3f}"
+    num = lambda v: "∞" if v is None else f"{v:.3f}"
+    cell = lambda d: f"{num(d['mean'])} [{num(d['lo'])}, {num(d['hi'])}]"
+    words = []
     for name, e in per_obj.items():
         for lv in e["levels"]:
             pr, ins = lv["predicted"], lv["inscribed"]
-            lines.append(
-                f"| {name} | {lv['half_range_px']:g} | {med(pr['median_position_error_m'])} "
-                f"| {med(ins['median_position_error_m'])} | {pr['add_10']:.3f} "
-                f"| {ins['add_10']:.3f} | {pr['mean_iou']:.3f} | {ins['mean_iou']:.3f} "
-                f"| {pr['p1e_solved']:.2f} | {ins['p1e_solved']:.2f} |"
-            )
+            cells = [cell(x[k]) for k in (*METRICS, "p1e_solved") for x in (pr, ins)]
+            lines.append(f"| {name} | {lv['half_range_px']:g} | " + " | ".join(cells) + " |")
+            d = lv["difference"]
+            words.append(f"- **{name}, h = {lv['half_range_px']:g} px**: " + "; ".join(
+                verdict(label, d[k], "predicted", "inscribed", higher)
+                for k, label, higher in _COMPARED) + ".")  # fmt: skip
     lines += [
         "",
         "A frame where P1E finds no position counts as an infinite error; ∞: it failed on more "
         "than half of the test images.",
+        "",
+        "Predicted − inscribed (paired, the same frames; a tie when the interval holds 0):",
+        "",
+        *words,
     ]
-    lines += ["", "Networks: " + "; ".join(f"{n}: {e['network']}" for n, e in per_obj.items())]
+    lines += ["", "Networks: " + "; ".join(f"{n}: {', '.join(e['networks'])}"
+                                           for n, e in per_obj.items())]  # fmt: skip
     lines += ["", "![error vs noise](noise.png)", ""]
     write_text_atomic(out / "report.md", "\n".join(lines))
     print("\n".join(lines[:-3]))

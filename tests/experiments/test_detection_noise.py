@@ -28,10 +28,21 @@ def test_files_and_schema(run):
     assert [lv["half_range_px"] for lv in levels] == [0.0, 8.0]
     assert levels[0]["mean_box_shift_px"] == 0.0
     assert 0.0 < levels[1]["mean_box_shift_px"] <= 8.0
+    keys = {*detection_noise.METRICS, "p1e_solved"}
     for lv in levels:
         for m in detection_noise.METHODS:
-            assert set(lv[m]) == {*detection_noise.METRICS, "p1e_solved"}
-            assert 0.0 <= lv[m]["add_10"] <= 1.0
+            assert set(lv[m]) == keys
+            assert 0.0 <= lv[m]["add_10"]["lo"] <= lv[m]["add_10"]["mean"] <= lv[m]["add_10"]["hi"]
+            assert lv[m]["add_10"]["hi"] <= 1.0
+        # The paired difference's estimate is the difference of the two estimates.
+        assert set(lv["difference"]) == keys
+        for k in keys:
+            d, a, b = lv["difference"][k], lv["predicted"][k], lv["inscribed"][k]
+            if d is not None:
+                assert d["mean"] == pytest.approx(a["mean"] - b["mean"])
+                assert d["lo"] <= d["mean"] <= d["hi"]
+    report = (tmp / "out" / "report.md").read_text()
+    assert "test frames (one training seed)" in report and "predicted − inscribed" in report.lower()
 
 
 def test_inscribed_iou_at_zero_noise_is_the_direct_iou(run):
@@ -58,7 +69,8 @@ def test_inscribed_iou_at_zero_noise_is_the_direct_iou(run):
         box = ellipse_from_box(np.array([x - 0.5, y - 0.5, x + w + 0.5, y + h + 0.5]))
         ious.append(float(ellipse_iou(box, proj)))
     got = e["levels"][0]["inscribed"]["mean_iou"]
-    np.testing.assert_allclose(got, np.mean(ious), atol=1e-6)
+    np.testing.assert_allclose(got["mean"], np.mean(ious), atol=1e-6)
+    assert got["lo"] <= got["mean"] <= got["hi"]
 
 
 def test_perturb_boxes_is_bounded_and_valid():
@@ -74,3 +86,6 @@ def test_bad_arguments_name_the_flag(capsys):
     with pytest.raises(SystemExit):
         detection_noise.main(["--noise", "-1"])
     assert "--noise" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        detection_noise.main(["--seeds", "0"])
+    assert "--seeds" in capsys.readouterr().err
