@@ -2,6 +2,7 @@
 
     python -m experiments.ellipsoid_influence                 # synthetic LINEMOD-like cat
     python -m experiments.ellipsoid_influence --object driller --scale-pct 30
+    python -m experiments.ellipsoid_influence --seeds 3        # intervals over seeds too
 
 The paper's claim (Sec. 5.2): the ellipsoid is only a *convention* shared by the scene model
 and the network; any reasonable ellipsoid works, as long as the network is trained to predict
@@ -15,9 +16,15 @@ ellipsoids of the same object:
   ``--rotate-deg`` about the diagonal of its axes (not a symmetry axis of it).
 
 For each, every training image is labelled by projecting *that* ellipsoid, a regressor is
-trained (``--preset``), and the test positions are computed by P1E with that ellipsoid. The
-positions should barely differ between the rows. The ellipse inscribed in the box is given
-for each ellipsoid as context (no training). Default run, measured: the synthetic ``cat``
+trained (``--preset``; ``--seeds N`` networks, training seeds ``seed … seed+N−1``, the first
+in ``runs/<variant>``, the others in ``runs/<variant>-seed<k>``), and the test positions are
+computed by P1E with that ellipsoid. The positions should barely differ between the rows.
+The ellipse inscribed in the box is given for each ellipsoid as context (no training). Every
+metric is ``{"mean", "lo", "hi"}``: its value and 95 % bootstrap interval over training
+seeds × test frames (``jaxell.metrics``; None where a median is infinite); ``difference``
+holds each deformed ellipsoid's predicted metrics minus the reconstructed one's, paired on the
+same frames, and the report says in words which differences are within noise (the claim is
+that all are). Default run, measured: the synthetic ``cat``
 (160 images, the data of ``linemod_position``), three ``cpu`` trainings of 150 epochs: 5.8 min
 on the 2-core CPU shared with other jobs, rendering included
 (docs/results/ellipsoid_influence.md). Writes ``results.json``, ``report.md``,
@@ -41,6 +48,16 @@ DEFAULT_OBJECT = "cat"
 DEFAULT_DATA = Path("data/synth_linemod")
 DEFAULT_IMAGES = 160
 VARIANTS = ("reconstructed", "scaled", "scaled+rotated")
+#: Bumped when the cached variant entries change meaning (2: per-frame values per seed).
+CACHE_VERSION = 2
+#: Per-frame arrays kept per method and seed (None in JSON: a frame without a position).
+FRAME_FIELDS = ("position_error_m", "proj_2d_px", "add_m", "iou")
+#: The differences the report puts in words (metric, name, higher is better).
+_COMPARED = (
+    ("add_10", "ADD-10 %", True),
+    ("proj_5", "proj-5 px", True),
+    ("median_position_error_m", "median error", False),
+)
 
 
 def _parser():
@@ -60,7 +77,8 @@ def _parser():
     p.add_argument("--epochs", type=int, help="override the preset's epochs")
     p.add_argument("--noise-deg", type=float, default=2.0, help="orientation noise per Euler angle")
     p.add_argument("--out", type=Path, default=Path("results/ellipsoid_influence"))
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="split, noise and first training seed")
+    p.add_argument("--seeds", type=int, default=1, help="networks per ellipsoid (default 1)")
     return p
 
 
@@ -73,6 +91,8 @@ def _check(args):
         raise SystemExit(f"--epochs must be >= 1, got {args.epochs}")
     if args.images < 20:
         raise SystemExit(f"--images must be >= 20, got {args.images}")
+    if args.seeds < 1:
+        raise SystemExit(f"--seeds must be >= 1, got {args.seeds}")
 
 
 def deformed(q, variant: str, pct: float, deg: float):
@@ -91,44 +111,63 @@ def deformed(q, variant: str, pct: float, deg: float):
     raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
 
 
-def run_variant(variant, q, train_v, test_v, R_noisy, pts, diameter, args, out) -> dict:
-    """Label, train, predict and evaluate one ellipsoid; cached in ``out/variants``."""
+def run_variant(variant, q, train_v, test_v, R_noisy, pts, args, out) -> dict:
+    """Label, train (``args.seeds`` networks), predict and evaluate one ellipsoid; cached in
+    ``out/variants`` (per-frame values of every method and seed)."""
     from jaxell.geometry import ellipse_from_box
     from jaxell.nn.train import training_config
     from jaxell.pipeline import (
+        evaluate_positions,
         finite_or_none,
-        position_tables,
         predict_views,
         project_labels,
         train_object,
     )
 
     slug = variant.replace("+", "_")
+    seeds = [args.seed + k for k in range(args.seeds)]
     cache = out / "variants" / f"{slug}.json"
     if cache.is_file():
-        return json.loads(cache.read_text())
+        entry = json.loads(cache.read_text())
+        if entry.get("version") == CACHE_VERSION and entry.get("seeds") == seeds:
+            return entry
     t0 = time.perf_counter()
     labels_tr, ok_tr = project_labels(q, train_v)
     labels_te, ok_te = project_labels(q, test_v)
     if not (ok_tr.all() and ok_te.all()):
         raise SystemExit(f"{variant}: the ellipsoid is not in front of every camera")
-    cfg = training_config(args.preset, epochs=args.epochs, seed=args.seed)
-    net, result, _ = train_object(train_v, labels_tr, cfg, out / "runs" / slug, seed=args.seed)
-    pred = predict_views(test_v, net)
-    ins = ellipse_from_box(np.stack([v.box for v in test_v]))
-    ells = {"predicted": pred, "inscribed": ins}
-    res, per = position_tables(ells, q, test_v, R_noisy, pts, diameter, labels_te)
-    errs = {m: finite_or_none(r.position_error) for m, r in per.items()}
+
+    def frames(ell):
+        r = evaluate_positions(ell, q, test_v, R_noisy, pts, labels_te)
+        fields = (r.position_error, r.proj_2d, r.add, r.iou)
+        return {k: finite_or_none(v) for k, v in zip(FRAME_FIELDS, fields, strict=True)}
+
+    # The inscribed ellipse does not depend on the training seed: one run.
+    per = {
+        "predicted": [],
+        "inscribed": [frames(ellipse_from_box(np.stack([v.box for v in test_v])))],
+    }
+    best_iou = []
+    for k, seed in enumerate(seeds):
+        cfg = training_config(args.preset, epochs=args.epochs, seed=seed)
+        run = out / "runs" / (slug if k == 0 else f"{slug}-seed{seed}")
+        net, result, _ = train_object(train_v, labels_tr, cfg, run, seed=args.seed)
+        p = predict_views(test_v, net)
+        per["predicted"].append(frames(p))
+        best_iou.append(float(result.best_iou))
+        if k == 0:
+            pred = p  # the first seed's ellipses are kept
     entry = {
+        "version": CACHE_VERSION,
+        "seeds": seeds,
         "variant": variant,
         "ellipsoid": {
             "center": np.asarray(q.center).tolist(),
             "axes": np.asarray(q.axes).tolist(),
             "rotation": np.asarray(q.rotation).tolist(),
         },
-        "best_val_iou": float(result.best_iou),
-        "metrics": res,
-        "position_errors_m": errs,
+        "best_val_iou": best_iou,
+        "frames": per,
         "predicted": {
             k: np.asarray(getattr(pred, k)).tolist() for k in ("center", "axes", "angle")
         },
@@ -136,6 +175,46 @@ def run_variant(variant, q, train_v, test_v, R_noisy, pts, diameter, args, out) 
     }
     write_json_atomic(cache, entry)
     return entry
+
+
+def _result(entry: dict, method: str):
+    """The ``PositionResult (S·N,)`` of ``method`` in a cached entry, seeds concatenated, and
+    the seed count ``S``."""
+    from jaxell.metrics import PositionResult
+
+    runs = entry["frames"][method]
+    arr = {k: np.array([[np.inf if v is None else v for v in r[k]] for r in runs])
+           for k in FRAME_FIELDS}  # fmt: skip
+    pe, p2, ad, iou = (arr[k].reshape(-1) for k in FRAME_FIELDS)
+    return PositionResult(pe, p2, ad, iou, np.isfinite(pe)), len(runs)
+
+
+def intervals(rows: dict, diameter: float, obj_id: int) -> tuple[dict, dict]:
+    """``(metrics, difference)``: ``metrics[variant][method][metric]`` and
+    ``difference["<variant>-reconstructed"][metric]`` (predicted ellipses, paired on the same
+    frames), each ``{"mean", "lo", "hi"}`` (95 % bootstrap over seeds × frames; None where a
+    median is infinite)."""
+    from jaxell.metrics import paired_difference, position_frames, strict, with_interval
+
+    got = {}
+    for v, e in rows.items():
+        for m in e["frames"]:
+            r, S = _result(e, m)
+            for k, (x, stat) in position_frames(r, diameter).items():
+                # One bootstrap seed for every variant and method: the same frames (paired).
+                got[v, m, k] = with_interval(x.reshape(S, -1), stat, seed=obj_id)
+    metrics = {v: {m: {k: strict(got[v, m, k][0]) for k in POSITION_METRICS} for m in e["frames"]}
+               for v, e in rows.items()}  # fmt: skip
+    base = VARIANTS[0]
+    difference = {
+        f"{v}-{base}": {
+            k: strict(paired_difference(got[v, "predicted", k], got[base, "predicted", k]))
+            for k in POSITION_METRICS
+        }
+        for v in rows
+        if v != base and base in rows
+    }
+    return metrics, difference
 
 
 def main(argv=None) -> dict:
@@ -165,7 +244,7 @@ def main(argv=None) -> dict:
     rows = {}
     for v in tqdm(VARIANTS, desc="ellipsoids", unit="ellipsoid"):
         q = deformed(q0, v, args.scale_pct, args.rotate_deg)
-        rows[v] = run_variant(v, q, train_v, test_v, R_noisy, pts, diameter, args, out)
+        rows[v] = run_variant(v, q, train_v, test_v, R_noisy, pts, args, out)
 
     from jaxell.data import read_rgb
     from jaxell.geometry import Ellipsoid
@@ -174,9 +253,7 @@ def main(argv=None) -> dict:
 
     curves = {}
     for v, e in rows.items():
-        curves[f"{v}: predicted"] = 100 * np.array(
-            [np.inf if x is None else x for x in e["position_errors_m"]["predicted"]]
-        )
+        curves[f"{v}: predicted"] = 100 * _result(e, "predicted")[0].position_error
     finite = np.concatenate(list(curves.values()))
     cumulative_plot(
         curves,
@@ -198,7 +275,8 @@ def main(argv=None) -> dict:
     save_png(out / "crops.png", crop_grid(images, boxes, drawn, size=112))
 
     seconds = time.perf_counter() - t0
-    metrics = {v: e["metrics"] for v, e in rows.items()}
+    metrics, difference = intervals(rows, diameter, obj_id)
+    est = lambda v, m: metrics[v]["predicted"][m]["mean"]  # None: an infinite median
     results = {
         "object": name,
         "obj_id": obj_id,
@@ -206,13 +284,18 @@ def main(argv=None) -> dict:
         "test_images": len(test_v),
         "scale_pct": args.scale_pct,
         "rotate_deg": args.rotate_deg,
-        "variants": {v: {**{k: e[k] for k in ("ellipsoid", "best_val_iou", "metrics")},
-                         "p1e_failures": {m: sum(x is None for x in errs)
-                                          for m, errs in e["position_errors_m"].items()}}
+        "variants": {v: {**{k: e[k] for k in ("ellipsoid", "best_val_iou")},
+                         "metrics": metrics[v],
+                         "p1e_failures": {m: sum(x is None for r in runs
+                                                 for x in r["position_error_m"])
+                                          for m, runs in e["frames"].items()}}
                      for v, e in rows.items()},
-        "spread": {m: float(max(metrics[v]["predicted"][m] for v in metrics)
-                            - min(metrics[v]["predicted"][m] for v in metrics))
+        "difference": difference,
+        # Of the estimates (None where a median is infinite for some ellipsoid).
+        "spread": {m: (float(max(est(v, m) for v in metrics) - min(est(v, m) for v in metrics))
+                       if all(est(v, m) is not None for v in metrics) else None)
                    for m in POSITION_METRICS},
+        "seeds": args.seeds,
         "preset": args.preset,
         "synthetic": synthetic,
         "seconds": seconds,
@@ -229,17 +312,27 @@ def _report(r, args) -> str:
     head = "| ellipsoid | axes (m) | val IoU | " + " | ".join(POSITION_METRICS) + " | P1E failed |"
     rule = "|---" * (len(POSITION_METRICS) + 4) + "|"
 
+    from jaxell.metrics import interval_scope, verdict
+
+    num = lambda v: "∞" if v is None else f"{v:.3f}"
+    cell = lambda d: f"{num(d['mean'])} [{num(d['lo'])}, {num(d['hi'])}]"
+
     def table(method):
         lines = [head, rule]
+        seeds = r["seeds"] if method == "predicted" else 1
         for v, e in r["variants"].items():
             ax = ", ".join(f"{a:.3f}" for a in e["ellipsoid"]["axes"])
-            vals = " | ".join(f"{e['metrics'][method][k]:.3f}" for k in POSITION_METRICS)
-            iou = f"{e['best_val_iou']:.3f}" if method == "predicted" else "–"
-            fails = f"{e['p1e_failures'][method]}/{r['test_images']}"
+            vals = " | ".join(cell(e["metrics"][method][k]) for k in POSITION_METRICS)
+            iou = f"{np.mean(e['best_val_iou']):.3f}" if method == "predicted" else "–"
+            fails = f"{e['p1e_failures'][method]}/{seeds * r['test_images']}"
             lines.append(f"| {v} | {ax} | {iou} | {vals} | {fails} |")
         return lines
 
-    spread = " | ".join(f"{r['spread'][k]:.3f}" for k in POSITION_METRICS)
+    spread = " | ".join(num(r["spread"][k]) for k in POSITION_METRICS)
+    words = [f"- **{pair.replace('-', ' − ')}**: "
+             + "; ".join(verdict(label, d[k], pair.split("-")[0], VARIANTS[0], higher)
+                         for k, label, higher in _COMPARED) + "."
+             for pair, d in r["difference"].items()]  # fmt: skip
     return "\n".join(
         [
             "# Influence of the ellipsoid (one object, three ellipsoids, one regressor each)",
@@ -248,12 +341,18 @@ def _report(r, args) -> str:
             f"{r['train_images']} training / {r['test_images']} test images; axes scaled by "
             f"±{r['scale_pct']:g} %, third ellipsoid turned by {r['rotate_deg']:g}°; P1E with "
             f"U(−{args.noise_deg:g}°, {args.noise_deg:g}°) orientation noise; preset "
-            f"`{r['preset']}`; {r['seconds'] / 60:.1f} min.",
+            f"`{r['preset']}`, {r['seeds']} network(s) per ellipsoid; {r['seconds'] / 60:.1f} min. "
+            f"Every cell: value [95 % bootstrap interval over {interval_scope(r['seeds'])}].",
             "",
             "## Predicted ellipses (a regressor trained for each ellipsoid)",
             "",
             *table("predicted"),
             f"| spread (max − min) | | | {spread} | |",
+            "",
+            "Each deformed ellipsoid − the reconstructed one, predicted ellipses (paired, the "
+            "same frames; a tie when the interval holds 0):",
+            "",
+            *words,
             "",
             "A frame where P1E finds no position counts as an infinite error (so a median is "
             "infinite when more than half fail).",

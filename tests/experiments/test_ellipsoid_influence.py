@@ -48,7 +48,22 @@ def test_tiny_run(tmp_path):
     for v in r["variants"].values():
         q = Ellipsoid(*(np.asarray(v["ellipsoid"][k]) for k in ("center", "axes", "rotation")))
         iou = np.asarray(ellipse_iou(ins, project_labels(q, test_f)[0]))
-        assert v["metrics"]["inscribed"]["mean_iou"] == pytest.approx(float(iou.mean()), abs=1e-5)
+        got = v["metrics"]["inscribed"]["mean_iou"]
+        assert got["mean"] == pytest.approx(float(iou.mean()), abs=1e-5)
+        for m in ("predicted", "inscribed"):
+            for k, d in v["metrics"][m].items():
+                if d["mean"] is not None:
+                    assert d["lo"] <= d["mean"] <= d["hi"], (m, k)
+    # Paired differences against the reconstructed ellipsoid: estimates subtract.
+    assert set(r["difference"]) == {"scaled-reconstructed", "scaled+rotated-reconstructed"}
+    for pair, diff in r["difference"].items():
+        a, b = (r["variants"][x]["metrics"]["predicted"] for x in pair.rsplit("-", 1))
+        for k, d in diff.items():
+            if d is not None:
+                assert d["mean"] == pytest.approx(a[k]["mean"] - b[k]["mean"]), (pair, k)
+                assert d["lo"] <= d["mean"] <= d["hi"]
+    report = (out / "report.md").read_text()
+    assert "test frames (one training seed)" in report and "scaled − reconstructed" in report
     # Resuming reuses every variant.
     assert ei.main(args)["variants"] == r["variants"]
 
@@ -56,5 +71,7 @@ def test_tiny_run(tmp_path):
 def test_bad_arguments(tmp_path):
     with pytest.raises(SystemExit, match="--scale-pct"):
         ei.main(["--scale-pct", "120", "--out", str(tmp_path)])
+    with pytest.raises(SystemExit, match="--seeds"):
+        ei.main(["--seeds", "0", "--out", str(tmp_path)])
     with pytest.raises(SystemExit, match="--object"):
         ei.main(["--object", "teapot", "--out", str(tmp_path), "--data", str(tmp_path)])
