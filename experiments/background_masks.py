@@ -3,6 +3,7 @@ backgrounds (the paper's Sec. 5.3 study of over-fitting to the training backgrou
 
     python -m experiments.background_masks                  # synthetic LINEMOD-like cat
     python -m experiments.background_masks --object driller --test-images 60
+    python -m experiments.background_masks --seeds 3       # intervals over seeds too
 
 One object's regressor is trained three times on the same training images, with the three
 strategies of ``jaxell.nn`` (``TrainConfig.masking``): ``none`` (the crop as it is),
@@ -17,7 +18,13 @@ strategies of ``jaxell.nn`` (``TrainConfig.masking``): ``none`` (the crop as it 
   scene labels the unseen images exactly.
 
 Reported per strategy and background: the mean IoU of the predicted ellipse with the projected
-ellipsoid and the fraction with IoU > 0.8, with the inscribed ellipse as a baseline. Default
+ellipsoid and the fraction with IoU > 0.8, with the inscribed ellipse as a baseline, each as
+``{"mean", "lo", "hi"}``: the value and its 95 % bootstrap interval over training seeds
+(``--seeds N``: networks of seeds ``seed … seed+N−1``, default 1; the first in
+``runs/<strategy>``, the others in ``runs/<strategy>-seed<k>``) × test images
+(``jaxell.metrics``). ``difference`` holds, per background, the paired (same images)
+differences ``<strategy>-none`` (does masking help?) and ``<strategy>-inscribed``; the report
+says in words which are within noise. Default
 run, measured: ``cat``, 160 training-scene images (the data of ``linemod_position``), 80
 unseen-background images, three ``cpu`` trainings of 150 epochs: 4.8 min on the 2-core CPU
 shared with other jobs, with the training scene already rendered (it takes ~40 s more
@@ -43,6 +50,9 @@ DEFAULT_IMAGES = 160
 DEFAULT_TEST_IMAGES = 80
 STRATEGIES = ("none", "ellipse", "mask")
 BACKGROUNDS = ("same", "unseen")
+#: Bumped when the cached strategy entries change meaning (2: per-image IoUs per seed).
+CACHE_VERSION = 2
+METRICS = {"mean_iou": "mean IoU", "iou_gt_0.8": "IoU > 0.8"}
 
 
 def _parser():
@@ -58,7 +68,8 @@ def _parser():
     p.add_argument("--preset", choices=["cpu", "paper"], default="cpu")
     p.add_argument("--epochs", type=int, help="override the preset's epochs")
     p.add_argument("--out", type=Path, default=Path("results/background_masks"))
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="split, scenes and first training seed")
+    p.add_argument("--seeds", type=int, default=1, help="networks per strategy (default 1)")
     return p
 
 
@@ -73,6 +84,8 @@ def _check(args):
         raise SystemExit(f"--test-images must be >= 4, got {args.test_images}")
     if args.epochs is not None and args.epochs < 1:
         raise SystemExit(f"--epochs must be >= 1, got {args.epochs}")
+    if args.seeds < 1:
+        raise SystemExit(f"--seeds must be >= 1, got {args.seeds}")
 
 
 def _views(root: Path, obj_id: int, n: int):
@@ -81,31 +94,50 @@ def _views(root: Path, obj_id: int, n: int):
     return object_views(BopDataset(root, "test", scenes=[obj_id]), obj_id)[:n]
 
 
-def _iou_stats(pred, labels) -> dict:
+def _ious(pred, labels) -> list[float]:
     from jaxell.geometry import ellipse_iou
 
-    iou = np.asarray(ellipse_iou(pred, labels))
-    return {"mean_iou": float(iou.mean()), "iou_gt_0.8": float(np.mean(iou > 0.8)), "n": len(iou)}
+    return np.asarray(ellipse_iou(pred, labels), np.float64).tolist()
+
+
+def _stats(ious: list[list[float]], seed: int) -> tuple[dict, dict]:
+    """Per metric, ``with_interval`` of the IoUs ``(seeds, images)``; and the JSON row
+    (intervals and the image count)."""
+    from jaxell.metrics import with_interval
+
+    iou = np.asarray(ious, np.float64)
+    got = {k: with_interval(iou if k == "mean_iou" else (iou > 0.8).astype(np.float64), seed=seed)
+           for k in METRICS}  # fmt: skip
+    return got, {**{k: v[0] for k, v in got.items()}, "n": iou.shape[1]}
 
 
 def run_strategy(masking, train_v, labels_tr, tests, args, out) -> dict:
-    """Train with one masking strategy and test on every background; cached."""
+    """Train with one masking strategy (``args.seeds`` networks) and test on every background;
+    cached (per-image IoUs of every seed, the first seed's ellipses)."""
     from jaxell.nn.train import training_config
     from jaxell.pipeline import predict_views, train_object
 
+    seeds = [args.seed + k for k in range(args.seeds)]
     cache = out / "strategies" / f"{masking}.json"
     if cache.is_file():
-        return json.loads(cache.read_text())
+        entry = json.loads(cache.read_text())
+        if entry.get("version") == CACHE_VERSION and entry.get("seeds") == seeds:
+            return entry
     t0 = time.perf_counter()
-    cfg = training_config(args.preset, epochs=args.epochs, seed=args.seed, masking=masking)
-    net, result, _ = train_object(train_v, labels_tr, cfg, out / "runs" / masking, seed=args.seed)
-    entry = {"masking": masking, "best_val_iou": float(result.best_iou), "backgrounds": {}}
-    for bg, (frames, labels) in tests.items():
-        pred = predict_views(frames, net)
-        entry["backgrounds"][bg] = _iou_stats(pred, labels)
-        entry["backgrounds"][bg]["predicted"] = {
-            k: np.asarray(getattr(pred, k)).tolist() for k in ("center", "axes", "angle")
-        }
+    entry = {"version": CACHE_VERSION, "seeds": seeds, "masking": masking, "best_val_iou": [],
+             "backgrounds": {bg: {"iou": []} for bg in tests}}  # fmt: skip
+    for k, seed in enumerate(seeds):
+        cfg = training_config(args.preset, epochs=args.epochs, seed=seed, masking=masking)
+        run = out / "runs" / (masking if k == 0 else f"{masking}-seed{seed}")
+        net, result, _ = train_object(train_v, labels_tr, cfg, run, seed=args.seed)
+        entry["best_val_iou"].append(float(result.best_iou))
+        for bg, (frames, labels) in tests.items():
+            pred = predict_views(frames, net)
+            entry["backgrounds"][bg]["iou"].append(_ious(pred, labels))
+            if k == 0:  # for the figures
+                entry["backgrounds"][bg]["predicted"] = {
+                    f: np.asarray(getattr(pred, f)).tolist() for f in ("center", "axes", "angle")
+                }
     entry["seconds"] = time.perf_counter() - t0
     write_json_atomic(cache, entry)
     return entry
@@ -142,9 +174,22 @@ def main(argv=None) -> dict:
     rows = {}
     for m in tqdm(args.strategies, desc="strategies", unit="run"):
         rows[m] = run_strategy(m, train_v, labels_tr, tests, args, out)
-    inscribed = {}
-    for bg, (fs, lab) in tests.items():
-        inscribed[bg] = _iou_stats(ellipse_from_box(np.stack([f.box for f in fs])), lab)
+    from jaxell.metrics import paired_difference
+
+    # One bootstrap seed per background: every strategy and the baseline get the same images.
+    got, table, difference = {}, {}, {}
+    for b, (bg, (fs, lab)) in enumerate(tests.items()):
+        got["inscribed", bg], table["inscribed", bg] = _stats(
+            [_ious(ellipse_from_box(np.stack([f.box for f in fs])), lab)], b
+        )
+        for m, e in rows.items():
+            got[m, bg], table[m, bg] = _stats(e["backgrounds"][bg]["iou"], b)
+        pairs = [(m, "none") for m in rows if m != "none" and "none" in rows]
+        pairs += [(m, "inscribed") for m in rows]
+        difference[bg] = {f"{a}-{c}": {k: paired_difference(got[a, bg][k], got[c, bg][k])
+                                        for k in METRICS}
+                          for a, c in pairs}  # fmt: skip
+    inscribed = {bg: table["inscribed", bg] for bg in tests}
 
     from jaxell.data import read_rgb
     from jaxell.viz import GREEN, RED, crop_grid, save_png
@@ -168,14 +213,12 @@ def main(argv=None) -> dict:
         "test_images": {bg: len(v[0]) for bg, v in tests.items()},
         "unseen_data": str(unseen_root),
         "strategies": {
-            m: {
-                "best_val_iou": e["best_val_iou"],
-                **{bg: {k: v for k, v in s.items() if k != "predicted"}
-                   for bg, s in e["backgrounds"].items()},
-            }
+            m: {"best_val_iou": e["best_val_iou"], **{bg: table[m, bg] for bg in tests}}
             for m, e in rows.items()
         },
         "inscribed": inscribed,
+        "difference": difference,
+        "seeds": args.seeds,
         "preset": args.preset,
         "seconds": seconds,
     }  # fmt: skip
@@ -188,29 +231,38 @@ def main(argv=None) -> dict:
 
 
 def _report(r, args) -> str:
+    from jaxell.metrics import interval_scope, verdict
+
+    cell = lambda v: f"{v['mean']:.3f} [{v['lo']:.3f}, {v['hi']:.3f}]"
     lines = [
         "# Background masking during training, on seen and unseen backgrounds",
         "",
         f"Object `{r['object']}` (synthetic LINEMOD-like); {r['train_images']} training images; "
         f"test: {r['test_images']['same']} held-out images of the training scene (same) and "
         f"{r['test_images']['unseen']} images of another scene (unseen background: seed "
-        f"{args.seed + 1}); preset `{r['preset']}`; {r['seconds'] / 60:.1f} min.",
+        f"{args.seed + 1}); preset `{r['preset']}`, {r['seeds']} network(s) per strategy; "
+        f"{r['seconds'] / 60:.1f} min. Every cell: value [95 % bootstrap interval over "
+        f"{interval_scope(r['seeds'], 'test images')}].",
         "",
         "| strategy | val IoU | same: mean IoU | same: IoU > 0.8 | unseen: mean IoU "
         "| unseen: IoU > 0.8 |",
         "|---|---|---|---|---|---|",
     ]
+    cells = lambda e: " | ".join(cell(e[bg][k]) for bg in BACKGROUNDS for k in METRICS)
     for m, e in r["strategies"].items():
-        lines.append(
-            f"| {m} | {e['best_val_iou']:.3f} | {e['same']['mean_iou']:.3f} "
-            f"| {e['same']['iou_gt_0.8']:.3f} | {e['unseen']['mean_iou']:.3f} "
-            f"| {e['unseen']['iou_gt_0.8']:.3f} |"
-        )
-    i = r["inscribed"]
+        lines.append(f"| {m} | {np.mean(e['best_val_iou']):.3f} | {cells(e)} |")
     lines += [
-        f"| inscribed (no network) | – | {i['same']['mean_iou']:.3f} | "
-        f"{i['same']['iou_gt_0.8']:.3f} | {i['unseen']['mean_iou']:.3f} "
-        f"| {i['unseen']['iou_gt_0.8']:.3f} |",
+        f"| inscribed (no network) | – | {cells(r['inscribed'])} |",
+        "",
+        "Paired differences (the same test images; a tie when the interval holds 0):",
+        "",
+        *(
+            f"- **{bg}**, {pair.replace('-', ' − ')}: "
+            + "; ".join(verdict(label, d[k], *pair.split("-")) for k, label in METRICS.items())
+            + "."
+            for bg, pairs in r["difference"].items()
+            for pair, d in pairs.items()
+        ),
         "",
         "Crops (red: projected ellipsoid; green: `none`, blue: `ellipse`, yellow: `mask`):",
         "",

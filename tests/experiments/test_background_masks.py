@@ -20,9 +20,22 @@ def test_tiny_run(tmp_path):
         assert (out / name).is_file()
     assert json.loads((out / "results.json").read_text())["strategies"] == r["strategies"]
     assert list(r["strategies"]) == ["none", "mask"]
-    for e in r["strategies"].values():
+    for e in [*r["strategies"].values(), r["inscribed"]]:
         for bg in bm.BACKGROUNDS:
-            assert 0 <= e[bg]["mean_iou"] <= 1 and 0 <= e[bg]["iou_gt_0.8"] <= 1
+            for k in bm.METRICS:
+                assert 0 <= e[bg][k]["lo"] <= e[bg][k]["mean"] <= e[bg][k]["hi"] <= 1
+    # Paired differences on the same images: the estimates subtract.
+    for bg in bm.BACKGROUNDS:
+        assert set(r["difference"][bg]) == {"mask-none", "none-inscribed", "mask-inscribed"}
+        for pair, diff in r["difference"][bg].items():
+            a, b = pair.split("-")
+            ea = r["inscribed"] if a == "inscribed" else r["strategies"][a]
+            eb = r["inscribed"] if b == "inscribed" else r["strategies"][b]
+            for k, d in diff.items():
+                assert d["mean"] == pytest.approx(ea[bg][k]["mean"] - eb[bg][k]["mean"])
+                assert d["lo"] <= d["mean"] <= d["hi"]
+    report = (out / "report.md").read_text()
+    assert "test images (one training seed)" in report and "mask − none" in report
     assert r["test_images"]["unseen"] == 6
     # Independent truth: the inscribed baseline on the unseen scene, recomputed here.
     from jaxell.data import BopDataset
@@ -34,7 +47,9 @@ def test_tiny_run(tmp_path):
     lab, ok = project_labels(q, unseen)
     assert ok.all()
     iou = np.asarray(ellipse_iou(ellipse_from_box(np.stack([f.box for f in unseen])), lab))
-    assert r["inscribed"]["unseen"]["mean_iou"] == pytest.approx(float(iou.mean()), abs=1e-5)
+    assert r["inscribed"]["unseen"]["mean_iou"]["mean"] == pytest.approx(
+        float(iou.mean()), abs=1e-5
+    )
 
     # The unseen scene really has another background: its images differ from the training
     # scene's beyond the object (mean colour outside the object's mask).
@@ -50,5 +65,7 @@ def test_tiny_run(tmp_path):
 def test_bad_arguments(tmp_path):
     with pytest.raises(SystemExit, match="--object"):
         bm.main(["--object", "teapot", "--out", str(tmp_path)])
+    with pytest.raises(SystemExit, match="--seeds"):
+        bm.main(["--seeds", "0", "--out", str(tmp_path)])
     with pytest.raises(SystemExit, match="--test-images"):
         bm.main(["--test-images", "1", "--out", str(tmp_path)])
