@@ -27,7 +27,12 @@ the scale error; per object the distance of the ellipsoid's centre, its axis err
 of its projections into the test views against the same boxes reconstructed with the true
 cameras; and the test poses (median position and orientation error, fraction within 20 cm and
 20°), with the predicted ellipses and with the ellipses inscribed in the boxes (no training
-needed).
+needed), and the IoU of each detection's ellipse with its instance's projected ellipsoid.
+Every headline is ``{"mean", "lo", "hi"}``: the value and its 95 % bootstrap interval over the
+test frames (the IoUs: over the detections) of one training seed (``jaxell.metrics``; None
+where a median is infinite): a scene's networks take most of the run's time, so there is no
+``--seeds`` here. ``difference`` is the paired predicted − inscribed on the same frames (and
+detections), which the report puts in words (a tie when its interval holds 0).
 
 Images: ``--images`` views of the room's camera loop (default 60: half of the loop, 2–6 m
 from the objects); every 4th is a test image, the others train. Training: the ``cpu``
@@ -274,19 +279,44 @@ def _ellipse_ious(test, scene, q_t, used, views) -> list[float]:
     return ious
 
 
-def _summary(rows: list[dict]) -> dict:
-    from jaxell.metrics import summarise_poses
+#: The headline of the test poses (metric, name in words, higher is better).
+_HEADLINE = (
+    ("median_position_error_m", "median position error", False),
+    ("median_orientation_error_deg", "median orientation error", False),
+    ("within_20cm_20deg", "< 20 cm & 20°", True),
+    ("within_10cm_10deg", "< 10 cm & 10°", True),
+    ("ellipse_iou_mean", "ellipse IoU", True),
+    ("ellipse_iou_gt_0.8", "IoU > 0.8", True),
+)
+
+
+def _intervals(rows: list[dict], ious: list[float]) -> dict:
+    """``with_interval`` of each ``_HEADLINE`` metric: over the test frames ``rows`` (a frame
+    without a pose: infinite errors) and over the detections' ellipse ``ious``."""
+    from jaxell.metrics import with_interval
 
     pe = np.array([r.get("position_error_m", np.inf) for r in rows])
     oe = np.array([r.get("orientation_error_deg", np.inf) for r in rows])
-    s = summarise_poses(pe, oe, within=((0.2, 20.0), (0.1, 10.0)))
+    iou = np.asarray(ious, np.float64)
+    per = {
+        "median_position_error_m": (pe, "median", 0),
+        "median_orientation_error_deg": (oe, "median", 0),
+        "within_20cm_20deg": (((pe < 0.2) & (oe < 20.0)).astype(np.float64), "mean", 0),
+        "within_10cm_10deg": (((pe < 0.1) & (oe < 10.0)).astype(np.float64), "mean", 0),
+        # Bootstrap seed 1 over the detections, 0 over the frames: methods are paired.
+        "ellipse_iou_mean": (iou, "mean", 1),
+        "ellipse_iou_gt_0.8": ((iou > 0.8).astype(np.float64), "mean", 1),
+    }
+    return {k: with_interval(v, stat, seed=b) for k, (v, stat, b) in per.items() if len(v)}
+
+
+def _summary(rows: list[dict], got: dict) -> dict:
+    from jaxell.metrics import strict
+
     return {
         "images": len(rows),
         "localised": int(sum(r["ok"] for r in rows)),
-        "median_position_error_m": s["median_position_error_m"],
-        "median_orientation_error_deg": s["median_rotation_error_deg"],
-        "within_20cm_20deg": s["within"][0],
-        "within_10cm_10deg": s["within"][1],
+        **{k: strict(got[k][0]) if k in got else None for k, _, _ in _HEADLINE},
     }
 
 
@@ -403,11 +433,16 @@ def main(argv=None) -> dict:
         lap("localise (predicted)")
     write_json_atomic(loc_path, {**methods, "training": train_key})
     _, test_views = _test_detections(test, scene)
-    summary = {m: _summary(r) for m, r in methods.items()}
-    for m in summary:
-        iou = np.array(_ellipse_ious(test, scene, q_sfm_t, used[m], test_views))
-        summary[m]["ellipse_iou_mean"] = float(iou.mean()) if len(iou) else float("nan")
-        summary[m]["ellipse_iou_gt_0.8"] = float(np.mean(iou > 0.8)) if len(iou) else float("nan")
+    from jaxell.metrics import paired_difference, strict
+
+    got = {m: _intervals(rows, _ellipse_ious(test, scene, q_sfm_t, used[m], test_views))
+           for m, rows in methods.items()}  # fmt: skip
+    summary = {m: _summary(rows, got[m]) for m, rows in methods.items()}
+    difference = None
+    if "predicted" in got:
+        a, b = got["predicted"], got["inscribed"]
+        difference = {k: strict(paired_difference(a[k], b[k])) if k in a and k in b else None
+                      for k, _, _ in _HEADLINE}  # fmt: skip
 
     from jaxell.viz import cumulative_plot
 
@@ -435,6 +470,7 @@ def main(argv=None) -> dict:
         "reconstruction": recon,
         "networks": {str(k): v for k, v in records.items()},
         "localisation": summary,
+        "difference": difference,
         "preset": args.preset,
         "stages_s": stages,
         "seconds": seconds,
@@ -448,6 +484,8 @@ def main(argv=None) -> dict:
 
 
 def _report(r: dict, args) -> str:
+    from jaxell.metrics import verdict
+
     s = r["sfm"]
     w, h = r["image_size"]
     lines = [
@@ -496,13 +534,17 @@ def _report(r: dict, args) -> str:
         "| < 20 cm & 20° | < 10 cm & 10° | ellipse IoU mean | IoU > 0.8 |",
         "|---|---|---|---|---|---|---|---|",
     ]
+    num = lambda x: "∞" if x is None else f"{x:.3f}"
+    cell = lambda d: "–" if d is None else f"{num(d['mean'])} [{num(d['lo'])}, {num(d['hi'])}]"
     for m, v in r["localisation"].items():
-        lines.append(
-            f"| {m} | {v['localised']}/{v['images']} | {v['median_position_error_m']:.3f} "
-            f"| {v['median_orientation_error_deg']:.2f} | {v['within_20cm_20deg']:.2f} "
-            f"| {v['within_10cm_10deg']:.2f} | {v['ellipse_iou_mean']:.3f} "
-            f"| {v['ellipse_iou_gt_0.8']:.2f} |"
-        )
+        cells = " | ".join(cell(v[k]) for k, _, _ in _HEADLINE)
+        lines.append(f"| {m} | {v['localised']}/{v['images']} | {cells} |")
+    lines += ["", "Every cell: value [95 % bootstrap interval over the test frames (the IoUs: "
+              "over the detections), one training seed]."]  # fmt: skip
+    if r["difference"] is not None:
+        lines += ["", "Predicted − inscribed (paired; a tie when the interval holds 0): "
+                  + "; ".join(verdict(label, r["difference"][k], "predicted", "inscribed", hi)
+                              for k, label, hi in _HEADLINE) + "."]  # fmt: skip
     lines += ["", "Wall time per stage (s): " + ", ".join(
         f"{k} {v:.0f}" for k, v in r["stages_s"].items()) + "."]  # fmt: skip
     lines += ["", "![position error](position_error.png)", "", "![a test image](localisation.png)",

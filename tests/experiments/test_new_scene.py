@@ -39,12 +39,17 @@ def test_tiny_room_with_true_cameras(tmp_path):
     loc = r["localisation"]
     assert set(loc) == {"inscribed"}
     for m in loc.values():
-        assert m["images"] == 3 and 0 <= m["within_20cm_20deg"] <= 1
+        w = m["within_20cm_20deg"]
+        assert m["images"] == 3 and 0 <= w["lo"] <= w["mean"] <= w["hi"] <= 1
+    assert r["difference"] is None  # no predicted ellipses without training
     rows = json.loads((out / "localisation.json").read_text())["inscribed"]
     errs = [row["position_error_m"] for row in rows if row["ok"]]
-    assert np.median(errs + [np.inf] * (3 - len(errs))) == pytest.approx(
-        loc["inscribed"]["median_position_error_m"]
-    )
+    med = loc["inscribed"]["median_position_error_m"]
+    want = np.median(errs + [np.inf] * (3 - len(errs)))
+    assert med["mean"] == pytest.approx(want) if np.isfinite(want) else med["mean"] is None
+    if med["mean"] is not None and med["hi"] is not None:
+        assert med["lo"] <= med["mean"] <= med["hi"]
+    assert "test frames" in (out / "report.md").read_text()
     # Resuming reuses the cached localisation and gives the same numbers.
     assert new_scene.main(args)["localisation"] == loc
 
@@ -54,3 +59,25 @@ def test_bad_arguments(tmp_path):
         new_scene.main(["--images", "3", "--out", str(tmp_path)])
     with pytest.raises(SystemExit, match="--test-every"):
         new_scene.main(["--test-every", "1", "--out", str(tmp_path)])
+
+
+def test_headline_intervals_and_paired_difference():
+    """The report's numbers from per-frame rows (no rendering): medians with a failed frame as
+    an infinite error, fractions within 20 cm & 20°, the paired difference of the estimates."""
+    from jaxell.metrics import paired_difference
+
+    pe, oe = [0.05, 0.3, 0.12, 0.08, 0.15], [2.0, 25.0, 5.0, 12.0, 3.0]
+    rows = [{"ok": True, "position_error_m": p, "orientation_error_deg": o}
+            for p, o in zip(pe, oe, strict=True)] + [{"ok": False}]  # fmt: skip
+    a = new_scene._intervals(rows, [0.9, 0.7, 0.95])
+    s = new_scene._summary(rows, a)
+    assert s["images"] == 6 and s["localised"] == 5
+    assert s["median_position_error_m"]["mean"] == pytest.approx(np.median(pe + [np.inf]))
+    assert s["within_20cm_20deg"]["mean"] == pytest.approx(4 / 6)
+    assert s["ellipse_iou_gt_0.8"]["mean"] == pytest.approx(2 / 3)
+    for v in s.values():
+        if isinstance(v, dict) and v["hi"] is not None:
+            assert v["lo"] <= v["mean"] <= v["hi"]
+    b = new_scene._intervals(rows[:1] * 6, [0.5, 0.5, 0.5])
+    d = paired_difference(a["within_20cm_20deg"], b["within_20cm_20deg"])
+    assert d["mean"] == pytest.approx(4 / 6 - 1.0) and d["lo"] <= d["mean"] <= d["hi"]
