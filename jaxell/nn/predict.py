@@ -71,9 +71,7 @@ def load_network(path: str | Path) -> Network:
     ``FileNotFoundError`` if there is none; ``ValueError`` naming the folder if its
     ``train.json`` or its arrays cannot be read.
     """
-    import orbax.checkpoint as ocp
-
-    from jaxell.nn.train import TrainConfig, abstract_state, newest_checkpoint
+    from jaxell.nn.train import TrainConfig, abstract_state, newest_checkpoint, restore_state
 
     path = Path(path).absolute()
     hit = newest_checkpoint(path)
@@ -88,13 +86,7 @@ def load_network(path: str | Path) -> Network:
         raise ValueError(
             f"{folder / 'train.json'}: not a jaxell training configuration ({e!r})"
         ) from None
-    ckpt = ocp.StandardCheckpointer()
-    try:
-        state = ckpt.restore(folder, abstract_state(cfg))
-    except Exception as e:  # orbax's errors name shapes, not the folder
-        raise ValueError(f"{folder}: cannot restore the checkpoint: {e}") from None
-    finally:
-        ckpt.close()
+    state = restore_state(folder, abstract_state(cfg))
     return Network(cfg.model, state["params"], state["stats"])
 
 

@@ -169,6 +169,10 @@ class TrainResult:
     #: Per-step diagnostics of the steps this call ran, aligned with ``losses``:
     #: ``grad_norm`` and ``out_grad_norm`` (see ``Trainer.step``).
     diagnostics: dict[str, list[float]] = dataclasses.field(default_factory=dict)
+    #: With ``out_dir=None``: the state of the best epoch (host arrays) and its ``train.json``
+    #: entries (``epoch``, ``best_iou`` and the epoch's metrics); None when written to disk.
+    best_state: dict | None = None
+    best_info: dict | None = None
 
 
 def _masked_mean(values, valid):
@@ -262,11 +266,48 @@ def abstract_state(cfg: TrainConfig, sharding=None) -> dict:
     abstract = nnx.eval_shape(lambda: EllipseRegressor(cfg.model))
     abstract.train()
     _, params, stats = nnx.split(abstract, nnx.Param, ...)
-    tx = _compiled(cfg, 1, tuple(jax.devices()[:1]))["tx"]
+    tx = _compiled(cfg, 1, tuple(jax.local_devices()[:1]))["tx"]
     with jax.numpy_dtype_promotion("standard"):
         opt = jax.eval_shape(tx.init, params)
     state = {"params": params, "stats": stats, "opt": opt}
     return jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=sharding), state)
+
+
+def checkpointer():
+    """orbax's ``StandardCheckpointer`` for this process.
+
+    In a multi-process run (``jax.distributed``) a checkpoint is this process's alone (orbax
+    would otherwise wait at barriers for the others), written from and read into host (NumPy)
+    arrays: orbax does not serialise process-local device arrays there. jaxell writes
+    checkpoints from process 0 only in such a run (``jaxell.pipeline.distributed``).
+    """
+    import orbax.checkpoint as ocp
+
+    if jax.process_count() == 1:
+        return ocp.StandardCheckpointer()
+    p = jax.process_index()
+    opts = ocp.options.MultiprocessingOptions(
+        primary_host=p, active_processes={p}, barrier_sync_key_prefix=f"jaxell_{p}"
+    )
+    return ocp.StandardCheckpointer(multiprocessing_options=opts)
+
+
+def restore_state(path, target: dict, sharding=None) -> dict:
+    """A checkpointed state restored onto ``target``'s shapes (``abstract_state``), placed with
+    ``sharding`` (default: the target's). ``ValueError`` naming the folder if its arrays do not
+    match."""
+    ckpt = checkpointer()
+    try:
+        if jax.process_count() == 1:
+            return ckpt.restore(path, target)
+        host = jax.tree.map(lambda a: np.zeros(a.shape, a.dtype), target)
+        state = ckpt.restore(path, host)
+    except Exception as e:  # orbax raises assorted errors with shapes, not the folder
+        raise ValueError(f"{path}: cannot restore the checkpoint: {e}") from None
+    finally:
+        ckpt.close()
+    put = (lambda a: jax.device_put(a, sharding)) if sharding is not None else jnp.asarray
+    return jax.tree.map(put, state)
 
 
 class Trainer:
@@ -274,7 +315,8 @@ class Trainer:
 
     def __init__(self, cfg: TrainConfig, steps_per_epoch: int, devices=None, init_weights=None):
         self.cfg = cfg
-        devices = tuple(jax.devices() if devices is None else devices)
+        # This process's devices: in a multi-process run each trains its own networks.
+        devices = tuple(jax.local_devices() if devices is None else devices)
         if cfg.batch_size % len(devices):
             raise ValueError(
                 f"batch_size {cfg.batch_size} must be a multiple of the {len(devices)} devices"
@@ -339,13 +381,11 @@ class Trainer:
         point leaves at least one complete checkpoint among the three names, which
         `recover_checkpoint` (called by `train` on resume) puts back as ``path``.
         """
-        import orbax.checkpoint as ocp
-
         path = Path(path).absolute()
         tmp, old = _siblings(path)
         _discard(tmp)
-        ckpt = ocp.StandardCheckpointer()
-        ckpt.save(tmp, self.state)
+        ckpt = checkpointer()
+        ckpt.save(tmp, self.state if jax.process_count() == 1 else jax.device_get(self.state))
         ckpt.wait_until_finished()
         ckpt.close()
         write_json_atomic(tmp / "train.json", {"config": self.cfg.to_json(), **extra})
@@ -358,21 +398,13 @@ class Trainer:
     def restore(self, path: Path) -> dict:
         """Load the checkpoint folder ``path`` (`save`'s); ``ValueError`` naming it if its
         configuration or its arrays do not match this trainer's."""
-        import orbax.checkpoint as ocp
-
         path = Path(path).absolute()
         info = _checkpoint_info(path)
         if info is None:
             raise ValueError(f"{path}: not a complete jaxell checkpoint (no valid train.json)")
         check_compatible(info.get("config"), self.cfg, path)
         target = abstract_state(self.cfg, self.replicated)
-        ckpt = ocp.StandardCheckpointer()
-        try:
-            self.state = ckpt.restore(path, target)
-        except Exception as e:  # orbax raises assorted errors with shapes, not the folder
-            raise ValueError(f"{path}: cannot restore the checkpoint: {e}") from None
-        finally:
-            ckpt.close()
+        self.state = restore_state(path, target, self.replicated)
         return info
 
 
@@ -671,6 +703,7 @@ def train(
         dynamic_ncols=True,
     )
     last_iou = float("nan")
+    best_state = best_info = None
     t_run = time.perf_counter()
     elapsed0 = metrics[-1].get("elapsed_s", 0.0) if metrics else 0.0
     try:
@@ -719,8 +752,11 @@ def train(
                 m["best"] = last_iou > best
                 if m["best"]:
                     best = last_iou
+                    info = {"epoch": epoch, "best_iou": best, **m}
                     if out is not None:
-                        trainer.save(out / "best", {"epoch": epoch, "best_iou": best, **m})
+                        trainer.save(out / "best", info)
+                    else:  # kept in memory (a multi-process worker's run)
+                        best_state, best_info = jax.device_get(trainer.state), dict(info)
             m["elapsed_s"] = elapsed0 + time.perf_counter() - t_run
             metrics.append(m)
             if out is not None:
@@ -735,7 +771,7 @@ def train(
                 on_epoch_end(epoch, m)
     finally:
         bar.close()
-    return TrainResult(losses, metrics, best, out, trainer, diagnostics)
+    return TrainResult(losses, metrics, best, out, trainer, diagnostics, best_state, best_info)
 
 
 # ----------------------------------------------------------------------------- the recipe
