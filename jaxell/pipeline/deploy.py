@@ -99,20 +99,28 @@ def localize_images(
     candidate instances' ``networks`` (``{object_id: Network}``; None: inscribed ellipses).
 
     **Returns:** ``(localizations, detections with their ellipses, timing)``, one per image
-    (``localize_frames``).
+    (``localize_frames``). In a multi-process run (``jaxell.pipeline.distributed``) each
+    process reads and localises its share of the images and every process gets all results.
     """
     from tqdm import tqdm
 
+    from jaxell.pipeline import distributed as dist
     from jaxell.pipeline.ellipses import with_predicted_ellipses
-    from jaxell.pipeline.localization import localize_frames
+    from jaxell.pipeline.localization import localize_frames, merge_timings
 
+    # In a multi-process run each process reads and localises its share of the images.
+    mine = dist.shard(len(images))
     dets = []
     empty = Detections(np.zeros((0, 4)), np.zeros(0, int), np.zeros(0))
-    for im in tqdm(images, desc="ellipses", unit="image", disable=not progress or not networks):
-        d = detections.get(im.name, empty)
+    for i in tqdm(mine, desc="ellipses", unit="image", disable=not progress or not networks):
+        d = detections.get(images[i].name, empty)
         if networks:
-            d = with_predicted_ellipses(read_rgb(im.path), d, scene, networks)
+            d = with_predicted_ellipses(read_rgb(images[i].path), d, scene, networks)
         dets.append(d)
-    K = np.stack([im.K for im in images]) if images else np.zeros((0, 3, 3))
-    locs, timing = localize_frames(dets, scene, K, config, progress=progress)
-    return locs, dets, timing
+    K = np.stack([images[i].K for i in mine]).reshape(-1, 3, 3)
+    locs, timing = localize_frames(dets, scene, K, config, progress=progress, distributed=False)
+    ms = timing.pop("ms")
+    out = dist.gather(list(zip(locs, dets, ms, strict=True)), len(images))
+    timing = merge_timings(dist.allgather(timing))
+    timing["ms"] = [m for *_, m in out]
+    return [loc for loc, *_ in out], [d for _, d, _ in out], timing

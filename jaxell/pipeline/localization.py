@@ -17,7 +17,7 @@ import numpy as np
 from jaxell.detections import Detections
 from jaxell.pose.ransac import Localization, LocalizeConfig, localize, localize_batch
 
-__all__ = ["localize_frames", "pose_record", "usable_detections"]
+__all__ = ["localize_frames", "merge_timings", "pose_record", "usable_detections"]
 
 
 def usable_detections(detections: Detections, scene) -> int:
@@ -33,6 +33,7 @@ def localize_frames(
     *,
     warmup: bool = False,
     sharding=None,
+    distributed: bool = True,
     progress: bool = False,
 ) -> tuple[list[Localization], dict]:
     """Camera poses of many frames from their detections and the scene model.
@@ -46,14 +47,34 @@ def localize_frames(
       the timing).
     - `sharding`: a ``jax.sharding.NamedSharding`` over the batched frames (see
       ``localize_batch``).
+    - `distributed`: in a multi-process run (``jaxell.pipeline.distributed``), each process
+      localises its share of the frames (round-robin) and every process gets all the results;
+      False: this process localises all it is given (a caller that shares the frames itself).
 
     **Returns:** ``(localizations, timing)``; ``timing`` holds ``batched_frames``,
     ``batch_first_call_s`` (the warm-up's seconds, 0 without), ``batch_call_s`` and ``ms``,
-    each frame's share of its call in milliseconds.
+    each frame's share of its call in milliseconds (in a multi-process run, summed or the
+    longest over the processes, ``merge_timings``).
     """
     from tqdm import tqdm
 
+    from jaxell.pipeline import distributed as dist
+
     config = LocalizeConfig() if config is None else config
+    if distributed and dist.process_count() > 1:
+        n = len(detections)
+        Ks = np.asarray(K, np.float64)
+        Ks = np.broadcast_to(Ks, (n, 3, 3)) if Ks.shape == (3, 3) else Ks
+        mine = dist.shard(n)
+        locs, timing = localize_frames(
+            [detections[i] for i in mine], scene, Ks[mine] if len(mine) else np.zeros((0, 3, 3)),
+            config, warmup=warmup, sharding=sharding, distributed=False, progress=progress,
+        )  # fmt: skip
+        ms = timing.pop("ms")
+        out = dist.gather(list(zip(locs, ms, strict=True)), n)
+        timing = merge_timings(dist.allgather(timing))
+        timing["ms"] = [m for _, m in out]
+        return [loc for loc, _ in out], timing
     n = len(detections)
     Ks = np.asarray(K, np.float64)
     if Ks.shape == (3, 3):
@@ -87,6 +108,15 @@ def localize_frames(
         ms[i] = 1000 * (time.perf_counter() - t0)
     timing["ms"] = ms
     return locs, timing
+
+
+def merge_timings(timings: Sequence[dict]) -> dict:
+    """The ``localize_frames`` timings of several processes as one: frame counts summed,
+    call times the longest (the processes run at once)."""
+    out = {"batched_frames": sum(t["batched_frames"] for t in timings)}
+    for k in ("batch_first_call_s", "batch_call_s"):
+        out[k] = max(t[k] for t in timings)
+    return out
 
 
 def pose_record(loc: Localization) -> dict:

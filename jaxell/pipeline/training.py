@@ -17,16 +17,20 @@ import json
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
 from jaxell.data import read_image, read_rgb
 from jaxell.data.views import ObjectView
 from jaxell.geometry import Ellipse, Ellipsoid, ellipse_iou
-from jaxell.io import write_json_atomic
+from jaxell.io import write_json_atomic, write_text_atomic
 
 __all__ = [
     "ellipse_data",
+    "Trained",
+    "PendingRun",
+    "write_pending",
     "train_object",
     "train_networks",
     "load_networks",
@@ -55,6 +59,50 @@ def ellipse_data(views: Sequence[ObjectView], labels: Ellipse, masks: bool = Tru
     return EllipseData(images, boxes, labels, mk)
 
 
+class Trained(NamedTuple):
+    """A trained object regressor: its ``network`` (of the best checkpoint), the
+    ``TrainResult``, the ``(fit, val)`` indices of its views, and, for a run trained in memory
+    by a process of a multi-process run, the ``PendingRun`` process 0 writes (else None)."""
+
+    network: object
+    result: object
+    split: tuple
+    pending: PendingRun | None = None
+
+
+@dataclasses.dataclass
+class PendingRun:
+    """A run trained in memory (``train(out_dir=None)``), to be written to ``run_dir`` as
+    ``jaxell.nn.train`` writes one (``best/``, ``last/``, ``metrics.jsonl``) by
+    ``write_pending``."""
+
+    run_dir: Path
+    config: object
+    steps_per_epoch: int
+    best_state: dict
+    best_info: dict
+    last_state: dict
+    last_info: dict
+    metrics: list
+
+
+def write_pending(run: PendingRun) -> None:
+    """Write a ``PendingRun`` (on the process that writes, process 0)."""
+    import jax
+
+    from jaxell.nn.train import Trainer
+
+    trainer = Trainer(run.config, run.steps_per_epoch)
+    out = Path(run.run_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    for name, state, info in (("best", run.best_state, run.best_info),
+                              ("last", run.last_state, run.last_info)):  # fmt: skip
+        trainer.state = jax.device_put(state, trainer.replicated)
+        trainer.save(out / name, info)
+    text = "".join(json.dumps(m) + "\n" for m in run.metrics)
+    write_text_atomic(out / "metrics.jsonl", text)
+
+
 def train_object(
     views: Sequence[ObjectView],
     labels: Ellipse,
@@ -64,7 +112,7 @@ def train_object(
     seed,
     samples: int | None = None,
     progress: bool = False,
-):
+) -> Trained:
     """One object's regressor trained on ``views`` with ``labels (N,)``, as the paper does.
 
     **Arguments:** `config`: a ``jaxell.nn.train.TrainConfig``; `run_dir`: the run's folder
@@ -73,11 +121,13 @@ def train_object(
     by ``seed``) so that every object has the same steps per epoch and shares one
     compilation; `progress`: a progress bar per step.
 
-    **Returns:** ``(network of the best checkpoint, TrainResult, (fit, val) indices)``.
+    In a multi-process run (``jaxell.pipeline.distributed``) the run is trained in memory and
+    returned as ``Trained.pending`` for process 0 to write (``write_pending``).
     ``ValueError`` if the fitting views do not fill one batch.
     """
-    from jaxell.nn.predict import load_network
+    from jaxell.nn.predict import Network, load_network
     from jaxell.nn.train import train, validation_split
+    from jaxell.pipeline.distributed import process_count
 
     data = ellipse_data(views, labels, masks=config.masking == "mask")
     fit, val = validation_split(len(data), seed)
@@ -88,8 +138,20 @@ def train_object(
             f"{len(fit)} training crops (of {len(data)} views, {len(val)} validating) are fewer "
             f"than the batch size {config.batch_size}: use more images"
         )
-    result = train(data.subset(fit), data.subset(val), config, run_dir, progress=progress)
-    return load_network(Path(run_dir) / "best"), result, (fit, val)
+    if process_count() == 1:
+        result = train(data.subset(fit), data.subset(val), config, run_dir, progress=progress)
+        return Trained(load_network(Path(run_dir) / "best"), result, (fit, val))
+    import jax
+
+    result = train(data.subset(fit), data.subset(val), config, None, progress=progress)
+    state, last = result.best_state, jax.device_get(result.trainer.state)
+    pending = PendingRun(
+        Path(run_dir), config, len(fit) // config.batch_size, state, result.best_info, last,
+        {"epoch": config.epochs - 1, "best_iou": result.best_iou, **result.metrics[-1]},
+        result.metrics,
+    )  # fmt: skip
+    network = Network(config.model, state["params"], state["stats"])
+    return Trained(network, result, (fit, val), pending)
 
 
 def _labelled(ellipsoid: Ellipsoid, views: Sequence[ObjectView]):
@@ -121,66 +183,123 @@ def train_networks(
     ``object_id``, ``category_id``, ``train_crops``, ``val_crops``, ``epochs``,
     ``best_val_iou`` and ``train_seconds``.
     """
+    import jax
     from tqdm import tqdm
 
-    from jaxell.nn.predict import load_network
+    from jaxell.nn.predict import Network, load_network
+    from jaxell.pipeline import distributed as dist
 
     out_dir = Path(out_dir)
-    nets, records = {}, {}
     q = scene.ellipsoids
-    todo = [(i, int(o)) for i, o in enumerate(scene.object_ids) if int(o) in views]
-    for i, oid in tqdm(todo, desc="networks", unit="net", disable=not progress):
-        run = out_dir / f"obj_{oid}"
-        record = run / RECORD
-        if record.is_file():
-            rec = json.loads(record.read_text())
+    objs = [(i, int(o)) for i, o in enumerate(scene.object_ids) if int(o) in views]
+
+    def finished(oid):
+        path = out_dir / f"obj_{oid}" / RECORD
+        if path.is_file():
+            rec = json.loads(path.read_text())
             if rec.get("config") == config.to_json() and rec.get("samples") == samples:
-                records[oid] = rec["record"]
-                nets[oid] = load_network(run / "best")
-                continue
+                return rec["record"]
+        return None
+
+    def job(i, oid):
         t0 = time.perf_counter()
         ell = Ellipsoid(q.center[i], q.axes[i], q.rotation[i])
         kept, labels = _labelled(ell, views[oid])
         try:
-            nets[oid], res, (fit, val) = train_object(
-                kept, labels, config, run, seed=[seed, oid], samples=samples
-            )
+            t = train_object(kept, labels, config, out_dir / f"obj_{oid}", seed=[seed, oid],
+                             samples=samples)  # fmt: skip
         except ValueError as e:
             raise ValueError(f"object {oid}: {e}") from None
-        records[oid] = {
+        record = {
             "object_id": oid,
             "category_id": int(scene.category_ids[i]),
-            "train_crops": len(fit),
-            "val_crops": len(val),
+            "train_crops": len(t.split[0]),
+            "val_crops": len(t.split[1]),
             "epochs": config.epochs,
-            "best_val_iou": float(res.best_iou),
+            "best_val_iou": float(t.result.best_iou),
             "train_seconds": time.perf_counter() - t0,
         }
-        write_json_atomic(
-            record, {"config": config.to_json(), "samples": samples, "record": records[oid]}
-        )
-    return nets, records
+        if t.pending is None:  # written as it finishes: a later run resumes after it
+            write_record(oid, record)
+        return record, t.network, t.pending
+
+    def write_record(oid, record):
+        entry = {"config": config.to_json(), "samples": samples, "record": record}
+        write_json_atomic(out_dir / f"obj_{oid}" / RECORD, entry)
+
+    # Process 0's view of out_dir decides what is left; the rest is shared round-robin.
+    done = dist.broadcast({oid: r for _, oid in objs if (r := finished(oid)) is not None})
+    todo = [(i, oid) for i, oid in objs if oid not in done]
+    mine = [job(*todo[k]) for k in tqdm(dist.shard(len(todo)), desc="networks", unit="net",
+                                        disable=not progress)]  # fmt: skip
+    if dist.process_count() == 1:
+        trained = mine
+    else:
+        # Networks travel as host arrays; process 0 writes the runs and the records.
+        pack = lambda n: (n.config, *(jax.device_get(x) for x in (n.params, n.stats)))
+        trained = dist.gather([(r, pack(n), p) for r, n, p in mine], len(todo))
+        if dist.is_writer():
+            for (_, oid), (record, _, pending) in zip(todo, trained, strict=True):
+                write_pending(pending)
+                write_record(oid, record)
+        trained = [(r, Network(*n), p) for r, n, p in trained]
+    nets = {oid: n for (_, oid), (_, n, _) in zip(todo, trained, strict=True)}
+    records = {oid: r for (_, oid), (r, _, _) in zip(todo, trained, strict=True)}
+    if done:
+        if dist.process_count() == 1:
+            loaded = {oid: load_network(out_dir / f"obj_{oid}" / "best") for oid in done}
+        else:  # read by process 0, sent to the others
+            loaded = dist.broadcast(
+                {oid: pack(load_network(out_dir / f"obj_{oid}" / "best")) for oid in done}
+                if dist.is_writer() else None
+            )  # fmt: skip
+            loaded = {oid: Network(*n) for oid, n in loaded.items()}
+        nets.update(loaded)
+        records.update(done)
+    dist.barrier("jaxell.train_networks")
+    order = [oid for _, oid in objs]
+    return {o: nets[o] for o in order}, {o: records[o] for o in order}
 
 
 def load_networks(folder, scene=None) -> dict:
     """``{object_id: Network}`` of the runs ``folder/obj_<id>/best`` (``train_networks``' layout),
-    only the objects of ``scene`` when given. ``FileNotFoundError`` if the folder has none."""
-    from jaxell.nn.predict import load_network
+    only the objects of ``scene`` when given. ``FileNotFoundError`` if the folder has none. In a
+    multi-process run process 0 reads them and sends them to the others."""
+    import jax
 
-    folder = Path(folder)
-    if not folder.is_dir():
-        raise FileNotFoundError(f"{folder}: networks folder not found")
-    wanted = None if scene is None else {int(o) for o in scene.object_ids}
-    nets = {}
-    for run in sorted(folder.glob("obj_*")):
-        oid = run.name[4:]
-        if not oid.isdigit() or not (run / "best" / "train.json").is_file():
-            continue
-        if wanted is None or int(oid) in wanted:
-            nets[int(oid)] = load_network(run / "best")
-    if not nets:
-        raise FileNotFoundError(f"{folder}: no trained network (obj_<id>/best) found")
-    return nets
+    from jaxell.nn.predict import Network, load_network
+    from jaxell.pipeline import distributed as dist
+
+    def read():
+        folder_ = Path(folder)
+        if not folder_.is_dir():
+            raise FileNotFoundError(f"{folder_}: networks folder not found")
+        wanted = None if scene is None else {int(o) for o in scene.object_ids}
+        nets = {}
+        for run in sorted(folder_.glob("obj_*")):
+            oid = run.name[4:]
+            if not oid.isdigit() or not (run / "best" / "train.json").is_file():
+                continue
+            if wanted is None or int(oid) in wanted:
+                nets[int(oid)] = load_network(run / "best")
+        if not nets:
+            raise FileNotFoundError(f"{folder_}: no trained network (obj_<id>/best) found")
+        return nets
+
+    if dist.process_count() == 1:
+        return read()
+    packed = None
+    if dist.is_writer():
+        try:
+            packed = {
+                o: (n.config, *jax.device_get((n.params, n.stats))) for o, n in read().items()
+            }
+        except FileNotFoundError as e:
+            packed = str(e)
+    packed = dist.broadcast(packed)
+    if isinstance(packed, str):
+        raise FileNotFoundError(packed)
+    return {o: Network(*n) for o, n in packed.items()}
 
 
 def predict_views(views: Sequence[ObjectView], network, images=None) -> Ellipse:
