@@ -98,7 +98,7 @@ def run_strategy(masking, train_v, labels_tr, tests, args, out) -> dict:
         return json.loads(cache.read_text())
     t0 = time.perf_counter()
     cfg = training_config(args.preset, epochs=args.epochs, seed=args.seed, masking=masking)
-    net, result, _ = train_object(train_v, labels_tr, cfg, out / "runs" / masking, seed=args.seed)
+    net, result, *_ = train_object(train_v, labels_tr, cfg, out / "runs" / masking, seed=args.seed)
     entry = {"masking": masking, "best_val_iou": float(result.best_iou), "backgrounds": {}}
     for bg, (frames, labels) in tests.items():
         pred = predict_views(frames, net)

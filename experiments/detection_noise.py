@@ -103,7 +103,7 @@ def _network(name, args, out, train_v, labels_tr):
     )
     # A sixth of the training images validates (best checkpoint), as linemod_position does.
     try:
-        net, _, _ = train_object(train_v, labels_tr, cfg, run, seed=args.seed)
+        net = train_object(train_v, labels_tr, cfg, run, seed=args.seed).network
     except ValueError as e:
         raise SystemExit(f"object {name}: {e}") from None
     return net, str(run / "best")

@@ -113,7 +113,7 @@ def run_variant(variant, q, train_v, test_v, R_noisy, pts, diameter, args, out) 
     if not (ok_tr.all() and ok_te.all()):
         raise SystemExit(f"{variant}: the ellipsoid is not in front of every camera")
     cfg = training_config(args.preset, epochs=args.epochs, seed=args.seed)
-    net, result, _ = train_object(train_v, labels_tr, cfg, out / "runs" / slug, seed=args.seed)
+    net, result, *_ = train_object(train_v, labels_tr, cfg, out / "runs" / slug, seed=args.seed)
     pred = predict_views(test_v, net)
     ins = ellipse_from_box(np.stack([v.box for v in test_v]))
     ells = {"predicted": pred, "inscribed": ins}

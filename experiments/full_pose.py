@@ -98,6 +98,9 @@ def _parser():
     p.add_argument("--max-test", type=int, help="use at most this many test frames")
     p.add_argument("--out", type=Path, default=Path("results/full_pose"))
     p.add_argument("--seed", type=int, default=0)
+    from jaxell.pipeline.distributed import add_arguments
+
+    add_arguments(p)
     return p
 
 
@@ -141,12 +144,10 @@ class Setup:
 
 def _room_setup(args) -> Setup:
     from jaxell.data import BopDataset, frame_views
-    from jaxell.data.synth import generate
     from jaxell.data.synth.objects import by_id
     from jaxell.data.synth.scenes import ROOM_LOOP
     from jaxell.pipeline import scene_from_views
 
-    generate("room", args.room, images=args.images, seed=args.seed, scale=args.scale)
     frames = sorted(BopDataset(args.room, "test", scenes=[1]), key=lambda f: f.im_id)
     frames = [f for f in frames if f.im_id < args.images]
     # The last loop is the test trajectory, the loops before it the training trajectories.
@@ -230,8 +231,11 @@ def _detections(setup: Setup, args):
         rng = np.random.default_rng([args.seed, zlib.crc32(c.name.encode())])
         noise = {"jitter": args.jitter, "miss": args.miss, "fp": args.fp}
         dets.append(simulate_detections(views, c.width, c.height, cats, rng, **noise))
-    named = [(c.name, d) for c, d in zip(setup.test, dets, strict=True)]
-    save_detections(args.out / "detections.json", named)
+    from jaxell.pipeline.distributed import is_writer
+
+    if is_writer():
+        named = [(c.name, d) for c, d in zip(setup.test, dets, strict=True)]
+        save_detections(args.out / "detections.json", named)
     return dets, (
         f"simulated: corner σ {args.jitter:g} px, miss {args.miss:g}, "
         f"{args.fp:g} false positives/frame, objects ≥ {args.min_visib:g} visible"
@@ -248,22 +252,28 @@ def localize_method(setup: Setup, dets, nets, args, method: str) -> tuple[list[d
 
     from jaxell.data import read_rgb
     from jaxell.metrics import position_error, rotation_error_deg
+    from jaxell.pipeline import distributed as dist
     from jaxell.pipeline import localize_frames, with_predicted_ellipses
+    from jaxell.pipeline.localization import merge_timings
     from jaxell.pose import LocalizeConfig
 
+    # Frames are shared round-robin across the processes of a multi-process run: each reads
+    # and localises its share, the rows are gathered in frame order.
+    mine = dist.shard(len(setup.test))
     inputs, predict_ms = [], []
-    for c, d in tqdm(list(zip(setup.test, dets, strict=True)), desc=method, unit="frame"):
+    for i in tqdm(mine, desc=method, unit="frame"):
+        c, d = setup.test[i], dets[i]
         t0 = time.perf_counter()
         if method == "predicted" and len(d):
             d = with_predicted_ellipses(read_rgb(c.path), d, setup.scene, nets)
         predict_ms.append(1000 * (time.perf_counter() - t0))
         inputs.append(d)
     config = LocalizeConfig(budget=args.budget, seed=args.seed, refine=args.refine)
-    K = np.stack([c.K for c in setup.test])
-    locs, timing = localize_frames(inputs, setup.scene, K, config, warmup=True)
+    K = np.stack([setup.test[i].K for i in mine]).reshape(-1, 3, 3)
+    locs, timing = localize_frames(inputs, setup.scene, K, config, warmup=True, distributed=False)
     rows = []
-    for c, g, d, loc, pm, lm in zip(setup.test, setup.groups, inputs, locs, predict_ms,
-                                    timing.pop("ms"), strict=True):  # fmt: skip
+    for i, d, loc, pm, lm in zip(mine, inputs, locs, predict_ms, timing.pop("ms"), strict=True):
+        c, g = setup.test[i], setup.groups[i]
         pe = float(position_error(loc.R, loc.t, c.R, c.t)) if loc.ok else None
         re = float(rotation_error_deg(loc.R, c.R)) if loc.ok else None
         rows.append({
@@ -273,7 +283,7 @@ def localize_method(setup: Setup, dets, nets, args, method: str) -> tuple[list[d
             "R": loc.R.tolist() if loc.ok else None, "t": loc.t.tolist() if loc.ok else None,
             "predict_ms": pm, "localize_ms": lm,
         })  # fmt: skip
-    return rows, timing
+    return dist.gather(rows, len(setup.test)), merge_timings(dist.allgather(timing))
 
 
 def summarise(rows: list[dict]) -> dict:
@@ -341,21 +351,33 @@ def main(argv=None) -> dict:
     p = _parser()
     args = p.parse_args(argv)
     _check(args, p)
-    t0 = time.perf_counter()
-    out = args.out
-    out.mkdir(parents=True, exist_ok=True)
     from jaxell.detections import detections_json
     from jaxell.nn.train import training_config
+    from jaxell.pipeline import distributed as dist
     from jaxell.pipeline import train_networks
     from jaxell.viz import frame_error_plot
 
+    try:
+        dist.from_arguments(args)  # before any JAX computation
+    except ValueError as e:
+        p.error(str(e))
+    t0 = time.perf_counter()
+    out = args.out
+    if dist.is_writer():
+        out.mkdir(parents=True, exist_ok=True)
+        if args.data is None:  # rendered by process 0 alone, read by all
+            from jaxell.data.synth import generate
+
+            generate("room", args.room, images=args.images, seed=args.seed, scale=args.scale)
+    dist.barrier("full_pose.data")
     setup = _sevenscenes_setup(args) if args.data is not None else _room_setup(args)
     if args.max_test is not None:
         # Evenly spaced along the trajectory, so that a short run still sees near and far views.
         step = -(-len(setup.test) // args.max_test)
         setup.test, setup.test_views = setup.test[::step], setup.test_views[::step]
         setup.groups = setup.groups[::step]
-    setup.scene.save(out / "scene_model.json")
+    if dist.is_writer():
+        setup.scene.save(out / "scene_model.json")
     dets, source = _detections(setup, args)
     t_train = time.perf_counter()
     epochs = args.epochs or (DEFAULT_EPOCHS if args.preset == "cpu" else None)
@@ -373,15 +395,17 @@ def main(argv=None) -> dict:
     }
     for method in METHODS:
         cache = out / f"localization_{method}.json"
-        if cache.is_file():
-            got = json.loads(cache.read_text())
-            if got.get("key") == key:
-                per_method[method], timings[method] = got["frames"], got["timing"]
-                continue
+        got = json.loads(cache.read_text()) if dist.is_writer() and cache.is_file() else {}
+        got = dist.broadcast(got)
+        if got.get("key") == key:
+            per_method[method], timings[method] = got["frames"], got["timing"]
+            continue
         per_method[method], timings[method] = localize_method(setup, dets, nets, args, method)
-        write_json_atomic(
-            cache, {"key": key, "frames": per_method[method], "timing": timings[method]}
-        )
+        if dist.is_writer():
+            entry = {"key": key, "frames": per_method[method], "timing": timings[method]}
+            write_json_atomic(cache, entry)
+    if not dist.is_writer():
+        return {}
     groups = sorted(set(setup.groups))
     summary = {"all": {m: summarise(r) for m, r in per_method.items()}}
     if len(groups) > 1:

@@ -73,11 +73,24 @@ def _parser():
     p.add_argument("--out", type=Path, default=Path("results/linemod_position"))
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--noise-deg", type=float, default=2.0, help="orientation noise per Euler angle")
+    from jaxell.pipeline.distributed import add_arguments
+
+    add_arguments(p)
     return p
 
 
-def run_object(root: Path, split: str, obj_id: int, name: str, args, out: Path) -> dict:
-    """One object end to end; cached in ``out/objects/<name>.json``."""
+def cached(out: Path, name: str) -> dict | None:
+    """The finished entry of an object (``out/objects/<name>.json``), or None."""
+    path = out / "objects" / f"{name}.json"
+    if path.is_file():
+        entry = json.loads(path.read_text())
+        if entry.get("version") == CACHE_VERSION:
+            return entry
+    return None
+
+
+def run_object(root: Path, split: str, obj_id: int, name: str, args, out: Path):
+    """One object end to end: ``(entry, crops figure, the run to write or None)``."""
     from jaxell.data import read_rgb
     from jaxell.geometry import ellipse_from_box
     from jaxell.nn.train import training_config
@@ -91,13 +104,8 @@ def run_object(root: Path, split: str, obj_id: int, name: str, args, out: Path) 
         split_object,
         train_object,
     )
-    from jaxell.viz import GREEN, RED, crop_grid, save_png
+    from jaxell.viz import GREEN, RED, crop_grid
 
-    cache = out / "objects" / f"{name}.json"
-    if cache.is_file():
-        entry = json.loads(cache.read_text())
-        if entry.get("version") == CACHE_VERSION:
-            return entry
     t0 = time.perf_counter()
     try:
         obj = split_object(root, split, obj_id, args.seed)
@@ -110,7 +118,7 @@ def run_object(root: Path, split: str, obj_id: int, name: str, args, out: Path) 
         args.preset, epochs=args.epochs, batch_size=args.batch_size, seed=args.seed
     )
     # A sixth of the training images validates (best checkpoint), as the reference does.
-    net, result, _ = train_object(
+    net, result, _, pending = train_object(
         train_v, labels_tr, cfg, out / "runs" / name, seed=args.seed, progress=True
     )
     images = [read_rgb(v.image_path) for v in test_v]
@@ -123,7 +131,6 @@ def run_object(root: Path, split: str, obj_id: int, name: str, args, out: Path) 
     ells = {"predicted": pred, "inscribed": ellipse_from_box(boxes), "projected": labels_te}
     res, per = position_tables(ells, ellipsoid, test_v, R_noisy, pts, diameter, labels_te)
     grid = crop_grid(images[:24], boxes[:24], [(labels_te[:24], RED), (pred[:24], GREEN)])
-    save_png(out / f"crops_{name}.png", grid)
     entry = {
         "version": CACHE_VERSION,
         "obj_id": obj_id,
@@ -138,8 +145,19 @@ def run_object(root: Path, split: str, obj_id: int, name: str, args, out: Path) 
         "position_errors_m": {m: finite_or_none(r.position_error) for m, r in per.items()},
         "seconds": time.perf_counter() - t0,
     }
-    write_json_atomic(cache, entry)
-    return entry
+    return entry, grid, pending
+
+
+def save_object(out: Path, entry: dict, grid: np.ndarray, pending) -> None:
+    """Write an object's results (by the process that writes): its run if trained in memory,
+    its crops figure and its entry (last: the entry marks the object finished)."""
+    from jaxell.pipeline.training import write_pending
+    from jaxell.viz import save_png
+
+    if pending is not None:
+        write_pending(pending)
+    save_png(out / f"crops_{entry['name']}.png", grid)
+    write_json_atomic(out / "objects" / f"{entry['name']}.json", entry)
 
 
 def _errors(per_obj: dict, method: str) -> list:
@@ -165,24 +183,49 @@ def main(argv=None) -> dict:
             p.error(f"{flag} must be >= {lo}, got {v}")
     if args.noise_deg < 0:
         p.error(f"--noise-deg must be >= 0, got {args.noise_deg}")
-    t0 = time.perf_counter()
-    out = args.out
-    out.mkdir(parents=True, exist_ok=True)
     from tqdm import tqdm
 
+    from jaxell.pipeline import distributed as dist
     from jaxell.pipeline import linemod_dataset
     from jaxell.viz import cumulative_plot
 
     try:
-        root, objects, synthetic = linemod_dataset(
-            args.data, args.objects, synthetic_root=args.synthetic_root,
-            default=DEFAULT_OBJECTS, images=args.images, seed=args.seed, split=args.split,
-        )  # fmt: skip
+        dist.from_arguments(args)  # before any JAX computation
     except ValueError as e:
-        raise SystemExit(f"--data/--objects: {e}") from None
-    per_obj = {}
-    for obj_id, name in tqdm(objects, desc="objects", unit="obj"):
-        per_obj[name] = run_object(root, args.split, obj_id, name, args, out)
+        p.error(str(e))
+    t0 = time.perf_counter()
+    out = args.out
+    if dist.is_writer():
+        out.mkdir(parents=True, exist_ok=True)
+        try:  # the synthetic dataset is rendered (or completed) by process 0 alone
+            setup = linemod_dataset(
+                args.data, args.objects, synthetic_root=args.synthetic_root,
+                default=DEFAULT_OBJECTS, images=args.images, seed=args.seed, split=args.split,
+            )  # fmt: skip
+        except ValueError as e:
+            setup = str(e)
+    setup = dist.broadcast(setup if dist.is_writer() else None)
+    if isinstance(setup, str):
+        raise SystemExit(f"--data/--objects: {setup}")
+    root, objects, synthetic = setup
+    # Objects are jobs: process p runs the unfinished ones p, p + P, …; process 0 writes.
+    done = dist.broadcast({n: e for _, n in objects if (e := cached(out, n)) is not None})
+    todo = [(i, n) for i, n in objects if n not in done]
+    mine = []
+    for k in tqdm(dist.shard(len(todo)), desc="objects", unit="obj"):
+        result = run_object(root, args.split, *todo[k], args, out)
+        if dist.process_count() == 1:
+            save_object(out, *result)  # as it finishes: a later run resumes after it
+        mine.append(result)
+    finished = dist.gather(mine, len(todo))
+    if dist.process_count() > 1 and dist.is_writer():
+        for result in finished:
+            save_object(out, *result)
+    dist.barrier("linemod_position.objects")
+    if not dist.is_writer():
+        return {}
+    per_obj = {n: done[n] if n in done else finished[[m for _, m in todo].index(n)][0]
+               for _, n in objects}  # fmt: skip
     metrics = {n: e["metrics"] for n, e in per_obj.items()}
     mean = {
         m: {k: float(np.mean([metrics[n][m][k] for n in metrics])) for k in POSITION_METRICS}

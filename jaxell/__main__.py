@@ -41,6 +41,8 @@ def _versions() -> None:
 
 
 def _parser() -> argparse.ArgumentParser:
+    from jaxell.pipeline.distributed import add_arguments
+
     p = argparse.ArgumentParser(
         prog="jaxell",
         description=__doc__.split("\n\n")[0].split(": ", 1)[1],
@@ -85,6 +87,7 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--objects", type=int, nargs="+", help="object ids to train (default all)")
     s.add_argument("--world-obj", type=int, help="BOP: the obj_id whose frame is the world")
     s.add_argument("--seed", type=int, default=0)
+    add_arguments(s)
 
     s = sub.add_parser("localize", help="5. camera poses of new images from their detections")
     s.add_argument("--scene", type=Path, required=True, help="scene model JSON")
@@ -101,6 +104,7 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--refine", action="store_true", help="refine the best pose on its inliers")
     s.add_argument("--no-overlays", action="store_true", help="write poses.json only")
     s.add_argument("--seed", type=int, default=0)
+    add_arguments(s)
     return p
 
 
@@ -173,7 +177,9 @@ def _label(args) -> None:
 def _train(args) -> None:
     from jaxell.data.scene import SceneModel, load_calibrated_images, load_labels
     from jaxell.nn.train import training_config
-    from jaxell.pipeline import train_scene
+    from jaxell.pipeline import distributed, train_scene
+
+    distributed.from_arguments(args)  # one process unless asked (objects are shared out)
 
     for name in ("epochs", "batch_size", "samples"):
         _positive(name.replace("_", "-"), getattr(args, name))
@@ -187,6 +193,8 @@ def _train(args) -> None:
         model, labels, cams, cfg, args.out, objects=args.objects, seed=args.seed,
         samples=args.samples,
     )  # fmt: skip
+    if not distributed.is_writer():
+        return
     for oid, r in records.items():
         if r["trained"]:
             print(f"object {oid}: {r['train_crops']} crops, validation IoU {r['best_val_iou']:.3f}")
@@ -230,10 +238,11 @@ def _localize(args) -> None:
     from jaxell.data.scene import SceneModel
     from jaxell.detections import load_detections
     from jaxell.io import write_json_atomic
-    from jaxell.pipeline import QueryImage, load_networks, localize_images, pose_record
+    from jaxell.pipeline import QueryImage, distributed, load_networks, localize_images, pose_record
     from jaxell.pose import LocalizeConfig
     from jaxell.viz import localization_overlay, save_png
 
+    distributed.from_arguments(args)  # one process unless asked (images are shared out)
     _positive("budget", args.budget)
     if not args.images.is_dir():
         raise FileNotFoundError(f"--images: folder not found: {args.images}")
@@ -250,6 +259,8 @@ def _localize(args) -> None:
     images = [QueryImage(n, args.images / n, Ks[n]) for n in table]
     config = LocalizeConfig(budget=args.budget, refine=args.refine, seed=args.seed)
     locs, dets, _ = localize_images(images, table, scene, nets, config)
+    if not distributed.is_writer():
+        return
     records = []
     for im, d, loc in zip(images, dets, locs, strict=True):
         records.append({"image": im.name, "detections": len(d), **pose_record(loc)})
