@@ -129,7 +129,7 @@ def run_strategy(masking, train_v, labels_tr, tests, args, out) -> dict:
     for k, seed in enumerate(seeds):
         cfg = training_config(args.preset, epochs=args.epochs, seed=seed, masking=masking)
         run = out / "runs" / (masking if k == 0 else f"{masking}-seed{seed}")
-        net, result, _ = train_object(train_v, labels_tr, cfg, run, seed=args.seed)
+        net, result, *_ = train_object(train_v, labels_tr, cfg, run, seed=args.seed)
         entry["best_val_iou"].append(float(result.best_iou))
         for bg, (frames, labels) in tests.items():
             pred = predict_views(frames, net)

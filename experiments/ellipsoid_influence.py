@@ -151,7 +151,7 @@ def run_variant(variant, q, train_v, test_v, R_noisy, pts, args, out) -> dict:
     for k, seed in enumerate(seeds):
         cfg = training_config(args.preset, epochs=args.epochs, seed=seed)
         run = out / "runs" / (slug if k == 0 else f"{slug}-seed{seed}")
-        net, result, _ = train_object(train_v, labels_tr, cfg, run, seed=args.seed)
+        net, result, *_ = train_object(train_v, labels_tr, cfg, run, seed=args.seed)
         p = predict_views(test_v, net)
         per["predicted"].append(frames(p))
         best_iou.append(float(result.best_iou))

@@ -96,6 +96,9 @@ def _parser():
     p.add_argument("--form", help="override the preset's loss (jaxell.nn.losses.LOSS_FORMS)")
     p.add_argument("--lr-decay", choices=["halve", "cosine"], help="override the preset's")
     p.add_argument("--noise-deg", type=float, default=2.0, help="orientation noise per Euler angle")
+    from jaxell.pipeline.distributed import add_arguments
+
+    add_arguments(p)
     return p
 
 
@@ -110,9 +113,28 @@ def _config(args, seed: int):
     )  # fmt: skip
 
 
-def run_object(root: Path, split: str, obj_id: int, name: str, args, out: Path) -> dict:
-    """One object end to end, ``args.seeds`` networks; cached in ``out/objects/<name>.json``
-    (per-frame errors of every method and seed, and the settings they hold for)."""
+def _settings(args) -> dict:
+    """What a cached object entry holds for (a changed setting recomputes the object)."""
+    seeds = [args.seed + k for k in range(args.seeds)]
+    return {"seeds": seeds, "tta": args.tta, "noise_deg": args.noise_deg,
+            "config": _config(args, seeds[0]).to_json()}  # fmt: skip
+
+
+def cached(out: Path, name: str, args) -> dict | None:
+    """The finished entry of an object (``out/objects/<name>.json``) for these settings, or
+    None."""
+    path = out / "objects" / f"{name}.json"
+    if path.is_file():
+        entry = json.loads(path.read_text())
+        if entry.get("version") == CACHE_VERSION and entry.get("settings") == _settings(args):
+            return entry
+    return None
+
+
+def run_object(root: Path, split: str, obj_id: int, name: str, args, out: Path):
+    """One object end to end, ``args.seeds`` networks: ``(entry, crops figure, the runs to
+    write)`` (``save_object`` writes them; the entry holds the per-frame errors of every method
+    and seed and the settings they hold for)."""
     from jaxell.data import read_rgb
     from jaxell.geometry import ellipse_from_box
     from jaxell.pipeline import (
@@ -125,16 +147,10 @@ def run_object(root: Path, split: str, obj_id: int, name: str, args, out: Path) 
         split_object,
         train_object,
     )
-    from jaxell.viz import GREEN, RED, crop_grid, save_png
+    from jaxell.viz import GREEN, RED, crop_grid
 
-    seeds = [args.seed + k for k in range(args.seeds)]
-    settings = {"seeds": seeds, "tta": args.tta, "noise_deg": args.noise_deg,
-                "config": _config(args, seeds[0]).to_json()}  # fmt: skip
-    cache = out / "objects" / f"{name}.json"
-    if cache.is_file():
-        entry = json.loads(cache.read_text())
-        if entry.get("version") == CACHE_VERSION and entry.get("settings") == settings:
-            return entry
+    settings = _settings(args)
+    seeds = settings["seeds"]
     t0 = time.perf_counter()
     try:
         obj = split_object(root, split, obj_id, args.seed)
@@ -157,21 +173,21 @@ def run_object(root: Path, split: str, obj_id: int, name: str, args, out: Path) 
     per = {m: [] for m in METHODS}
     for m, ell in (("inscribed", ellipse_from_box(boxes)), ("projected", labels_te)):
         per[m].append(frames(evaluate_positions(ell, ellipsoid, test_v, R_noisy, pts, labels_te)))
-    best_iou = []
+    best_iou, pending = [], []
     for k, seed in enumerate(seeds):
         # A sixth of the training images validates (best checkpoint), as the reference does;
         # the first seed's run keeps the folder other experiments reuse (runs/<object>).
         run = out / "runs" / (name if k == 0 else f"{name}-seed{seed}")
-        net, result, _ = train_object(
+        net, result, _, run_pending = train_object(
             train_v, labels_tr, _config(args, seed), run, seed=args.seed, progress=True
         )
+        pending.append(run_pending)
         pred = predict_views(test_v, net, images, tta=args.tta)
         r = evaluate_positions(pred, ellipsoid, test_v, R_noisy, pts, labels_te)
         per["predicted"].append(frames(r))
         best_iou.append(float(result.best_iou))
         if k == 0:
             grid = crop_grid(images[:24], boxes[:24], [(labels_te[:24], RED), (pred[:24], GREEN)])
-            save_png(out / f"crops_{name}.png", grid)
     entry = {
         "version": CACHE_VERSION,
         "settings": settings,
@@ -186,8 +202,20 @@ def run_object(root: Path, split: str, obj_id: int, name: str, args, out: Path) 
         "frames": per,
         "seconds": time.perf_counter() - t0,
     }
-    write_json_atomic(cache, entry)
-    return entry
+    return entry, grid, pending
+
+
+def save_object(out: Path, entry: dict, grid: np.ndarray, pending) -> None:
+    """Write an object's results (by the process that writes): its runs if trained in memory,
+    its crops figure and its entry (last: the entry marks the object finished)."""
+    from jaxell.pipeline.training import write_pending
+    from jaxell.viz import save_png
+
+    for run in pending:
+        if run is not None:
+            write_pending(run)
+    save_png(out / f"crops_{entry['name']}.png", grid)
+    write_json_atomic(out / "objects" / f"{entry['name']}.json", entry)
 
 
 def _result(entry: dict, method: str):
@@ -306,24 +334,49 @@ def main(argv=None) -> dict:
         _config(args, args.seed)
     except ValueError as e:
         p.error(str(e))
-    t0 = time.perf_counter()
-    out = args.out
-    out.mkdir(parents=True, exist_ok=True)
     from tqdm import tqdm
 
+    from jaxell.pipeline import distributed as dist
     from jaxell.pipeline import linemod_dataset
     from jaxell.viz import cumulative_plot
 
     try:
-        root, objects, synthetic = linemod_dataset(
-            args.data, args.objects, synthetic_root=args.synthetic_root,
-            default=DEFAULT_OBJECTS, images=args.images, seed=args.seed, split=args.split,
-        )  # fmt: skip
+        dist.from_arguments(args)  # before any JAX computation
     except ValueError as e:
-        raise SystemExit(f"--data/--objects: {e}") from None
-    per_obj = {}
-    for obj_id, name in tqdm(objects, desc="objects", unit="obj"):
-        per_obj[name] = run_object(root, args.split, obj_id, name, args, out)
+        p.error(str(e))
+    t0 = time.perf_counter()
+    out = args.out
+    if dist.is_writer():
+        out.mkdir(parents=True, exist_ok=True)
+        try:  # the synthetic dataset is rendered (or completed) by process 0 alone
+            setup = linemod_dataset(
+                args.data, args.objects, synthetic_root=args.synthetic_root,
+                default=DEFAULT_OBJECTS, images=args.images, seed=args.seed, split=args.split,
+            )  # fmt: skip
+        except ValueError as e:
+            setup = str(e)
+    setup = dist.broadcast(setup if dist.is_writer() else None)
+    if isinstance(setup, str):
+        raise SystemExit(f"--data/--objects: {setup}")
+    root, objects, synthetic = setup
+    # Objects are jobs: process p runs the unfinished ones p, p + P, …; process 0 writes.
+    done = dist.broadcast({n: e for _, n in objects if (e := cached(out, n, args)) is not None})
+    todo = [(i, n) for i, n in objects if n not in done]
+    mine = []
+    for k in tqdm(dist.shard(len(todo)), desc="objects", unit="obj"):
+        result = run_object(root, args.split, *todo[k], args, out)
+        if dist.process_count() == 1:
+            save_object(out, *result)  # as it finishes: a later run resumes after it
+        mine.append(result)
+    finished = dist.gather(mine, len(todo))
+    if dist.process_count() > 1 and dist.is_writer():
+        for result in finished:
+            save_object(out, *result)
+    dist.barrier("linemod_position.objects")
+    if not dist.is_writer():
+        return {}
+    per_obj = {n: done[n] if n in done else finished[[m for _, m in todo].index(n)][0]
+               for _, n in objects}  # fmt: skip
     table = intervals(per_obj)
     metrics, mean = table["objects"], table["mean"]
     curves = {m: 100 * _errors(per_obj, m) for m in METHODS}

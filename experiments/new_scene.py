@@ -70,6 +70,11 @@ def _parser():
     )
     p.add_argument("--data", type=Path, help="where the synthetic room is rendered")
     p.add_argument("--images", type=int, default=DEFAULT_IMAGES, help="views of the room")
+    p.add_argument(
+        "--min-spread", type=float, default=None,
+        help="scene step: refuse an ellipsoid whose 3 views are less spread (degrees; default "
+        "jaxell.data.scene.DEFAULT_MIN_SPREAD_DEG)",
+    )  # fmt: skip
     p.add_argument("--scale", type=float, default=DEFAULT_SCALE, help="resolution / 640×480")
     p.add_argument("--test-every", type=int, default=4, help="every k-th image is a test image")
     p.add_argument("--cameras", choices=["sfm", "truth"], default="sfm")
@@ -390,7 +395,8 @@ def main(argv=None) -> dict:
             for v in frame_views(f, camera=cams[f.image_path.name]):
                 if v.visib_fract > 0:
                     views.setdefault(v.object_id, []).append(v)
-    scene, boxes, skipped = scene_from_views(views, 3, None, estimate_up(cams.values()))
+    up = estimate_up(cams.values())
+    scene, boxes, skipped = scene_from_views(views, 3, None, up, args.min_spread)
     names = {int(b.category_id): by_id(int(b.category_id)) for b in boxes}
     scene_path = out / "scene_model.json"
     if scene_path.is_file():
@@ -398,7 +404,7 @@ def main(argv=None) -> dict:
     else:
         scene.category_id_to_label = names
         scene.save(scene_path)
-    truth_scene = build_scene_model(truth, boxes, names)
+    truth_scene = build_scene_model(truth, boxes, names, None, None, None)  # the truth: no checks
     q_sfm_t = similarity_ellipsoid(scene.ellipsoids, *sim)
     recon = _reconstruction_errors(q_sfm_t, truth_scene.ellipsoids, scene, test, names)
 

@@ -41,6 +41,8 @@ def _versions() -> None:
 
 
 def _parser() -> argparse.ArgumentParser:
+    from jaxell.pipeline.distributed import add_arguments
+
     p = argparse.ArgumentParser(
         prog="jaxell",
         description=__doc__.split("\n\n")[0].split(": ", 1)[1],
@@ -64,6 +66,12 @@ def _parser() -> argparse.ArgumentParser:
         "--up", default="auto", help="world up: 'auto' (from the cameras), 'none', x,y,z"
     )
     s.add_argument("--world-obj", type=int, help="BOP: the obj_id whose frame is the world")
+    s.add_argument("--min-iou", type=float, default=None,
+                   help="refuse an ellipsoid whose projections overlap its boxes less (mean IoU; "
+                        "default jaxell.data.scene.DEFAULT_MIN_FIT_IOU)")  # fmt: skip
+    s.add_argument("--min-spread", type=float, default=None,
+                   help="refuse an ellipsoid whose views are less spread (degrees; default "
+                        "jaxell.data.scene.DEFAULT_MIN_SPREAD_DEG)")  # fmt: skip
 
     s = sub.add_parser("label", help="3. project the scene model into every calibrated image")
     s.add_argument("--scene", type=Path, required=True, help="scene model JSON")
@@ -85,6 +93,7 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--objects", type=int, nargs="+", help="object ids to train (default all)")
     s.add_argument("--world-obj", type=int, help="BOP: the obj_id whose frame is the world")
     s.add_argument("--seed", type=int, default=0)
+    add_arguments(s)
 
     s = sub.add_parser("localize", help="5. camera poses of new images from their detections")
     s.add_argument("--scene", type=Path, required=True, help="scene model JSON")
@@ -101,6 +110,7 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--refine", action="store_true", help="refine the best pose on its inliers")
     s.add_argument("--no-overlays", action="store_true", help="write poses.json only")
     s.add_argument("--seed", type=int, default=0)
+    add_arguments(s)
     return p
 
 
@@ -145,6 +155,8 @@ def _sfm(args) -> None:
 
 def _scene(args) -> None:
     from jaxell.data.scene import (
+        DEFAULT_MIN_FIT_IOU,
+        DEFAULT_MIN_SPREAD_DEG,
         build_scene_model,
         load_box_annotations,
         load_calibrated_images,
@@ -153,7 +165,9 @@ def _scene(args) -> None:
 
     images = load_calibrated_images(args.cameras, args.world_obj)
     boxes, labels = load_box_annotations(args.boxes)
-    model = build_scene_model(images, boxes, labels, parse_up(args.up, images))
+    iou = DEFAULT_MIN_FIT_IOU if args.min_iou is None else args.min_iou
+    spread = DEFAULT_MIN_SPREAD_DEG if args.min_spread is None else args.min_spread
+    model = build_scene_model(images, boxes, labels, parse_up(args.up, images), iou, spread)
     model.save(args.out)
     print(f"wrote {args.out}: {len(model)} objects from {len(boxes)} boxes")
 
@@ -173,7 +187,9 @@ def _label(args) -> None:
 def _train(args) -> None:
     from jaxell.data.scene import SceneModel, load_calibrated_images, load_labels
     from jaxell.nn.train import training_config
-    from jaxell.pipeline import train_scene
+    from jaxell.pipeline import distributed, train_scene
+
+    distributed.from_arguments(args)  # one process unless asked (objects are shared out)
 
     for name in ("epochs", "batch_size", "samples"):
         _positive(name.replace("_", "-"), getattr(args, name))
@@ -187,6 +203,8 @@ def _train(args) -> None:
         model, labels, cams, cfg, args.out, objects=args.objects, seed=args.seed,
         samples=args.samples,
     )  # fmt: skip
+    if not distributed.is_writer():
+        return
     for oid, r in records.items():
         if r["trained"]:
             print(f"object {oid}: {r['train_crops']} crops, validation IoU {r['best_val_iou']:.3f}")
@@ -230,10 +248,11 @@ def _localize(args) -> None:
     from jaxell.data.scene import SceneModel
     from jaxell.detections import load_detections
     from jaxell.io import write_json_atomic
-    from jaxell.pipeline import QueryImage, load_networks, localize_images, pose_record
+    from jaxell.pipeline import QueryImage, distributed, load_networks, localize_images, pose_record
     from jaxell.pose import LocalizeConfig
     from jaxell.viz import localization_overlay, save_png
 
+    distributed.from_arguments(args)  # one process unless asked (images are shared out)
     _positive("budget", args.budget)
     if not args.images.is_dir():
         raise FileNotFoundError(f"--images: folder not found: {args.images}")
@@ -250,6 +269,8 @@ def _localize(args) -> None:
     images = [QueryImage(n, args.images / n, Ks[n]) for n in table]
     config = LocalizeConfig(budget=args.budget, refine=args.refine, seed=args.seed)
     locs, dets, _ = localize_images(images, table, scene, nets, config)
+    if not distributed.is_writer():
+        return
     records = []
     for im, d, loc in zip(images, dets, locs, strict=True):
         records.append({"image": im.name, "detections": len(d), **pose_record(loc)})

@@ -28,7 +28,9 @@ def room(tmp_path_factory):
     for f in frames[:9]:
         for v in frame_views(f, 0.3):
             views.setdefault(v.object_id, []).append(v)
-    _, boxes, _ = scene_from_views(views)
+    # The 9 views span ~27° of the room's loop: the objects' views are 2–5° apart, under the
+    # default refusal threshold (DEFAULT_MIN_SPREAD_DEG), which the commands below lower.
+    _, boxes, _ = scene_from_views(views, min_spread_deg=2.0)
     save_box_annotations(tmp / "boxes.json", boxes)
     return tmp, root, root / "test" / "000001", frames
 
@@ -56,7 +58,7 @@ def test_scene_label_train_localize(room, capsys):
 
     tmp, root, scene_dir, frames = room
     _run(capsys, "scene", "--cameras", scene_dir, "--boxes", tmp / "boxes.json",
-         "--out", tmp / "scene.json", "--up", "0,0,1")  # fmt: skip
+         "--out", tmp / "scene.json", "--up", "0,0,1", "--min-spread", "2")  # fmt: skip
     scene = SceneModel.load(tmp / "scene.json")
     boxes, _ = load_box_annotations(tmp / "boxes.json")
     assert sorted(scene.object_ids) == sorted({b.object_id for b in boxes})

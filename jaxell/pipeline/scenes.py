@@ -55,15 +55,17 @@ def scene_from_views(
     k: int = 3,
     category_id_to_label: Mapping[int, str] | None = None,
     up=None,
+    min_spread_deg: float | None = None,
 ):
     """One ellipsoid per object of ``views`` (``{object_id: [ObjectView]}``) from the boxes of
-    its ``annotation_views``.
+    its ``annotation_views``; ``min_spread_deg``: ``build_scene_model``'s (None: its default,
+    ``DEFAULT_MIN_SPREAD_DEG``).
 
     **Returns:** ``(SceneModel, box annotations, object ids left out for lack of views)``.
     ``ValueError`` (from ``build_scene_model``) if the chosen views do not determine an
     ellipsoid.
     """
-    from jaxell.data.scene import build_scene_model
+    from jaxell.data.scene import DEFAULT_MIN_FIT_IOU, DEFAULT_MIN_SPREAD_DEG, build_scene_model
 
     boxes, skipped, cameras = [], [], {}
     for oid in sorted(views):
@@ -77,5 +79,6 @@ def scene_from_views(
             )
     if not boxes:
         raise ValueError(f"no object has {k} views to annotate (left out: {skipped})")
-    scene = build_scene_model(cameras, boxes, category_id_to_label, up)
+    spread = DEFAULT_MIN_SPREAD_DEG if min_spread_deg is None else min_spread_deg
+    scene = build_scene_model(cameras, boxes, category_id_to_label, up, DEFAULT_MIN_FIT_IOU, spread)
     return scene, boxes, skipped

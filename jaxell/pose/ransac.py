@@ -884,16 +884,19 @@ def localize_batch(
     f = _compiled("p3p", config.top_k, config.prescore, True, sharding)
     outs = [np.asarray(o) for o in f(*args, q, K.astype(dtype))]
     return [
-        _to_world(_finish(
-            tuple(o[i] for o in outs),
-            detections=det,
-            scene=scene,
-            frame=prepared[i],
-            q=q,
-            K=K,
-            config=config,
-            solver="p3p",
-            n_hypotheses=min(counts[i], config.budget),
-        ), origin)  # fmt: skip
+        _to_world(
+            _finish(
+                tuple(o[i] for o in outs),
+                detections=det,
+                scene=scene,
+                frame=prepared[i],
+                q=q,
+                K=K,
+                config=config,
+                solver="p3p",
+                n_hypotheses=min(counts[i], config.budget),
+            ),
+            origin,
+        )  # fmt: skip
         for i, det in enumerate(frames)
     ]

@@ -12,7 +12,16 @@ from experiments import new_scene
 
 def test_tiny_room_with_true_cameras(tmp_path):
     out = tmp_path / "out"
-    args = ["--data", str(tmp_path / "room"), "--out", str(out), "--images", "12"]
+    args = [
+        "--data",
+        str(tmp_path / "room"),
+        "--out",
+        str(out),
+        "--images",
+        "12",
+        "--min-spread",
+        "2",
+    ]  # 9 training views span ~27° of the loop: little spread
     # No training (its compilation alone takes ~30 s here; the default run covers it).
     args += ["--scale", "0.5", "--cameras", "truth", "--no-train"]
     r = new_scene.main(args)
