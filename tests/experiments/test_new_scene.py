@@ -59,8 +59,19 @@ def test_tiny_room_with_true_cameras(tmp_path):
     if med["mean"] is not None and med["hi"] is not None:
         assert med["lo"] <= med["mean"] <= med["hi"]
     assert "test frames" in (out / "report.md").read_text()
-    # Resuming reuses the cached localisation and gives the same numbers.
-    assert new_scene.main(args)["localisation"] == loc
+    # Resuming reuses the cached localisation and gives the same numbers (to the last bits:
+    # the cached detections' ellipses come back through JSON).
+    again = new_scene.main(args)["localisation"]
+
+    def flat(d, p=""):
+        if isinstance(d, dict):
+            return {k: v for key, x in d.items() for k, v in flat(x, f"{p}.{key}").items()}
+        return {p: d}
+
+    a, b = flat(again), flat(loc)
+    assert a.keys() == b.keys()
+    for k, v in b.items():
+        assert a[k] == (pytest.approx(v, rel=1e-12) if isinstance(v, float) else v), k
 
 
 def test_bad_arguments(tmp_path):
