@@ -13,7 +13,7 @@ def run(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("full_pose")
     argv = [
         "--room", str(tmp / "room"), "--images", "16", "--scale", "0.5",
-        "--objects", "1", "2", "6", "--epochs", "1", "--batch-size", "2",
+        "--objects", "0", "2", "7", "--epochs", "1", "--batch-size", "2",
         "--jitter", "0", "--miss", "0", "--fp", "0", "--budget", "64", "--max-test", "4",
         "--out", str(tmp / "out"),
     ]  # fmt: skip
@@ -55,7 +55,7 @@ def test_noiseless_detections_are_the_true_boxes(run):
         want = sorted(
             [x - 0.5, y - 0.5, x + w + 0.5, y + h + 0.5]
             for k, (e, g) in enumerate(zip(info[im], gt[im], strict=True))
-            if k in (1, 2, 6) and e["visib_fract"] >= 0.3
+            if k in (0, 2, 7) and e["visib_fract"] >= 0.3
             for x, y, w, h in [e["bbox_visib"]]
         )
         got = sorted(d["bbox"] for d in item["detections"])
@@ -64,7 +64,7 @@ def test_noiseless_detections_are_the_true_boxes(run):
         assert cats == sorted(
             g["obj_id"]
             for k, (e, g) in enumerate(zip(info[im], gt[im], strict=True))
-            if k in (1, 2, 6) and e["visib_fract"] >= 0.3
+            if k in (0, 2, 7) and e["visib_fract"] >= 0.3
         )
 
 
