@@ -26,7 +26,7 @@ views if there are too few).
 **Networks.** One regressor per instance (the paper's choice; each of the three chairs has its
 own), trained on its training crops (visible ≥ 50 %) labelled by projecting its ellipsoid,
 preset ``--preset`` (``jaxell.pipeline.train_networks``); the default ``cpu`` preset's 180
-epochs are reduced to ``--epochs`` = 40 (its cosine decay over those,
+epochs are reduced to ``--epochs`` = 60 (its cosine decay over those,
 ``jaxell.nn.train.training_config``) so that the networks of the default scene train in a few
 minutes on the 2-core CPU. ``--seeds N`` trains N sets of networks (training seeds
 ``seed … seed+N−1``); predictions average ``--tta`` test-time views.
@@ -69,7 +69,8 @@ from jaxell.io import write_json_atomic, write_text_atomic
 
 DEFAULT_DATA = Path("data/synth_room")
 DEFAULT_IMAGES = 600  # five trajectories: three train, one in-distribution test, one far test
-DEFAULT_EPOCHS = 40
+#: Measured (in-distribution valid, error ratio to inscribed): 40 epochs 0.84, 0.70; 60: 0.87, 0.59.
+DEFAULT_EPOCHS = 60
 DEFAULT_TTA = 9
 VALID_M, VALID_DEG = 0.20, 20.0
 METHODS = ("predicted", "inscribed")
