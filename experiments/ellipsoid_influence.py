@@ -50,8 +50,6 @@ DEFAULT_IMAGES = 160
 VARIANTS = ("reconstructed", "scaled", "scaled+rotated")
 #: Bumped when the cached variant entries change meaning (2: per-frame values per seed).
 CACHE_VERSION = 2
-#: Per-frame arrays kept per method and seed (None in JSON: a frame without a position).
-FRAME_FIELDS = ("position_error_m", "proj_2d_px", "add_m", "iou")
 #: The differences the report puts in words (metric, name, higher is better).
 _COMPARED = (
     ("add_10", "ADD-10 %", True),
@@ -118,7 +116,7 @@ def run_variant(variant, q, train_v, test_v, R_noisy, pts, args, out) -> dict:
     from jaxell.nn.train import training_config
     from jaxell.pipeline import (
         evaluate_positions,
-        finite_or_none,
+        position_frames_json,
         predict_views,
         project_labels,
         train_object,
@@ -138,9 +136,7 @@ def run_variant(variant, q, train_v, test_v, R_noisy, pts, args, out) -> dict:
         raise SystemExit(f"{variant}: the ellipsoid is not in front of every camera")
 
     def frames(ell):
-        r = evaluate_positions(ell, q, test_v, R_noisy, pts, labels_te)
-        fields = (r.position_error, r.proj_2d, r.add, r.iou)
-        return {k: finite_or_none(v) for k, v in zip(FRAME_FIELDS, fields, strict=True)}
+        return position_frames_json(evaluate_positions(ell, q, test_v, R_noisy, pts, labels_te))
 
     # The inscribed ellipse does not depend on the training seed: one run.
     per = {
@@ -178,15 +174,10 @@ def run_variant(variant, q, train_v, test_v, R_noisy, pts, args, out) -> dict:
 
 
 def _result(entry: dict, method: str):
-    """The ``PositionResult (S·N,)`` of ``method`` in a cached entry, seeds concatenated, and
-    the seed count ``S``."""
-    from jaxell.metrics import PositionResult
+    """The ``PositionResult (S·N,)`` of ``method`` in a cached entry, and the seed count."""
+    from jaxell.pipeline import position_result_json
 
-    runs = entry["frames"][method]
-    arr = {k: np.array([[np.inf if v is None else v for v in r[k]] for r in runs])
-           for k in FRAME_FIELDS}  # fmt: skip
-    pe, p2, ad, iou = (arr[k].reshape(-1) for k in FRAME_FIELDS)
-    return PositionResult(pe, p2, ad, iou, np.isfinite(pe)), len(runs)
+    return position_result_json(entry["frames"][method])
 
 
 def intervals(rows: dict, diameter: float, obj_id: int) -> tuple[dict, dict]:

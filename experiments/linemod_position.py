@@ -55,8 +55,6 @@ _LABELS = {
 }
 #: Bumped when the cached per-object entries change meaning.
 CACHE_VERSION = 3
-#: Per-frame arrays kept per method and seed (``None`` in JSON: a frame without a position).
-FRAME_FIELDS = ("position_error_m", "proj_2d_px", "add_m", "iou")
 
 
 def _parser():
@@ -139,10 +137,10 @@ def run_object(root: Path, split: str, obj_id: int, name: str, args, out: Path):
     from jaxell.geometry import ellipse_from_box
     from jaxell.pipeline import (
         evaluate_positions,
-        finite_or_none,
         labelled,
         model_sample,
         noisy_orientations,
+        position_frames_json,
         predict_views,
         split_object,
         train_object,
@@ -164,9 +162,7 @@ def run_object(root: Path, split: str, obj_id: int, name: str, args, out: Path):
     R_noisy = noisy_orientations(test_v, [args.seed, obj_id], args.noise_deg)
     pts, diameter = model_sample(root, obj_id)
 
-    def frames(r):
-        fields = (r.position_error, r.proj_2d, r.add, r.iou)
-        return {k: finite_or_none(v) for k, v in zip(FRAME_FIELDS, fields, strict=True)}
+    frames = position_frames_json
 
     # "projected": the projected ellipsoid itself (the training label), the floor that the
     # orientation noise alone leaves. Neither baseline depends on the training seed.
@@ -219,15 +215,10 @@ def save_object(out: Path, entry: dict, grid: np.ndarray, pending) -> None:
 
 
 def _result(entry: dict, method: str):
-    """The ``PositionResult (S·N,)`` of ``method`` in a cached entry, seeds concatenated, and
-    the seed count ``S``."""
-    from jaxell.metrics import PositionResult
+    """The ``PositionResult (S·N,)`` of ``method`` in a cached entry, and the seed count."""
+    from jaxell.pipeline import position_result_json
 
-    runs = entry["frames"][method]
-    arr = {k: np.array([[np.inf if v is None else v for v in r[k]] for r in runs])
-           for k in FRAME_FIELDS}  # fmt: skip
-    pe, p2, ad, iou = (arr[k].reshape(-1) for k in FRAME_FIELDS)
-    return PositionResult(pe, p2, ad, iou, np.isfinite(pe)), len(runs)
+    return position_result_json(entry["frames"][method])
 
 
 def intervals(per_obj: dict) -> dict:

@@ -166,14 +166,14 @@ def predict_ellipses(
 
     Crops are made once per input size and each network runs once on all boxes.
     """
-    if tta != 1:
-        return _predict_tta(image, boxes, networks, tta)
     nets = [networks] if isinstance(networks, Network) else list(networks)
     boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
     if image.ndim != 3 or image.shape[-1] != 3 or image.dtype != np.uint8:
         raise ValueError(f"image must be (H, W, 3) uint8, got {image.shape} {image.dtype}")
     if not nets:
         raise ValueError("networks must hold at least one network")
+    if tta != 1:
+        return _predict_tta(image, boxes, nets, tta)
     crops: dict[int, np.ndarray] = {}
     parts = []
     for net in nets:
@@ -191,13 +191,8 @@ def predict_ellipses(
     return from_crop(crop_e, boxes[:, None, :])
 
 
-def _predict_tta(image, boxes, networks, n: int) -> Ellipse:
-    nets = [networks] if isinstance(networks, Network) else list(networks)
-    boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
-    if image.ndim != 3 or image.shape[-1] != 3 or image.dtype != np.uint8:
-        raise ValueError(f"image must be (H, W, 3) uint8, got {image.shape} {image.dtype}")
-    if not nets:
-        raise ValueError("networks must hold at least one network")
+def _predict_tta(image, boxes, nets: list, n: int) -> Ellipse:
+    """``predict_ellipses`` with ``n`` views per box (arguments already checked there)."""
     B = len(boxes)
     if B == 0:
         return Ellipse(*(np.zeros((0, len(nets)) + t) for t in ((2,), (2,), ())))

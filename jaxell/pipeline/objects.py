@@ -47,10 +47,12 @@ __all__ = [
     "noisy_orientations",
     "model_sample",
     "evaluate_positions",
-    "position_tables",
     "resolve_objects",
     "linemod_dataset",
     "finite_or_none",
+    "FRAME_FIELDS",
+    "position_frames_json",
+    "position_result_json",
 ]
 
 
@@ -194,30 +196,28 @@ def evaluate_positions(
     return PositionResult(pe, p2, ad, iou, ok)
 
 
-def position_tables(
-    ellipses: dict[str, Ellipse],
-    ellipsoid: Ellipsoid,
-    views: Sequence[ObjectView],
-    R_noisy: np.ndarray,
-    model_points: np.ndarray,
-    diameter: float,
-    labels: Ellipse,
-) -> tuple[dict, dict]:
-    """``evaluate_positions`` for each ``{method: ellipses (N,)}``: ``(tables, details)`` with
-    ``tables[method]`` the paper's table row (``summarise_positions``) and ``details[method]``
-    the ``PositionResult``."""
-    from jaxell.metrics import summarise_positions
-
-    tables, details = {}, {}
-    for method, ell in ellipses.items():
-        r = evaluate_positions(ell, ellipsoid, views, R_noisy, model_points, labels)
-        tables[method], details[method] = summarise_positions(r, diameter), r
-    return tables, details
-
-
 def finite_or_none(values) -> list:
     """Floats for strict JSON: an infinite or NaN value (a frame without a pose) is None."""
     return [float(v) if np.isfinite(v) else None for v in np.asarray(values, np.float64)]
+
+
+#: The per-frame fields of a ``PositionResult`` kept in JSON (``position_frames_json``).
+FRAME_FIELDS = ("position_error_m", "proj_2d_px", "add_m", "iou")
+
+
+def position_frames_json(r: PositionResult) -> dict[str, list]:
+    """``r``'s per-frame errors as strict JSON lists (``FRAME_FIELDS``; None: no position)."""
+    fields = (r.position_error, r.proj_2d, r.add, r.iou)
+    return {k: finite_or_none(v) for k, v in zip(FRAME_FIELDS, fields, strict=True)}
+
+
+def position_result_json(runs: Sequence[dict]) -> tuple[PositionResult, int]:
+    """The inverse of ``position_frames_json`` for ``S`` runs (training seeds) on the same
+    frames: their ``PositionResult (S·N,)``, seeds concatenated, and ``S``."""
+    arr = {k: np.array([[np.inf if v is None else v for v in r[k]] for r in runs], np.float64)
+           for k in FRAME_FIELDS}  # fmt: skip
+    pe, p2, ad, iou = (arr[k].reshape(-1) for k in FRAME_FIELDS)
+    return PositionResult(pe, p2, ad, iou, np.isfinite(pe)), len(runs)
 
 
 def resolve_objects(root, requested, synthetic: bool, default=None) -> list[tuple[int, str]]:

@@ -144,3 +144,27 @@ def test_labelled_drops_frames_the_ellipsoid_is_not_in_front_of(rng):
     assert kept == frames[:2] and labels.center.shape == (2, 2)
     R0 = noisy_orientations(frames, [0, 1], 0.0)
     np.testing.assert_allclose(R0, np.stack([f.R for f in frames]), atol=1e-12)
+
+
+def test_position_frames_survive_strict_json_per_seed():
+    """Per-frame errors through JSON (a failed frame as null) and back, seeds concatenated."""
+    import json
+
+    from jaxell.metrics import PositionResult
+    from jaxell.pipeline import position_frames_json, position_result_json
+
+    rng = np.random.default_rng(0)
+    runs = []
+    for _ in range(2):
+        v = [rng.uniform(0, 1, 5) for _ in range(4)]
+        v[0][2] = np.inf
+        runs.append(PositionResult(*v, np.isfinite(v[0])))
+    stored = json.loads(json.dumps([position_frames_json(r) for r in runs], allow_nan=False))
+    assert stored[0]["position_error_m"][2] is None
+    back, seeds = position_result_json(stored)
+    assert seeds == 2
+    for field in ("position_error", "proj_2d", "add", "iou"):
+        np.testing.assert_array_equal(
+            getattr(back, field), np.concatenate([getattr(r, field) for r in runs])
+        )
+    np.testing.assert_array_equal(back.valid, np.isfinite(back.position_error))
