@@ -259,14 +259,19 @@ def find_detections(table: Mapping[str, Detections], name: str) -> Detections | 
     """The entry of ``table`` for image ``name``: the exact key, else the one key whose path
     ends with ``name``'s components (detector files often hold absolute paths of another
     machine: ``/home/…/chess/seq-01/frame-000000.color.png`` for ``seq-01/frame-000000…``),
-    else the one key whose file name is ``name``'s. ``None`` if no key matches; ``ValueError``
-    if several match equally.
+    else the one key that ``name``'s path ends with (a file that holds shorter paths, or bare
+    file names). A key whose folders contradict ``name``'s does not match, so that
+    ``seq-02/frame-000000.color.png`` never takes ``…/seq-01/frame-000000.color.png``'s boxes.
+    ``None`` if no key matches; ``ValueError`` if several match equally.
     """
     if name in table:
         return table[name]
     parts = Path(name).parts
-    for n in (len(parts), 1):
-        hits = [k for k in table if Path(k).parts[-n:] == parts[-n:]]
+    ends = lambda a, b: len(a) >= len(b) and a[len(a) - len(b) :] == b  # b is a's suffix
+    for hits in (
+        [k for k in table if ends(Path(k).parts, parts)],
+        [k for k in table if ends(parts, Path(k).parts)],
+    ):
         if len(hits) == 1:
             return table[hits[0]]
         if len(hits) > 1:

@@ -95,6 +95,12 @@ def test_find_detections_matches_paths_of_another_machine(tmp_path):
     assert find_detections(two, "seq-02/f.png") is d
     with pytest.raises(ValueError, match="'f.png' matches 2 entries"):
         find_detections(two, "f.png")
+    # Another sequence's frame of the same file name is not this frame (7-Scenes names every
+    # sequence's frames alike); a file of bare names or shorter paths still matches.
+    assert find_detections({"/x/seq-01/f.png": d}, "seq-02/f.png") is None
+    assert find_detections({"f.png": d}, "seq-02/f.png") is d
+    assert find_detections({"chess/seq-02/f.png": d}, "seq-02/f.png") is d
+    assert find_detections({"seq-02/f.png": d}, "/data/chess/seq-02/f.png") is d
 
 
 def test_detections_keep_border_boxes():
