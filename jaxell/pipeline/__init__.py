@@ -8,6 +8,9 @@ What the experiments and ``python -m jaxell`` call (nothing below this layer imp
   ``load_networks``) and its predictions on views.
 - ``ellipses``: the predicted ellipses of a frame's detections, one per candidate instance.
 - ``localization``: many frames localised in one batched RANSAC (``localize_frames``).
+- ``evaluation``: full 6-DoF localisation on a test set (the paper's Table 1 protocol: room or
+  7-Scenes test sets, simulated detections, localisation scored per frame, headline metrics
+  with intervals per group).
 - ``simulate``: detections from true boxes (jitter, misses, false positives; box noise).
 - ``scenes``: scene models from views with ground-truth boxes (the 3 views to annotate).
 - ``deploy``: a user's own scene step by step (``train_scene``, ``localize_images``).
@@ -51,6 +54,20 @@ _EXPORTS = {
     "localize_frames": "localization",
     "pose_record": "localization",
     "usable_detections": "localization",
+    "PoseTestSet": "evaluation",
+    "group_summaries": "evaluation",
+    "localize_runs": "evaluation",
+    "localize_test_set": "evaluation",
+    "pose_difference": "evaluation",
+    "pose_summary": "evaluation",
+    "pose_table": "evaluation",
+    "pose_verdicts": "evaluation",
+    "read_test_detections": "evaluation",
+    "room_test_set": "evaluation",
+    "sevenscenes_test_set": "evaluation",
+    "simulate_test_detections": "evaluation",
+    "split_description": "evaluation",
+    "trajectory_split": "evaluation",
     "perturb_boxes": "simulate",
     "simulate_detections": "simulate",
     "true_detections": "simulate",

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from experiments import full_pose
+from jaxell.pipeline.evaluation import METHODS
 
 
 @pytest.fixture(scope="module")
@@ -27,7 +28,7 @@ def test_files_and_schema(run):
                  "detections.json", "localization_predicted.json"):  # fmt: skip
         assert (out / name).is_file(), name
     assert json.loads((out / "results.json").read_text())["summary"] == res["summary"]
-    for method in full_pose.METHODS:
+    for method in METHODS:
         s = res["summary"]["all"][method]
         assert s["frames"] == 4
         v = s["valid_20cm_20deg"]
@@ -94,18 +95,3 @@ def test_bad_arguments_name_the_flag(capsys):
     with pytest.raises(SystemExit):
         full_pose.main(["--data", "somewhere"])
     assert "--scene-model" in capsys.readouterr().err
-
-
-def test_room_split_by_trajectory():
-    """Three near trajectories train, the fourth near one is the in-distribution test, the far
-    one (every fifth) the far test; one trajectory alone is split in halves."""
-    from jaxell.data.synth.scenes import ROOM_LOOP, room_trajectory
-
-    ids = list(range(5 * ROOM_LOOP))
-    roles, traj = full_pose._room_split(ids)
-    assert traj == {"train": [0, 1, 2], "in_distribution": [3], "far": [4]}
-    for i, r in zip(ids, roles, strict=True):
-        k, kind = room_trajectory(i)
-        assert r == ("far" if kind == "far" else "in_distribution" if k == 3 else "train")
-    roles, traj = full_pose._room_split(list(range(10)))
-    assert roles == ["train"] * 5 + ["in_distribution"] * 5 and traj["far"] == []
