@@ -36,11 +36,9 @@ import argparse
 import json
 import time
 
-import numpy as np
-
 from experiments import _regressor as reg
 from jaxell.io import write_json_atomic, write_text_atomic
-from jaxell.pipeline.losses import pair_losses, pair_study
+from jaxell.pipeline.losses import gradient_stats, pair_losses, pair_study
 from jaxell.viz import scatter_panels, step_curves
 
 #: Paper order, from the form it found worst to the one it found best (its Table).
@@ -82,19 +80,6 @@ def _parser():
 
 
 # ----------------------------------------------------------------------------- main
-
-
-def _gradient_stats(u: dict) -> dict:
-    g = np.asarray(u.get("step_out_grad_norm", []), np.float64)
-    w = np.asarray(u.get("step_grad_norm", []), np.float64)
-    if not len(g):
-        return {}
-    return {
-        "out_grad_median": float(np.median(g)),
-        "out_grad_max": float(g.max()),
-        "weight_grad_median": float(np.median(w)),
-        "weight_grad_max_over_median": float(w.max() / np.median(w)),
-    }
 
 
 def _ranking(mean: dict, forms) -> list[str]:
@@ -166,7 +151,11 @@ def main(argv=None) -> dict:
     compared = [(f, reference) for f in args.forms if f != reference]
     table = reg.summarise(units, {n: i for i, n in objects}, compared)
     mean = table["mean"]
-    grads = {f: _gradient_stats(units[first][f][0]) for f in args.forms}
+    steps = {f: units[first][f][0] for f in args.forms}
+    grads = {
+        f: gradient_stats(u.get("step_out_grad_norm", []), u.get("step_grad_norm", []))
+        for f, u in steps.items()
+    }
     paper_forms = [f for f in PAPER_ORDER if f in args.forms]
     ours = _ranking({f: mean[f]["mean_iou"]["mean"] for f in paper_forms}, paper_forms)
     per_object_order = {

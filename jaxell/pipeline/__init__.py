@@ -11,7 +11,8 @@ What the experiments and ``python -m jaxell`` call (nothing below this layer imp
 - ``simulate``: detections from true boxes (jitter, misses, false positives; box noise).
 - ``scenes``: scene models from views with ground-truth boxes (the 3 views to annotate).
 - ``deploy``: a user's own scene step by step (``train_scene``, ``localize_images``).
-- ``losses``: the paper's study of the loss embeddings against the IoU (``pair_study``).
+- ``losses``: the paper's study of the loss embeddings: gradient norms in training
+  (``gradient_stats``), losses against the IoU (``pair_study``).
 
 Names are imported on first use, so ``import jaxell.pipeline`` stays cheap.
 """
@@ -55,6 +56,7 @@ _EXPORTS = {
     "simulate_detections": "simulate",
     "true_detections": "simulate",
     "crop_ellipse_pairs": "losses",
+    "gradient_stats": "losses",
     "pair_losses": "losses",
     "pair_study": "losses",
     "annotation_views": "scenes",

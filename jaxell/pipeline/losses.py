@@ -1,17 +1,38 @@
 """The paper's study of the sampling loss's embeddings (its Sec. "Comparison of different
-embedding functions"), part (c): does a loss rank predictions as the IoU does?
+embedding functions").
 
-Over random pairs of crop-normalised ellipses (``crop_ellipse_pairs``: half small
-perturbations of a label, the regime of a trained network, half independent pairs), the loss
-of each embedding form (``pair_losses``) and the Spearman rank correlation between the loss
-and the IoU (``pair_study``).
+(b) The gradients during training: ``gradient_stats`` summarises a run's per-step gradient
+norms (``jaxell.nn.train.TrainResult.diagnostics``).
+(c) Does a loss rank predictions as the IoU does? Over random pairs of crop-normalised
+ellipses (``crop_ellipse_pairs``: half small perturbations of a label, the regime of a trained
+network, half independent pairs), the loss of each embedding form (``pair_losses``) and the
+Spearman rank correlation between the loss and the IoU (``pair_study``).
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
-__all__ = ["crop_ellipse_pairs", "pair_losses", "pair_study"]
+__all__ = ["crop_ellipse_pairs", "gradient_stats", "pair_losses", "pair_study"]
+
+
+def gradient_stats(out_grad_norm: Sequence[float], grad_norm: Sequence[float]) -> dict:
+    """The gradient norms of a training run's steps (``out_grad_norm`` and ``grad_norm`` of
+    ``jaxell.nn.train.TrainResult.diagnostics``, one value per step) in four numbers:
+    ``{"out_grad_median", "out_grad_max", "weight_grad_median", "weight_grad_max_over_median"}``
+    (floats); ``{}`` when no step was recorded."""
+    g = np.asarray(out_grad_norm, np.float64)
+    w = np.asarray(grad_norm, np.float64)
+    if not len(g):
+        return {}
+    return {
+        "out_grad_median": float(np.median(g)),
+        "out_grad_max": float(g.max()),
+        "weight_grad_median": float(np.median(w)),
+        "weight_grad_max_over_median": float(w.max() / np.median(w)),
+    }
 
 
 def crop_ellipse_pairs(rng: np.random.Generator, n: int):
