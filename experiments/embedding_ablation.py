@@ -33,12 +33,11 @@ finished runs (``runs/``), units (``units/``) and the pair study are reused.
 from __future__ import annotations
 
 import argparse
-import json
 import time
 
 from experiments import _regressor as reg
 from jaxell.io import write_json_atomic, write_text_atomic
-from jaxell.pipeline.losses import gradient_stats, pair_losses, pair_study
+from jaxell.pipeline.losses import cached_pair_study, gradient_stats, pair_losses
 from jaxell.viz import scatter_panels, step_curves
 
 #: Paper order, from the form it found worst to the one it found best (its Table).
@@ -117,15 +116,7 @@ def main(argv=None) -> dict:
         units.setdefault(name, {})[form] = reg.run_seeds(
             lambda o=obj_id, n=name: loader(o, n), {"form": form}, f"{name}_{form}", out, args
         )
-    pairs_path = out / "pairs.json"
-    pairs = None
-    if pairs_path.is_file():
-        pairs = json.loads(pairs_path.read_text())
-        if pairs["n"] != args.pairs or set(pairs["spearman"]) != set(args.forms):
-            pairs = None
-    if pairs is None:
-        pairs = pair_study(args.forms, args.pairs, args.seed)
-        write_json_atomic(pairs_path, pairs)
+    pairs = cached_pair_study(out / "pairs.json", args.forms, args.pairs, args.seed)
     first = objects[0][1]
     # The paper's gradient figure compares the ellipse's own quadratic form with its choice.
     shown = [f for f in ("inv_ab2", "ab") if f in args.forms]

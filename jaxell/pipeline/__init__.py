@@ -12,7 +12,7 @@ What the experiments and ``python -m jaxell`` call (nothing below this layer imp
 - ``scenes``: scene models from views with ground-truth boxes (the 3 views to annotate).
 - ``deploy``: a user's own scene step by step (``train_scene``, ``localize_images``).
 - ``losses``: the paper's study of the loss embeddings: gradient norms in training
-  (``gradient_stats``), losses against the IoU (``pair_study``).
+  (``gradient_stats``), losses against the IoU (``pair_study``, ``cached_pair_study``).
 
 Names are imported on first use, so ``import jaxell.pipeline`` stays cheap.
 """
@@ -55,6 +55,7 @@ _EXPORTS = {
     "perturb_boxes": "simulate",
     "simulate_detections": "simulate",
     "true_detections": "simulate",
+    "cached_pair_study": "losses",
     "crop_ellipse_pairs": "losses",
     "gradient_stats": "losses",
     "pair_losses": "losses",

@@ -6,16 +6,21 @@ norms (``jaxell.nn.train.TrainResult.diagnostics``).
 (c) Does a loss rank predictions as the IoU does? Over random pairs of crop-normalised
 ellipses (``crop_ellipse_pairs``: half small perturbations of a label, the regime of a trained
 network, half independent pairs), the loss of each embedding form (``pair_losses``) and the
-Spearman rank correlation between the loss and the IoU (``pair_study``).
+Spearman rank correlation between the loss and the IoU (``pair_study``; kept in a file and
+reused by ``cached_pair_study``).
 """
 
 from __future__ import annotations
 
+import json
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 
-__all__ = ["crop_ellipse_pairs", "gradient_stats", "pair_losses", "pair_study"]
+from jaxell.io import write_json_atomic
+
+__all__ = ["cached_pair_study", "crop_ellipse_pairs", "gradient_stats", "pair_losses", "pair_study"]
 
 
 def gradient_stats(out_grad_norm: Sequence[float], grad_norm: Sequence[float]) -> dict:
@@ -102,3 +107,17 @@ def pair_study(forms, n: int, seed: int) -> dict:
         )
         out["spearman"][form] = rho
     return out
+
+
+def cached_pair_study(path: str | Path, forms, n: int, seed: int) -> dict:
+    """``pair_study(forms, n, seed)``, kept in the JSON file ``path``: the file is reused when it
+    holds ``n`` pairs and the same set of forms, else the study is run and written (atomically).
+    The seed is not in the file: one file holds one seed's study."""
+    path = Path(path)
+    if path.is_file():
+        study = json.loads(path.read_text())
+        if study["n"] == n and set(study["spearman"]) == set(forms):
+            return study
+    study = pair_study(forms, n, seed)
+    write_json_atomic(path, study)
+    return study

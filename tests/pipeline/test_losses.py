@@ -1,8 +1,11 @@
 """The loss-embedding study of ``jaxell.pipeline.losses`` against known answers."""
 
+import json
+
+import numpy as np
 import pytest
 
-from jaxell.pipeline import gradient_stats
+from jaxell.pipeline import cached_pair_study, gradient_stats, pair_losses
 
 
 def test_gradient_stats_are_the_median_and_max_of_the_step_norms():
@@ -23,3 +26,31 @@ def test_gradient_stats_are_the_median_and_max_of_the_step_norms():
 
 def test_gradient_stats_of_a_run_without_recorded_steps_is_empty():
     assert gradient_stats([], []) == {}
+
+
+def _ranks(x):
+    r = np.empty(len(x))
+    r[np.argsort(x)] = np.arange(len(x))
+    return r
+
+
+def test_cached_pair_study_reuses_a_matching_file_and_reruns_otherwise(tmp_path):
+    path = tmp_path / "pairs.json"
+    # A planted file with the requested n and forms (in another order) is returned as it is.
+    planted = {"n": 40, "iou_mean": {"near": 0.5}, "spearman": {"inv_ab2": {}, "ab": {"all": 9.0}}}
+    path.write_text(json.dumps(planted))
+    assert cached_pair_study(path, ["ab", "inv_ab2"], 40, 0) == planted
+    # Another n, or other forms: the study is run and the file replaced by it.
+    for forms, n in ((["ab", "inv_ab2"], 60), (["ab"], 40)):
+        path.write_text(json.dumps(planted))
+        got = cached_pair_study(path, forms, n, 0)
+        assert got["n"] == n and sorted(got["spearman"]) == sorted(forms)
+        assert json.loads(path.read_text()) == got
+        # Spearman ρ is the correlation of the ranks (no ties among continuous values).
+        iou, losses, _ = pair_losses(["ab"], n, 0)
+        want = np.corrcoef(_ranks(losses["ab"]), _ranks(iou))[0, 1]
+        assert got["spearman"]["ab"]["all"] == pytest.approx(want, abs=1e-12)
+    # No file: the study is run and written.
+    fresh = tmp_path / "new" / "pairs.json"
+    fresh.parent.mkdir()
+    assert cached_pair_study(fresh, ["ab"], 40, 0) == json.loads(fresh.read_text())
