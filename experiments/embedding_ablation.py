@@ -37,11 +37,15 @@ import time
 
 from experiments import _regressor as reg
 from jaxell.io import write_json_atomic, write_text_atomic
-from jaxell.pipeline.losses import cached_pair_study, gradient_stats, pair_losses
+from jaxell.pipeline.losses import (
+    PAPER_FORM_ORDER,
+    cached_pair_study,
+    gradient_stats,
+    pair_losses,
+    paper_ordering,
+)
 from jaxell.viz import scatter_panels, step_curves
 
-#: Paper order, from the form it found worst to the one it found best (its Table).
-PAPER_ORDER = ("inv_ab2", "inv_ab", "ab2", "ab")
 #: The paper's Table (mean IoU, fraction of IoU > 0.8): synthetic driller, LINEMOD driller.
 PAPER_TABLE = {
     "inv_ab2": (0.873, 0.86, 0.866, 0.90),
@@ -69,7 +73,7 @@ def _parser():
     p.add_argument(
         "--forms",
         nargs="+",
-        default=list(PAPER_ORDER) + ["distance"],
+        default=list(PAPER_FORM_ORDER) + ["distance"],
         help=f"sampling-loss forms, among {' '.join(SAMPLING_FORMS)} (default: all)",
     )
     p.add_argument(
@@ -79,10 +83,6 @@ def _parser():
 
 
 # ----------------------------------------------------------------------------- main
-
-
-def _ranking(mean: dict, forms) -> list[str]:
-    return sorted(forms, key=lambda f: mean[f])
 
 
 def main(argv=None) -> dict:
@@ -147,14 +147,10 @@ def main(argv=None) -> dict:
         f: gradient_stats(u.get("step_out_grad_norm", []), u.get("step_grad_norm", []))
         for f, u in steps.items()
     }
-    paper_forms = [f for f in PAPER_ORDER if f in args.forms]
-    ours = _ranking({f: mean[f]["mean_iou"]["mean"] for f in paper_forms}, paper_forms)
-    per_object_order = {
-        n: _ranking({f: table["objects"][n][f]["mean_iou"]["mean"] for f in paper_forms},
-                    paper_forms)
-        for n in names
-    }  # fmt: skip
-    holds = ours == list(paper_forms)
+    iou_of = lambda by_form: {f: by_form[f]["mean_iou"]["mean"] for f in args.forms}
+    paper_forms, ours = paper_ordering(iou_of(mean))
+    per_object_order = {n: paper_ordering(iou_of(table["objects"][n]))[1] for n in names}
+    holds = ours == paper_forms
     seconds = time.perf_counter() - t0
     unit_s = sum(u["seconds"] for n in names for f in args.forms for u in units[n][f])
     per_seed = ("best_epoch", "best_val_iou", "train_s")  # lists, one per training seed
@@ -253,7 +249,7 @@ def main(argv=None) -> dict:
         "",
         reg.markdown_table(
             ["form", "synth. mean IoU", "synth. IoU>0.8", "LINEMOD mean IoU", "LINEMOD IoU>0.8"],
-            [[LABELS[f], *PAPER_TABLE[f]] for f in PAPER_ORDER],
+            [[LABELS[f], *PAPER_TABLE[f]] for f in PAPER_FORM_ORDER],
         ),
         "",
         f"## (b) Gradients during training ({first})",

@@ -12,7 +12,8 @@ What the experiments and ``python -m jaxell`` call (nothing below this layer imp
 - ``scenes``: scene models from views with ground-truth boxes (the 3 views to annotate).
 - ``deploy``: a user's own scene step by step (``train_scene``, ``localize_images``).
 - ``losses``: the paper's study of the loss embeddings: gradient norms in training
-  (``gradient_stats``), losses against the IoU (``pair_study``, ``cached_pair_study``).
+  (``gradient_stats``), losses against the IoU (``pair_study``, ``cached_pair_study``), the
+  paper's ordering of the forms (``PAPER_FORM_ORDER``, ``paper_ordering``).
 
 Names are imported on first use, so ``import jaxell.pipeline`` stays cheap.
 """
@@ -60,6 +61,8 @@ _EXPORTS = {
     "gradient_stats": "losses",
     "pair_losses": "losses",
     "pair_study": "losses",
+    "PAPER_FORM_ORDER": "losses",
+    "paper_ordering": "losses",
     "annotation_views": "scenes",
     "scene_from_views": "scenes",
     "QueryImage": "deploy",

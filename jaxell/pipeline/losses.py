@@ -8,19 +8,33 @@ ellipses (``crop_ellipse_pairs``: half small perturbations of a label, the regim
 network, half independent pairs), the loss of each embedding form (``pair_losses``) and the
 Spearman rank correlation between the loss and the IoU (``pair_study``; kept in a file and
 reused by ``cached_pair_study``).
+(d) Does the paper's ordering of the four quadratic forms (``PAPER_FORM_ORDER``) hold?
+``paper_ordering`` ranks the forms run by their mean IoU.
 """
 
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
 
 from jaxell.io import write_json_atomic
 
-__all__ = ["cached_pair_study", "crop_ellipse_pairs", "gradient_stats", "pair_losses", "pair_study"]
+__all__ = [
+    "PAPER_FORM_ORDER",
+    "cached_pair_study",
+    "crop_ellipse_pairs",
+    "gradient_stats",
+    "pair_losses",
+    "pair_study",
+    "paper_ordering",
+]
+
+#: The paper's order of the quadratic embedding forms (``jaxell.nn.losses.sampling_loss``), from
+#: the one it found worst to the one it found best by mean IoU (its Table).
+PAPER_FORM_ORDER = ("inv_ab2", "inv_ab", "ab2", "ab")
 
 
 def gradient_stats(out_grad_norm: Sequence[float], grad_norm: Sequence[float]) -> dict:
@@ -121,3 +135,11 @@ def cached_pair_study(path: str | Path, forms, n: int, seed: int) -> dict:
     study = pair_study(forms, n, seed)
     write_json_atomic(path, study)
     return study
+
+
+def paper_ordering(mean_iou: Mapping[str, float]) -> tuple[list[str], list[str]]:
+    """The forms of ``PAPER_FORM_ORDER`` that ``mean_iou`` (``{form: mean IoU}``) scores, worst
+    to best: in the paper's order and by ``mean_iou`` (a tie keeps the paper's order). The
+    paper's ordering holds where the two lists are equal."""
+    paper = [f for f in PAPER_FORM_ORDER if f in mean_iou]
+    return paper, sorted(paper, key=lambda f: mean_iou[f])

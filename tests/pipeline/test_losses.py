@@ -5,7 +5,13 @@ import json
 import numpy as np
 import pytest
 
-from jaxell.pipeline import cached_pair_study, gradient_stats, pair_losses
+from jaxell.pipeline import (
+    PAPER_FORM_ORDER,
+    cached_pair_study,
+    gradient_stats,
+    pair_losses,
+    paper_ordering,
+)
 
 
 def test_gradient_stats_are_the_median_and_max_of_the_step_norms():
@@ -54,3 +60,18 @@ def test_cached_pair_study_reuses_a_matching_file_and_reruns_otherwise(tmp_path)
     fresh = tmp_path / "new" / "pairs.json"
     fresh.parent.mkdir()
     assert cached_pair_study(fresh, ["ab"], 40, 0) == json.loads(fresh.read_text())
+
+
+def test_paper_ordering_ranks_the_papers_forms_by_mean_iou():
+    # The paper's order (its Table): 1/α² worst, then 1/α, α², α best.
+    assert PAPER_FORM_ORDER == ("inv_ab2", "inv_ab", "ab2", "ab")
+    assert paper_ordering({"inv_ab2": 0.873, "inv_ab": 0.910, "ab2": 0.919, "ab": 0.921}) == (
+        ["inv_ab2", "inv_ab", "ab2", "ab"],
+        ["inv_ab2", "inv_ab", "ab2", "ab"],
+    )
+    # Forms outside the paper's four (distance) are left out; the others in their IoU order.
+    got = paper_ordering({"ab": 0.9, "distance": 0.99, "inv_ab2": 0.95, "ab2": 0.8})
+    assert got == (["inv_ab2", "ab2", "ab"], ["ab2", "ab", "inv_ab2"])
+    # A tie keeps the paper's order, whatever the order of the mapping.
+    assert paper_ordering({"ab": 0.5, "inv_ab": 0.5}) == (["inv_ab", "ab"], ["inv_ab", "ab"])
+    assert paper_ordering({"distance": 0.7}) == ([], [])
