@@ -38,6 +38,7 @@ import time
 from experiments import _regressor as reg
 from jaxell.io import write_json_atomic, write_text_atomic
 from jaxell.pipeline.losses import (
+    FORM_LABELS,
     PAPER_FORM_ORDER,
     cached_pair_study,
     gradient_stats,
@@ -53,14 +54,21 @@ PAPER_TABLE = {
     "ab2": (0.919, 0.98, 0.903, 0.97),
     "ab": (0.921, 0.98, 0.930, 0.99),
 }
-LABELS = {
-    "inv_ab2": "diag(1/α², 1/β²)",
-    "inv_ab": "diag(1/α, 1/β)",
-    "ab2": "diag(α², β²)",
-    "ab": "diag(α, β)",
-    "distance": "radial distance",
-}
 DEFAULT_PAIRS = 4000
+#: The columns of table (b): a key of ``jaxell.pipeline.gradient_stats`` and its heading.
+GRAD_COLUMNS = {
+    "out_grad_median": "median ‖∂ℓ/∂out‖",
+    "out_grad_max": "max ‖∂ℓ/∂out‖",
+    "weight_grad_median": "median ‖∂L/∂w‖",
+    "weight_grad_max_over_median": "max/median ‖∂L/∂w‖",
+}
+#: The columns of table (c): a set of pairs of ``jaxell.pipeline.pair_study`` and its heading.
+PAIR_COLUMNS = {
+    "all": "all pairs",
+    "near": "perturbed",
+    "near_iou_gt_0.5": "perturbed, IoU > 0.5",
+    "independent": "independent",
+}
 
 
 def _parser():
@@ -80,9 +88,6 @@ def _parser():
         "--pairs", type=int, default=DEFAULT_PAIRS, help="random ellipse pairs of study (c)"
     )
     return p
-
-
-# ----------------------------------------------------------------------------- main
 
 
 def main(argv=None) -> dict:
@@ -118,22 +123,19 @@ def main(argv=None) -> dict:
         )
     pairs = cached_pair_study(out / "pairs.json", args.forms, args.pairs, args.seed)
     first = objects[0][1]
+    run0 = {f: units[first][f][0] for f in args.forms}  # the first object's (first seed's) runs
     # The paper's gradient figure compares the ellipse's own quadratic form with its choice.
     shown = [f for f in ("inv_ab2", "ab") if f in args.forms]
     shown = shown if len(shown) == 2 else list(args.forms)[:2]
     step_curves(
-        {LABELS.get(f, f): units[first][f][0] for f in shown},
-        (
-            ("step_out_grad_norm", "‖∂ℓ/∂ellipse outputs‖ (mean over batch)"),
-            ("step_grad_norm", "‖∂L/∂weights‖"),
-            ("step_loss", "loss"),
-        ),  # fmt: skip
-        out / "gradients.png",
-        f"training of {first}: gradient norms and loss per step (log scale)",
-    )
+        {FORM_LABELS.get(f, f): run0[f] for f in shown},
+        (("step_out_grad_norm", "‖∂ℓ/∂ellipse outputs‖ (mean over batch)"),
+         ("step_grad_norm", "‖∂L/∂weights‖"), ("step_loss", "loss")),
+        out / "gradients.png", f"training of {first}: gradient norms and loss per step (log scale)",
+    )  # fmt: skip
     iou, losses, kind = pair_losses(args.forms, args.pairs, args.seed)
     scatter_panels(
-        iou, {LABELS.get(f, f): losses[f] for f in args.forms}, kind,
+        iou, {FORM_LABELS.get(f, f): losses[f] for f in args.forms}, kind,
         {"independent": "tab:orange", "near": "tab:blue"}, out / "pairs.png", "IoU", "loss",
     )  # fmt: skip
 
@@ -142,11 +144,8 @@ def main(argv=None) -> dict:
     compared = [(f, reference) for f in args.forms if f != reference]
     table = reg.summarise(units, {n: i for i, n in objects}, compared)
     mean = table["mean"]
-    steps = {f: units[first][f][0] for f in args.forms}
-    grads = {
-        f: gradient_stats(u.get("step_out_grad_norm", []), u.get("step_grad_norm", []))
-        for f, u in steps.items()
-    }
+    grads = {f: gradient_stats(u.get("step_out_grad_norm", []), u.get("step_grad_norm", []))
+             for f, u in run0.items()}  # fmt: skip
     iou_of = lambda by_form: {f: by_form[f]["mean_iou"]["mean"] for f in args.forms}
     paper_forms, ours = paper_ordering(iou_of(mean))
     per_object_order = {n: paper_ordering(iou_of(table["objects"][n]))[1] for n in names}
@@ -154,18 +153,12 @@ def main(argv=None) -> dict:
     seconds = time.perf_counter() - t0
     unit_s = sum(u["seconds"] for n in names for f in args.forms for u in units[n][f])
     per_seed = ("best_epoch", "best_val_iou", "train_s")  # lists, one per training seed
+    runs = lambda us: {"test_n": us[0]["test_n"], **{k: [u[k] for u in us] for k in per_seed}}
     results = {
         "objects": {
-            n: {
-                f: {
-                    **table["objects"][n][f],
-                    "test_n": units[n][f][0]["test_n"],
-                    **{k: [u[k] for u in units[n][f]] for k in per_seed},
-                }
-                for f in args.forms
-            }
+            n: {f: {**table["objects"][n][f], **runs(units[n][f])} for f in args.forms}
             for n in names
-        },  # fmt: skip
+        },
         "mean": mean,
         "difference": table["difference"],
         "reference_form": reference,
@@ -176,7 +169,7 @@ def main(argv=None) -> dict:
         "order_per_object": per_object_order,
         "paper_order_worst_to_best": list(paper_forms),
         "paper_order_holds": holds,
-        "epochs": units[first][args.forms[0]][0]["epochs"],
+        "epochs": run0[args.forms[0]]["epochs"],
         "preset": args.preset,
         "synthetic": args.data is None,
         "seconds": seconds,
@@ -188,39 +181,17 @@ def main(argv=None) -> dict:
     head += ["mean IoU", "IoU>0.8"]
     stats = ("mean_iou", "frac_iou_gt_0.8")
     rows = [
-        [LABELS.get(f, f)]
+        [FORM_LABELS.get(f, f)]
         + [reg.cell(table["objects"][n][f][k]) for n in names for k in stats]
         + [reg.cell(mean[f][k]) for k in stats]
         for f in args.forms
     ]
-    grad_rows = [
-        [
-            LABELS.get(f, f),
-            *(
-                grads[f].get(k, "–")
-                for k in (
-                    "out_grad_median",
-                    "out_grad_max",
-                    "weight_grad_median",
-                    "weight_grad_max_over_median",
-                )
-            ),
-        ]
-        for f in args.forms
-    ]
+    grad_rows = [[FORM_LABELS.get(f, f), *(grads[f].get(k, "–") for k in GRAD_COLUMNS)]
+                 for f in args.forms]  # fmt: skip
     rho = pairs["spearman"]
-    pair_rows = [
-        [
-            LABELS.get(f, f),
-            -rho[f]["all"],
-            -rho[f]["near"],
-            -rho[f]["near_iou_gt_0.5"],
-            -rho[f]["independent"],
-        ]
-        for f in args.forms
-    ]
+    pair_rows = [[FORM_LABELS.get(f, f), *(-rho[f][k] for k in PAIR_COLUMNS)] for f in args.forms]
     by_rho = sorted(args.forms, key=lambda f: -rho[f]["near_iou_gt_0.5"], reverse=True)
-    u0 = units[first][args.forms[0]][0]
+    u0 = run0[args.forms[0]]
     from jaxell.metrics import interval_scope
 
     report = [
@@ -239,17 +210,17 @@ def main(argv=None) -> dict:
         f"Every cell: value [95 % bootstrap interval over "
         f"{interval_scope(args.seeds, 'test crops')}]; {args.seeds} training run(s) per cell.",
         "",
-        f"Each form − {LABELS.get(reference, reference)} (paired, the same crops; a tie when "
+        f"Each form − {FORM_LABELS.get(reference, reference)} (paired, the same crops; a tie when "
         "the interval holds 0):",
         "",
-        *reg.verdicts(table["difference"], LABELS),
+        *reg.verdicts(table["difference"], FORM_LABELS),
         "",
         "The paper's Table, for reference (synthetic driller, LINEMOD driller; VGG-19 at 256 px,"
         " 100 epochs):",
         "",
         reg.markdown_table(
             ["form", "synth. mean IoU", "synth. IoU>0.8", "LINEMOD mean IoU", "LINEMOD IoU>0.8"],
-            [[LABELS[f], *PAPER_TABLE[f]] for f in PAPER_FORM_ORDER],
+            [[FORM_LABELS[f], *PAPER_TABLE[f]] for f in PAPER_FORM_ORDER],
         ),
         "",
         f"## (b) Gradients during training ({first})",
@@ -258,16 +229,7 @@ def main(argv=None) -> dict:
         "gradient with respect to its 5 network outputs (the ellipse parameters); ‖∂L/∂weights‖"
         " the global norm of the batch loss's gradient over the weights.",
         "",
-        reg.markdown_table(
-            [
-                "form",
-                "median ‖∂ℓ/∂out‖",
-                "max ‖∂ℓ/∂out‖",
-                "median ‖∂L/∂w‖",
-                "max/median ‖∂L/∂w‖",
-            ],
-            grad_rows,
-        ),
+        reg.markdown_table(["form", *GRAD_COLUMNS.values()], grad_rows),
         "",
         "![gradient norms and loss per step](gradients.png)",
         "",
@@ -278,12 +240,10 @@ def main(argv=None) -> dict:
         f"{pairs['iou_mean']['independent']:.3f}). −Spearman ρ(loss, IoU): 1 means the loss "
         "orders the pairs exactly as the IoU does (in reverse).",
         "",
-        reg.markdown_table(
-            ["form", "all pairs", "perturbed", "perturbed, IoU > 0.5", "independent"], pair_rows
-        ),
+        reg.markdown_table(["form", *PAIR_COLUMNS.values()], pair_rows),
         "",
         "Best agreement with the IoU where it matters (perturbed, IoU > 0.5), best first: "
-        + ", ".join(f"{LABELS.get(f, f)} ({-rho[f]['near_iou_gt_0.5']:.3f})" for f in by_rho)
+        + ", ".join(f"{FORM_LABELS.get(f, f)} ({-rho[f]['near_iou_gt_0.5']:.3f})" for f in by_rho)
         + ".",
         "",
         "![loss against IoU](pairs.png)",
@@ -291,12 +251,12 @@ def main(argv=None) -> dict:
         "## (d) The paper's ordering",
         "",
         "Paper, worst to best by mean IoU: "
-        + " < ".join(LABELS[f] for f in paper_forms)
+        + " < ".join(FORM_LABELS[f] for f in paper_forms)
         + ". Here (mean over objects): "
-        + " < ".join(LABELS[f] for f in ours)
+        + " < ".join(FORM_LABELS[f] for f in ours)
         + f". The paper's ordering {'holds' if holds else 'does not hold'} here.",
         "",
-        *(f"- {n}: " + " < ".join(LABELS[f] for f in per_object_order[n]) for n in names),
+        *(f"- {n}: " + " < ".join(FORM_LABELS[f] for f in per_object_order[n]) for n in names),
         "",
     ]
     write_text_atomic(out / "report.md", "\n".join(report))

@@ -13,7 +13,7 @@ What the experiments and ``python -m jaxell`` call (nothing below this layer imp
 - ``deploy``: a user's own scene step by step (``train_scene``, ``localize_images``).
 - ``losses``: the paper's study of the loss embeddings: gradient norms in training
   (``gradient_stats``), losses against the IoU (``pair_study``, ``cached_pair_study``), the
-  paper's ordering of the forms (``PAPER_FORM_ORDER``, ``paper_ordering``).
+  paper's ordering of the forms (``PAPER_FORM_ORDER``, ``paper_ordering``, ``FORM_LABELS``).
 
 Names are imported on first use, so ``import jaxell.pipeline`` stays cheap.
 """
@@ -62,6 +62,7 @@ _EXPORTS = {
     "pair_losses": "losses",
     "pair_study": "losses",
     "PAPER_FORM_ORDER": "losses",
+    "FORM_LABELS": "losses",
     "paper_ordering": "losses",
     "annotation_views": "scenes",
     "scene_from_views": "scenes",

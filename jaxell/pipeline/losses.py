@@ -8,8 +8,9 @@ ellipses (``crop_ellipse_pairs``: half small perturbations of a label, the regim
 network, half independent pairs), the loss of each embedding form (``pair_losses``) and the
 Spearman rank correlation between the loss and the IoU (``pair_study``; kept in a file and
 reused by ``cached_pair_study``).
-(d) Does the paper's ordering of the four quadratic forms (``PAPER_FORM_ORDER``) hold?
-``paper_ordering`` ranks the forms run by their mean IoU.
+(d) Does the paper's ordering of the four quadratic forms hold? ``paper_ordering`` ranks the
+forms run by their mean IoU beside ``PAPER_FORM_ORDER``. ``FORM_LABELS`` names every form as
+the paper writes it.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ import numpy as np
 from jaxell.io import write_json_atomic
 
 __all__ = [
+    "FORM_LABELS",
     "PAPER_FORM_ORDER",
     "cached_pair_study",
     "crop_ellipse_pairs",
@@ -35,6 +37,15 @@ __all__ = [
 #: The paper's order of the quadratic embedding forms (``jaxell.nn.losses.sampling_loss``), from
 #: the one it found worst to the one it found best by mean IoU (its Table).
 PAPER_FORM_ORDER = ("inv_ab2", "inv_ab", "ab2", "ab")
+#: Each form of ``jaxell.nn.losses.SAMPLING_FORMS`` as the paper writes it (the matrix M of the
+#: embedding, or the radial distance), for reports and figures.
+FORM_LABELS = {
+    "inv_ab2": "diag(1/α², 1/β²)",
+    "inv_ab": "diag(1/α, 1/β)",
+    "ab2": "diag(α², β²)",
+    "ab": "diag(α, β)",
+    "distance": "radial distance",
+}
 
 
 def gradient_stats(out_grad_norm: Sequence[float], grad_norm: Sequence[float]) -> dict:

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from jaxell.pipeline import (
+    FORM_LABELS,
     PAPER_FORM_ORDER,
     cached_pair_study,
     gradient_stats,
@@ -75,3 +76,10 @@ def test_paper_ordering_ranks_the_papers_forms_by_mean_iou():
     # A tie keeps the paper's order, whatever the order of the mapping.
     assert paper_ordering({"ab": 0.5, "inv_ab": 0.5}) == (["inv_ab", "ab"], ["inv_ab", "ab"])
     assert paper_ordering({"distance": 0.7}) == ([], [])
+
+
+def test_every_sampling_form_has_its_papers_name():
+    from jaxell.nn.losses import SAMPLING_FORMS
+
+    assert set(FORM_LABELS) == set(SAMPLING_FORMS)
+    assert FORM_LABELS["ab"] == "diag(α, β)" and FORM_LABELS["inv_ab2"] == "diag(1/α², 1/β²)"
