@@ -15,13 +15,13 @@ each with a 95 % bootstrap interval over training seeds (``--seeds N``: seeds ``
 seed+N−1``, default 1) × test crops, and the paired difference of every form against ``ab``
 (the paper's choice; the first form if ``ab`` is not run) on the same crops, in words (a tie
 when the interval holds 0). (b) Every run records per-step losses and gradient norms
-(``jaxell.nn.train`` diagnostics): ``gradients.png`` plots them for the first object and seed
-(the paper's figure, inv_ab2 vs ab).
-(c) Over random pairs of crop ellipses (``--pairs``: half small perturbations of one ellipse,
-the regime of a trained network, half independent pairs), the Spearman rank correlation
-between each form's loss and the IoU: how faithfully a form ranks predictions by what the
-task scores. (d) The report says whether the paper's ordering of the four forms holds (by the
-estimates; the differences say which steps of it are beyond noise).
+(``jaxell.nn.train`` diagnostics, summarised by ``jaxell.pipeline.gradient_stats``):
+``gradients.png`` plots them for the first object and seed (the paper's figure, inv_ab2 vs ab).
+(c) Over random pairs of crop ellipses (``--pairs``; ``jaxell.pipeline.pair_study``), the
+Spearman rank correlation between each form's loss and the IoU: how faithfully a form ranks
+predictions by what the task scores. (d) The report says whether the paper's ordering of the
+four forms holds (by the estimates, ``jaxell.pipeline.paper_ordering``; the differences say
+which steps of it are beyond noise).
 
 Default (by measurement, see ``docs/results/embedding_ablation.md``): driller and cat, 160
 synthetic images each (80 train of which 13 validate, 80 test), the ``cpu`` preset's network at
@@ -33,6 +33,7 @@ finished runs (``runs/``), units (``units/``) and the pair study are reused.
 from __future__ import annotations
 
 import argparse
+import functools
 import time
 
 from experiments import _regressor as reg
@@ -56,19 +57,12 @@ PAPER_TABLE = {
 }
 DEFAULT_PAIRS = 4000
 #: The columns of table (b): a key of ``jaxell.pipeline.gradient_stats`` and its heading.
-GRAD_COLUMNS = {
-    "out_grad_median": "median ‖∂ℓ/∂out‖",
-    "out_grad_max": "max ‖∂ℓ/∂out‖",
-    "weight_grad_median": "median ‖∂L/∂w‖",
-    "weight_grad_max_over_median": "max/median ‖∂L/∂w‖",
-}
-#: The columns of table (c): a set of pairs of ``jaxell.pipeline.pair_study`` and its heading.
-PAIR_COLUMNS = {
-    "all": "all pairs",
-    "near": "perturbed",
-    "near_iou_gt_0.5": "perturbed, IoU > 0.5",
-    "independent": "independent",
-}
+GRAD_COLUMNS = {"out_grad_median": "median ‖∂ℓ/∂out‖", "out_grad_max": "max ‖∂ℓ/∂out‖",
+                "weight_grad_median": "median ‖∂L/∂w‖",
+                "weight_grad_max_over_median": "max/median ‖∂L/∂w‖"}  # fmt: skip
+#: The columns of table (c): a key of a Spearman ρ of ``jaxell.pipeline.pair_study``, its heading.
+PAIR_COLUMNS = {"all": "all pairs", "near": "perturbed", "near_iou_gt_0.5": "perturbed, IoU > 0.5",
+                "independent": "independent"}  # fmt: skip
 
 
 def _parser():
@@ -107,19 +101,13 @@ def main(argv=None) -> dict:
     root, objects = reg.dataset_root(args)
     from tqdm import tqdm
 
-    # units[name][form]: one unit per training seed.
-    units: dict[str, dict[str, list[dict]]] = {}
+    # An object's data is made once, when a unit of it must be trained.
+    load = functools.cache(lambda o, n: reg.object_data(root, args.split, o, n, args.seed))
+    units: dict[str, dict[str, list[dict]]] = {}  # units[name][form]: one per training seed
     todo = [(o, f) for o in objects for f in args.forms]
-    data = {}
-
-    def loader(obj_id, name):
-        if name not in data:
-            data[name] = reg.object_data(root, args.split, obj_id, name, args.seed)
-        return data[name]
-
     for (obj_id, name), form in tqdm(todo, desc="runs", unit="run", disable=args.no_progress):
         units.setdefault(name, {})[form] = reg.run_seeds(
-            lambda o=obj_id, n=name: loader(o, n), {"form": form}, f"{name}_{form}", out, args
+            lambda o=obj_id, n=name: load(o, n), {"form": form}, f"{name}_{form}", out, args
         )
     pairs = cached_pair_study(out / "pairs.json", args.forms, args.pairs, args.seed)
     first = objects[0][1]
@@ -128,14 +116,14 @@ def main(argv=None) -> dict:
     shown = [f for f in ("inv_ab2", "ab") if f in args.forms]
     shown = shown if len(shown) == 2 else list(args.forms)[:2]
     step_curves(
-        {FORM_LABELS.get(f, f): run0[f] for f in shown},
+        {FORM_LABELS[f]: run0[f] for f in shown},
         (("step_out_grad_norm", "‖∂ℓ/∂ellipse outputs‖ (mean over batch)"),
          ("step_grad_norm", "‖∂L/∂weights‖"), ("step_loss", "loss")),
         out / "gradients.png", f"training of {first}: gradient norms and loss per step (log scale)",
     )  # fmt: skip
     iou, losses, kind = pair_losses(args.forms, args.pairs, args.seed)
     scatter_panels(
-        iou, {FORM_LABELS.get(f, f): losses[f] for f in args.forms}, kind,
+        iou, {FORM_LABELS[f]: losses[f] for f in args.forms}, kind,
         {"independent": "tab:orange", "near": "tab:blue"}, out / "pairs.png", "IoU", "loss",
     )  # fmt: skip
 
@@ -167,7 +155,7 @@ def main(argv=None) -> dict:
         "pairs": pairs,
         "order_worst_to_best": ours,
         "order_per_object": per_object_order,
-        "paper_order_worst_to_best": list(paper_forms),
+        "paper_order_worst_to_best": paper_forms,
         "paper_order_holds": holds,
         "epochs": run0[args.forms[0]]["epochs"],
         "preset": args.preset,
@@ -177,21 +165,18 @@ def main(argv=None) -> dict:
     }
     write_json_atomic(out / "results.json", results)
 
-    head = ["form"] + [f"{n} {k}" for n in names for k in ("mean IoU", "IoU>0.8")]
-    head += ["mean IoU", "IoU>0.8"]
-    stats = ("mean_iou", "frac_iou_gt_0.8")
-    rows = [
-        [FORM_LABELS.get(f, f)]
-        + [reg.cell(table["objects"][n][f][k]) for n in names for k in stats]
-        + [reg.cell(mean[f][k]) for k in stats]
-        for f in args.forms
+    stats = {"mean_iou": "mean IoU", "frac_iou_gt_0.8": "IoU>0.8"}
+    head = ["form", *(f"{n} {s}" for n in names for s in stats.values()), *stats.values()]
+    by = [*(table["objects"][n] for n in names), mean]  # the column groups: objects, then mean
+    rows = [[FORM_LABELS[f], *(reg.cell(t[f][k]) for t in by for k in stats)] for f in args.forms]
+    grad_rows = [
+        [FORM_LABELS[f], *(grads[f].get(k, "–") for k in GRAD_COLUMNS)] for f in args.forms
     ]
-    grad_rows = [[FORM_LABELS.get(f, f), *(grads[f].get(k, "–") for k in GRAD_COLUMNS)]
-                 for f in args.forms]  # fmt: skip
     rho = pairs["spearman"]
-    pair_rows = [[FORM_LABELS.get(f, f), *(-rho[f][k] for k in PAIR_COLUMNS)] for f in args.forms]
+    pair_rows = [[FORM_LABELS[f], *(-rho[f][k] for k in PAIR_COLUMNS)] for f in args.forms]
     by_rho = sorted(args.forms, key=lambda f: -rho[f]["near_iou_gt_0.5"], reverse=True)
     u0 = run0[args.forms[0]]
+    order = lambda forms: " < ".join(FORM_LABELS[f] for f in forms)
     from jaxell.metrics import interval_scope
 
     report = [
@@ -210,7 +195,7 @@ def main(argv=None) -> dict:
         f"Every cell: value [95 % bootstrap interval over "
         f"{interval_scope(args.seeds, 'test crops')}]; {args.seeds} training run(s) per cell.",
         "",
-        f"Each form − {FORM_LABELS.get(reference, reference)} (paired, the same crops; a tie when "
+        f"Each form − {FORM_LABELS[reference]} (paired, the same crops; a tie when "
         "the interval holds 0):",
         "",
         *reg.verdicts(table["difference"], FORM_LABELS),
@@ -243,20 +228,17 @@ def main(argv=None) -> dict:
         reg.markdown_table(["form", *PAIR_COLUMNS.values()], pair_rows),
         "",
         "Best agreement with the IoU where it matters (perturbed, IoU > 0.5), best first: "
-        + ", ".join(f"{FORM_LABELS.get(f, f)} ({-rho[f]['near_iou_gt_0.5']:.3f})" for f in by_rho)
+        + ", ".join(f"{FORM_LABELS[f]} ({-rho[f]['near_iou_gt_0.5']:.3f})" for f in by_rho)
         + ".",
         "",
         "![loss against IoU](pairs.png)",
         "",
         "## (d) The paper's ordering",
         "",
-        "Paper, worst to best by mean IoU: "
-        + " < ".join(FORM_LABELS[f] for f in paper_forms)
-        + ". Here (mean over objects): "
-        + " < ".join(FORM_LABELS[f] for f in ours)
-        + f". The paper's ordering {'holds' if holds else 'does not hold'} here.",
+        f"Paper, worst to best by mean IoU: {order(paper_forms)}. Here (mean over objects): "
+        f"{order(ours)}. The paper's ordering {'holds' if holds else 'does not hold'} here.",
         "",
-        *(f"- {n}: " + " < ".join(FORM_LABELS[f] for f in per_object_order[n]) for n in names),
+        *(f"- {n}: {order(per_object_order[n])}" for n in names),
         "",
     ]
     write_text_atomic(out / "report.md", "\n".join(report))
