@@ -2,7 +2,7 @@
 embedding functions").
 
 (b) The gradients during training: ``gradient_stats`` summarises a run's per-step gradient
-norms (``jaxell.nn.train.TrainResult.diagnostics``).
+norms (the ``diagnostics`` of ``jaxell.nn.train.TrainResult``).
 (c) Does a loss rank predictions as the IoU does? Over random pairs of crop-normalised
 ellipses (``crop_ellipse_pairs``: half small perturbations of a label, the regime of a trained
 network, half independent pairs), the loss of each embedding form (``pair_losses``) and the
@@ -50,7 +50,7 @@ FORM_LABELS = {
 
 def gradient_stats(out_grad_norm: Sequence[float], grad_norm: Sequence[float]) -> dict:
     """The gradient norms of a training run's steps (``out_grad_norm`` and ``grad_norm`` of
-    ``jaxell.nn.train.TrainResult.diagnostics``, one value per step) in four numbers:
+    the ``diagnostics`` of ``jaxell.nn.train.TrainResult``, one value per step) in four numbers:
     ``{"out_grad_median", "out_grad_max", "weight_grad_median", "weight_grad_max_over_median"}``
     (floats); ``{}`` when no step was recorded."""
     g = np.asarray(out_grad_norm, np.float64)
