@@ -15,13 +15,13 @@ each with a 95 % bootstrap interval over training seeds (``--seeds N``: seeds ``
 seed+N−1``, default 1) × test crops, and the paired difference of every form against ``ab``
 (the paper's choice; the first form if ``ab`` is not run) on the same crops, in words (a tie
 when the interval holds 0). (b) Every run records per-step losses and gradient norms
-(``jaxell.nn.train`` diagnostics): ``gradients.png`` plots them for the first object and seed
-(the paper's figure, inv_ab2 vs ab).
-(c) Over random pairs of crop ellipses (``--pairs``: half small perturbations of one ellipse,
-the regime of a trained network, half independent pairs), the Spearman rank correlation
-between each form's loss and the IoU: how faithfully a form ranks predictions by what the
-task scores. (d) The report says whether the paper's ordering of the four forms holds (by the
-estimates; the differences say which steps of it are beyond noise).
+(``jaxell.nn.train`` diagnostics, summarised by ``jaxell.pipeline.gradient_stats``):
+``gradients.png`` plots them for the first object and seed (the paper's figure, inv_ab2 vs ab).
+(c) Over random pairs of crop ellipses (``--pairs``; ``jaxell.pipeline.pair_study``), the
+Spearman rank correlation between each form's loss and the IoU: how faithfully a form ranks
+predictions by what the task scores. (d) The report says whether the paper's ordering of the
+four forms holds (by the estimates, ``jaxell.pipeline.paper_ordering``; the differences say
+which steps of it are beyond noise).
 
 Default (by measurement, see ``docs/results/embedding_ablation.md``): driller and cat, 160
 synthetic images each (80 train of which 13 validate, 80 test), the ``cpu`` preset's network at
@@ -33,18 +33,21 @@ finished runs (``runs/``), units (``units/``) and the pair study are reused.
 from __future__ import annotations
 
 import argparse
-import json
+import functools
 import time
-
-import numpy as np
 
 from experiments import _regressor as reg
 from jaxell.io import write_json_atomic, write_text_atomic
-from jaxell.pipeline.losses import pair_losses, pair_study
+from jaxell.pipeline.losses import (
+    FORM_LABELS,
+    PAPER_FORM_ORDER,
+    cached_pair_study,
+    gradient_stats,
+    pair_losses,
+    paper_ordering,
+)
 from jaxell.viz import scatter_panels, step_curves
 
-#: Paper order, from the form it found worst to the one it found best (its Table).
-PAPER_ORDER = ("inv_ab2", "inv_ab", "ab2", "ab")
 #: The paper's Table (mean IoU, fraction of IoU > 0.8): synthetic driller, LINEMOD driller.
 PAPER_TABLE = {
     "inv_ab2": (0.873, 0.86, 0.866, 0.90),
@@ -52,14 +55,14 @@ PAPER_TABLE = {
     "ab2": (0.919, 0.98, 0.903, 0.97),
     "ab": (0.921, 0.98, 0.930, 0.99),
 }
-LABELS = {
-    "inv_ab2": "diag(1/α², 1/β²)",
-    "inv_ab": "diag(1/α, 1/β)",
-    "ab2": "diag(α², β²)",
-    "ab": "diag(α, β)",
-    "distance": "radial distance",
-}
 DEFAULT_PAIRS = 4000
+#: The columns of table (b): a key of ``jaxell.pipeline.gradient_stats`` and its heading.
+GRAD_COLUMNS = {"out_grad_median": "median ‖∂ℓ/∂out‖", "out_grad_max": "max ‖∂ℓ/∂out‖",
+                "weight_grad_median": "median ‖∂L/∂w‖",
+                "weight_grad_max_over_median": "max/median ‖∂L/∂w‖"}  # fmt: skip
+#: The columns of table (c): a key of a Spearman ρ of ``jaxell.pipeline.pair_study``, its heading.
+PAIR_COLUMNS = {"all": "all pairs", "near": "perturbed", "near_iou_gt_0.5": "perturbed, IoU > 0.5",
+                "independent": "independent"}  # fmt: skip
 
 
 def _parser():
@@ -72,33 +75,13 @@ def _parser():
     p.add_argument(
         "--forms",
         nargs="+",
-        default=list(PAPER_ORDER) + ["distance"],
+        default=list(PAPER_FORM_ORDER) + ["distance"],
         help=f"sampling-loss forms, among {' '.join(SAMPLING_FORMS)} (default: all)",
     )
     p.add_argument(
         "--pairs", type=int, default=DEFAULT_PAIRS, help="random ellipse pairs of study (c)"
     )
     return p
-
-
-# ----------------------------------------------------------------------------- main
-
-
-def _gradient_stats(u: dict) -> dict:
-    g = np.asarray(u.get("step_out_grad_norm", []), np.float64)
-    w = np.asarray(u.get("step_grad_norm", []), np.float64)
-    if not len(g):
-        return {}
-    return {
-        "out_grad_median": float(np.median(g)),
-        "out_grad_max": float(g.max()),
-        "weight_grad_median": float(np.median(w)),
-        "weight_grad_max_over_median": float(w.max() / np.median(w)),
-    }
-
-
-def _ranking(mean: dict, forms) -> list[str]:
-    return sorted(forms, key=lambda f: mean[f])
 
 
 def main(argv=None) -> dict:
@@ -118,46 +101,29 @@ def main(argv=None) -> dict:
     root, objects = reg.dataset_root(args)
     from tqdm import tqdm
 
-    # units[name][form]: one unit per training seed.
-    units: dict[str, dict[str, list[dict]]] = {}
+    # An object's data is made once, when a unit of it must be trained.
+    load = functools.cache(lambda o, n: reg.object_data(root, args.split, o, n, args.seed))
+    units: dict[str, dict[str, list[dict]]] = {}  # units[name][form]: one per training seed
     todo = [(o, f) for o in objects for f in args.forms]
-    data = {}
-
-    def loader(obj_id, name):
-        if name not in data:
-            data[name] = reg.object_data(root, args.split, obj_id, name, args.seed)
-        return data[name]
-
     for (obj_id, name), form in tqdm(todo, desc="runs", unit="run", disable=args.no_progress):
         units.setdefault(name, {})[form] = reg.run_seeds(
-            lambda o=obj_id, n=name: loader(o, n), {"form": form}, f"{name}_{form}", out, args
+            lambda o=obj_id, n=name: load(o, n), {"form": form}, f"{name}_{form}", out, args
         )
-    pairs_path = out / "pairs.json"
-    pairs = None
-    if pairs_path.is_file():
-        pairs = json.loads(pairs_path.read_text())
-        if pairs["n"] != args.pairs or set(pairs["spearman"]) != set(args.forms):
-            pairs = None
-    if pairs is None:
-        pairs = pair_study(args.forms, args.pairs, args.seed)
-        write_json_atomic(pairs_path, pairs)
+    pairs = cached_pair_study(out / "pairs.json", args.forms, args.pairs, args.seed)
     first = objects[0][1]
+    run0 = {f: units[first][f][0] for f in args.forms}  # the first object's (first seed's) runs
     # The paper's gradient figure compares the ellipse's own quadratic form with its choice.
     shown = [f for f in ("inv_ab2", "ab") if f in args.forms]
     shown = shown if len(shown) == 2 else list(args.forms)[:2]
     step_curves(
-        {LABELS.get(f, f): units[first][f][0] for f in shown},
-        (
-            ("step_out_grad_norm", "‖∂ℓ/∂ellipse outputs‖ (mean over batch)"),
-            ("step_grad_norm", "‖∂L/∂weights‖"),
-            ("step_loss", "loss"),
-        ),  # fmt: skip
-        out / "gradients.png",
-        f"training of {first}: gradient norms and loss per step (log scale)",
-    )
+        {FORM_LABELS[f]: run0[f] for f in shown},
+        (("step_out_grad_norm", "‖∂ℓ/∂ellipse outputs‖ (mean over batch)"),
+         ("step_grad_norm", "‖∂L/∂weights‖"), ("step_loss", "loss")),
+        out / "gradients.png", f"training of {first}: gradient norms and loss per step (log scale)",
+    )  # fmt: skip
     iou, losses, kind = pair_losses(args.forms, args.pairs, args.seed)
     scatter_panels(
-        iou, {LABELS.get(f, f): losses[f] for f in args.forms}, kind,
+        iou, {FORM_LABELS[f]: losses[f] for f in args.forms}, kind,
         {"independent": "tab:orange", "near": "tab:blue"}, out / "pairs.png", "IoU", "loss",
     )  # fmt: skip
 
@@ -166,30 +132,21 @@ def main(argv=None) -> dict:
     compared = [(f, reference) for f in args.forms if f != reference]
     table = reg.summarise(units, {n: i for i, n in objects}, compared)
     mean = table["mean"]
-    grads = {f: _gradient_stats(units[first][f][0]) for f in args.forms}
-    paper_forms = [f for f in PAPER_ORDER if f in args.forms]
-    ours = _ranking({f: mean[f]["mean_iou"]["mean"] for f in paper_forms}, paper_forms)
-    per_object_order = {
-        n: _ranking({f: table["objects"][n][f]["mean_iou"]["mean"] for f in paper_forms},
-                    paper_forms)
-        for n in names
-    }  # fmt: skip
-    holds = ours == list(paper_forms)
+    grads = {f: gradient_stats(u.get("step_out_grad_norm", []), u.get("step_grad_norm", []))
+             for f, u in run0.items()}  # fmt: skip
+    iou_of = lambda by_form: {f: by_form[f]["mean_iou"]["mean"] for f in args.forms}
+    paper_forms, ours = paper_ordering(iou_of(mean))
+    per_object_order = {n: paper_ordering(iou_of(table["objects"][n]))[1] for n in names}
+    holds = ours == paper_forms
     seconds = time.perf_counter() - t0
     unit_s = sum(u["seconds"] for n in names for f in args.forms for u in units[n][f])
     per_seed = ("best_epoch", "best_val_iou", "train_s")  # lists, one per training seed
+    runs = lambda us: {"test_n": us[0]["test_n"], **{k: [u[k] for u in us] for k in per_seed}}
     results = {
         "objects": {
-            n: {
-                f: {
-                    **table["objects"][n][f],
-                    "test_n": units[n][f][0]["test_n"],
-                    **{k: [u[k] for u in units[n][f]] for k in per_seed},
-                }
-                for f in args.forms
-            }
+            n: {f: {**table["objects"][n][f], **runs(units[n][f])} for f in args.forms}
             for n in names
-        },  # fmt: skip
+        },
         "mean": mean,
         "difference": table["difference"],
         "reference_form": reference,
@@ -198,9 +155,9 @@ def main(argv=None) -> dict:
         "pairs": pairs,
         "order_worst_to_best": ours,
         "order_per_object": per_object_order,
-        "paper_order_worst_to_best": list(paper_forms),
+        "paper_order_worst_to_best": paper_forms,
         "paper_order_holds": holds,
-        "epochs": units[first][args.forms[0]][0]["epochs"],
+        "epochs": run0[args.forms[0]]["epochs"],
         "preset": args.preset,
         "synthetic": args.data is None,
         "seconds": seconds,
@@ -208,43 +165,18 @@ def main(argv=None) -> dict:
     }
     write_json_atomic(out / "results.json", results)
 
-    head = ["form"] + [f"{n} {k}" for n in names for k in ("mean IoU", "IoU>0.8")]
-    head += ["mean IoU", "IoU>0.8"]
-    stats = ("mean_iou", "frac_iou_gt_0.8")
-    rows = [
-        [LABELS.get(f, f)]
-        + [reg.cell(table["objects"][n][f][k]) for n in names for k in stats]
-        + [reg.cell(mean[f][k]) for k in stats]
-        for f in args.forms
-    ]
+    stats = {"mean_iou": "mean IoU", "frac_iou_gt_0.8": "IoU>0.8"}
+    head = ["form", *(f"{n} {s}" for n in names for s in stats.values()), *stats.values()]
+    by = [*(table["objects"][n] for n in names), mean]  # the column groups: objects, then mean
+    rows = [[FORM_LABELS[f], *(reg.cell(t[f][k]) for t in by for k in stats)] for f in args.forms]
     grad_rows = [
-        [
-            LABELS.get(f, f),
-            *(
-                grads[f].get(k, "–")
-                for k in (
-                    "out_grad_median",
-                    "out_grad_max",
-                    "weight_grad_median",
-                    "weight_grad_max_over_median",
-                )
-            ),
-        ]
-        for f in args.forms
+        [FORM_LABELS[f], *(grads[f].get(k, "–") for k in GRAD_COLUMNS)] for f in args.forms
     ]
     rho = pairs["spearman"]
-    pair_rows = [
-        [
-            LABELS.get(f, f),
-            -rho[f]["all"],
-            -rho[f]["near"],
-            -rho[f]["near_iou_gt_0.5"],
-            -rho[f]["independent"],
-        ]
-        for f in args.forms
-    ]
+    pair_rows = [[FORM_LABELS[f], *(-rho[f][k] for k in PAIR_COLUMNS)] for f in args.forms]
     by_rho = sorted(args.forms, key=lambda f: -rho[f]["near_iou_gt_0.5"], reverse=True)
-    u0 = units[first][args.forms[0]][0]
+    u0 = run0[args.forms[0]]
+    order = lambda forms: " < ".join(FORM_LABELS[f] for f in forms)
     from jaxell.metrics import interval_scope
 
     report = [
@@ -263,17 +195,17 @@ def main(argv=None) -> dict:
         f"Every cell: value [95 % bootstrap interval over "
         f"{interval_scope(args.seeds, 'test crops')}]; {args.seeds} training run(s) per cell.",
         "",
-        f"Each form − {LABELS.get(reference, reference)} (paired, the same crops; a tie when "
+        f"Each form − {FORM_LABELS[reference]} (paired, the same crops; a tie when "
         "the interval holds 0):",
         "",
-        *reg.verdicts(table["difference"], LABELS),
+        *reg.verdicts(table["difference"], FORM_LABELS),
         "",
         "The paper's Table, for reference (synthetic driller, LINEMOD driller; VGG-19 at 256 px,"
         " 100 epochs):",
         "",
         reg.markdown_table(
             ["form", "synth. mean IoU", "synth. IoU>0.8", "LINEMOD mean IoU", "LINEMOD IoU>0.8"],
-            [[LABELS[f], *PAPER_TABLE[f]] for f in PAPER_ORDER],
+            [[FORM_LABELS[f], *PAPER_TABLE[f]] for f in PAPER_FORM_ORDER],
         ),
         "",
         f"## (b) Gradients during training ({first})",
@@ -282,16 +214,7 @@ def main(argv=None) -> dict:
         "gradient with respect to its 5 network outputs (the ellipse parameters); ‖∂L/∂weights‖"
         " the global norm of the batch loss's gradient over the weights.",
         "",
-        reg.markdown_table(
-            [
-                "form",
-                "median ‖∂ℓ/∂out‖",
-                "max ‖∂ℓ/∂out‖",
-                "median ‖∂L/∂w‖",
-                "max/median ‖∂L/∂w‖",
-            ],
-            grad_rows,
-        ),
+        reg.markdown_table(["form", *GRAD_COLUMNS.values()], grad_rows),
         "",
         "![gradient norms and loss per step](gradients.png)",
         "",
@@ -302,25 +225,20 @@ def main(argv=None) -> dict:
         f"{pairs['iou_mean']['independent']:.3f}). −Spearman ρ(loss, IoU): 1 means the loss "
         "orders the pairs exactly as the IoU does (in reverse).",
         "",
-        reg.markdown_table(
-            ["form", "all pairs", "perturbed", "perturbed, IoU > 0.5", "independent"], pair_rows
-        ),
+        reg.markdown_table(["form", *PAIR_COLUMNS.values()], pair_rows),
         "",
         "Best agreement with the IoU where it matters (perturbed, IoU > 0.5), best first: "
-        + ", ".join(f"{LABELS.get(f, f)} ({-rho[f]['near_iou_gt_0.5']:.3f})" for f in by_rho)
+        + ", ".join(f"{FORM_LABELS[f]} ({-rho[f]['near_iou_gt_0.5']:.3f})" for f in by_rho)
         + ".",
         "",
         "![loss against IoU](pairs.png)",
         "",
         "## (d) The paper's ordering",
         "",
-        "Paper, worst to best by mean IoU: "
-        + " < ".join(LABELS[f] for f in paper_forms)
-        + ". Here (mean over objects): "
-        + " < ".join(LABELS[f] for f in ours)
-        + f". The paper's ordering {'holds' if holds else 'does not hold'} here.",
+        f"Paper, worst to best by mean IoU: {order(paper_forms)}. Here (mean over objects): "
+        f"{order(ours)}. The paper's ordering {'holds' if holds else 'does not hold'} here.",
         "",
-        *(f"- {n}: " + " < ".join(LABELS[f] for f in per_object_order[n]) for n in names),
+        *(f"- {n}: {order(per_object_order[n])}" for n in names),
         "",
     ]
     write_text_atomic(out / "report.md", "\n".join(report))

@@ -14,7 +14,9 @@ What the experiments and ``python -m jaxell`` call (nothing below this layer imp
 - ``simulate``: detections from true boxes (jitter, misses, false positives; box noise).
 - ``scenes``: scene models from views with ground-truth boxes (the 3 views to annotate).
 - ``deploy``: a user's own scene step by step (``train_scene``, ``localize_images``).
-- ``losses``: the paper's study of the loss embeddings against the IoU (``pair_study``).
+- ``losses``: the paper's study of the loss embeddings: gradient norms in training
+  (``gradient_stats``), losses against the IoU (``pair_study``, ``cached_pair_study``), the
+  paper's ordering of the forms (``PAPER_FORM_ORDER``, ``paper_ordering``, ``FORM_LABELS``).
 
 Names are imported on first use, so ``import jaxell.pipeline`` stays cheap.
 """
@@ -71,9 +73,14 @@ _EXPORTS = {
     "perturb_boxes": "simulate",
     "simulate_detections": "simulate",
     "true_detections": "simulate",
+    "cached_pair_study": "losses",
     "crop_ellipse_pairs": "losses",
+    "gradient_stats": "losses",
     "pair_losses": "losses",
     "pair_study": "losses",
+    "PAPER_FORM_ORDER": "losses",
+    "FORM_LABELS": "losses",
+    "paper_ordering": "losses",
     "annotation_views": "scenes",
     "scene_from_views": "scenes",
     "QueryImage": "deploy",

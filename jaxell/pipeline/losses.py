@@ -1,17 +1,68 @@
 """The paper's study of the sampling loss's embeddings (its Sec. "Comparison of different
-embedding functions"), part (c): does a loss rank predictions as the IoU does?
+embedding functions").
 
-Over random pairs of crop-normalised ellipses (``crop_ellipse_pairs``: half small
-perturbations of a label, the regime of a trained network, half independent pairs), the loss
-of each embedding form (``pair_losses``) and the Spearman rank correlation between the loss
-and the IoU (``pair_study``).
+(b) The gradients during training: ``gradient_stats`` summarises a run's per-step gradient
+norms (the ``diagnostics`` of ``jaxell.nn.train.TrainResult``).
+(c) Does a loss rank predictions as the IoU does? Over random pairs of crop-normalised
+ellipses (``crop_ellipse_pairs``: half small perturbations of a label, the regime of a trained
+network, half independent pairs), the loss of each embedding form (``pair_losses``) and the
+Spearman rank correlation between the loss and the IoU (``pair_study``; kept in a file and
+reused by ``cached_pair_study``).
+(d) Does the paper's ordering of the four quadratic forms hold? ``paper_ordering`` ranks the
+forms run by their mean IoU beside ``PAPER_FORM_ORDER``. ``FORM_LABELS`` names every form as
+the paper writes it.
 """
 
 from __future__ import annotations
 
+import json
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
 import numpy as np
 
-__all__ = ["crop_ellipse_pairs", "pair_losses", "pair_study"]
+from jaxell.io import write_json_atomic
+
+__all__ = [
+    "FORM_LABELS",
+    "PAPER_FORM_ORDER",
+    "cached_pair_study",
+    "crop_ellipse_pairs",
+    "gradient_stats",
+    "pair_losses",
+    "pair_study",
+    "paper_ordering",
+]
+
+#: The paper's order of the quadratic embedding forms (``jaxell.nn.losses.sampling_loss``), from
+#: the one it found worst to the one it found best by mean IoU (its Table).
+PAPER_FORM_ORDER = ("inv_ab2", "inv_ab", "ab2", "ab")
+#: Each form of ``jaxell.nn.losses.SAMPLING_FORMS`` as the paper writes it (the matrix M of the
+#: embedding, or the radial distance), for reports and figures.
+FORM_LABELS = {
+    "inv_ab2": "diag(1/α², 1/β²)",
+    "inv_ab": "diag(1/α, 1/β)",
+    "ab2": "diag(α², β²)",
+    "ab": "diag(α, β)",
+    "distance": "radial distance",
+}
+
+
+def gradient_stats(out_grad_norm: Sequence[float], grad_norm: Sequence[float]) -> dict:
+    """The gradient norms of a training run's steps (``out_grad_norm`` and ``grad_norm`` of
+    the ``diagnostics`` of ``jaxell.nn.train.TrainResult``, one value per step) in four numbers:
+    ``{"out_grad_median", "out_grad_max", "weight_grad_median", "weight_grad_max_over_median"}``
+    (floats); ``{}`` when no step was recorded."""
+    g = np.asarray(out_grad_norm, np.float64)
+    w = np.asarray(grad_norm, np.float64)
+    if not len(g):
+        return {}
+    return {
+        "out_grad_median": float(np.median(g)),
+        "out_grad_max": float(g.max()),
+        "weight_grad_median": float(np.median(w)),
+        "weight_grad_max_over_median": float(w.max() / np.median(w)),
+    }
 
 
 def crop_ellipse_pairs(rng: np.random.Generator, n: int):
@@ -81,3 +132,25 @@ def pair_study(forms, n: int, seed: int) -> dict:
         )
         out["spearman"][form] = rho
     return out
+
+
+def cached_pair_study(path: str | Path, forms, n: int, seed: int) -> dict:
+    """``pair_study(forms, n, seed)``, kept in the JSON file ``path``: the file is reused when it
+    holds ``n`` pairs and the same set of forms, else the study is run and written (atomically).
+    The seed is not in the file: one file holds one seed's study."""
+    path = Path(path)
+    if path.is_file():
+        study = json.loads(path.read_text())
+        if study["n"] == n and set(study["spearman"]) == set(forms):
+            return study
+    study = pair_study(forms, n, seed)
+    write_json_atomic(path, study)
+    return study
+
+
+def paper_ordering(mean_iou: Mapping[str, float]) -> tuple[list[str], list[str]]:
+    """The forms of ``PAPER_FORM_ORDER`` that ``mean_iou`` (``{form: mean IoU}``) scores, worst
+    to best: in the paper's order and by ``mean_iou`` (a tie keeps the paper's order). The
+    paper's ordering holds where the two lists are equal."""
+    paper = [f for f in PAPER_FORM_ORDER if f in mean_iou]
+    return paper, sorted(paper, key=lambda f: mean_iou[f])
