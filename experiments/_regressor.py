@@ -238,9 +238,11 @@ def describe(cfg) -> str:
         else "after epochs "
         + ", ".join(str(h) for h in ((halve,) if isinstance(halve, int) else halve))
     )
+    schedule = "on a cosine decay to 0" if cfg.lr_decay == "cosine" else f"halved {halve}"
+    norm = " with batch-norm" if m.conv_norm == "batch" else ""
     return (
-        f"VGG-{m.depth} ×{m.width:g} on {m.input_size}-pixel crops, {cfg.epochs} epochs of "
-        f"batches of {cfg.batch_size}, Adam {cfg.lr:g} halved {halve}, seed {cfg.seed}"
+        f"VGG-{m.depth} ×{m.width:g}{norm} on {m.input_size}-pixel crops, {cfg.epochs} epochs of "
+        f"batches of {cfg.batch_size}, Adam {cfg.lr:g} {schedule}, seed {cfg.seed}"
     )
 
 

@@ -135,15 +135,16 @@ def pair_study(forms, n: int, seed: int) -> dict:
 
 
 def cached_pair_study(path: str | Path, forms, n: int, seed: int) -> dict:
-    """``pair_study(forms, n, seed)``, kept in the JSON file ``path``: the file is reused when it
-    holds ``n`` pairs and the same set of forms, else the study is run and written (atomically).
-    The seed is not in the file: one file holds one seed's study."""
+    """``pair_study(forms, n, seed)`` with its ``seed``, kept in the JSON file ``path``: the
+    file is reused when it holds the same ``n``, ``seed`` and set of forms, else the study is
+    run and written (atomically)."""
     path = Path(path)
     if path.is_file():
         study = json.loads(path.read_text())
-        if study["n"] == n and set(study["spearman"]) == set(forms):
+        same = (study.get("n"), study.get("seed"), set(study.get("spearman", ())))
+        if same == (n, seed, set(forms)):
             return study
-    study = pair_study(forms, n, seed)
+    study = {**pair_study(forms, n, seed), "seed": seed}
     write_json_atomic(path, study)
     return study
 

@@ -87,3 +87,18 @@ def test_bad_arguments_name_the_argument(tmp_path, capsys):
         with pytest.raises(SystemExit):
             main(argv + ["--out", str(tmp_path / "o")])
         assert name in capsys.readouterr().err, argv
+
+
+def test_describe_says_the_schedule_the_run_uses():
+    """The report's training sentence names the decay the run has (cosine or halvings) and
+    batch-norm, from the config's own fields."""
+    from jaxell.nn.model import PRESETS
+    from jaxell.nn.train import TrainConfig
+
+    cosine = TrainConfig(model=PRESETS["cpu"], epochs=60, lr=1e-3, lr_decay="cosine")
+    text = reg.describe(cosine)
+    assert "on a cosine decay to 0" in text and "halved" not in text
+    assert ("with batch-norm" in text) == (PRESETS["cpu"].conv_norm == "batch")
+    halved = TrainConfig(model=PRESETS["paper"], epochs=100, lr_halve_at=(60, 90))
+    assert "halved after epochs 60, 90" in reg.describe(halved)
+    assert "batch-norm" not in reg.describe(halved) or PRESETS["paper"].conv_norm == "batch"

@@ -44,17 +44,22 @@ def _ranks(x):
 def test_cached_pair_study_reuses_a_matching_file_and_reruns_otherwise(tmp_path):
     path = tmp_path / "pairs.json"
     # A planted file with the requested n and forms (in another order) is returned as it is.
-    planted = {"n": 40, "iou_mean": {"near": 0.5}, "spearman": {"inv_ab2": {}, "ab": {"all": 9.0}}}
+    planted = {"n": 40, "seed": 0, "iou_mean": {"near": 0.5},
+               "spearman": {"inv_ab2": {}, "ab": {"all": 9.0}}}  # fmt: skip
     path.write_text(json.dumps(planted))
     assert cached_pair_study(path, ["ab", "inv_ab2"], 40, 0) == planted
-    # Another n, or other forms: the study is run and the file replaced by it.
-    for forms, n in ((["ab", "inv_ab2"], 60), (["ab"], 40)):
-        path.write_text(json.dumps(planted))
-        got = cached_pair_study(path, forms, n, 0)
-        assert got["n"] == n and sorted(got["spearman"]) == sorted(forms)
+    # Another n, other forms, another seed, or a file without its seed: the study is run and
+    # the file replaced by it.
+    unseeded = {k: v for k, v in planted.items() if k != "seed"}
+    for forms, n, seed, old in ((["ab", "inv_ab2"], 60, 0, planted), (["ab"], 40, 0, planted),
+                                (["ab", "inv_ab2"], 40, 1, planted),
+                                (["ab", "inv_ab2"], 40, 0, unseeded)):  # fmt: skip
+        path.write_text(json.dumps(old))
+        got = cached_pair_study(path, forms, n, seed)
+        assert got["n"] == n and got["seed"] == seed and sorted(got["spearman"]) == sorted(forms)
         assert json.loads(path.read_text()) == got
         # Spearman ρ is the correlation of the ranks (no ties among continuous values).
-        iou, losses, _ = pair_losses(["ab"], n, 0)
+        iou, losses, _ = pair_losses(["ab"], n, seed)
         want = np.corrcoef(_ranks(losses["ab"]), _ranks(iou))[0, 1]
         assert got["spearman"]["ab"]["all"] == pytest.approx(want, abs=1e-12)
     # No file: the study is run and written.
