@@ -225,9 +225,10 @@ class BopFrame:
                 return o
         raise KeyError(f"scene {self.scene_id} image {self.im_id}: no object {obj_id}")
 
-    def calibrated(self, world_obj: int | None = None) -> CalibratedImage:
+    def calibrated(self, world_obj: int | None = None, name: str | None = None) -> CalibratedImage:
         """As a `CalibratedImage`: world = ``cam_*_w2c`` if present, else ``world_obj``'s frame
-        (or the single annotated object's).
+        (or the single annotated object's); named ``name`` (default `name`; SfM names an image
+        by its file name, ``image_path.name``).
         """
         if world_obj is not None:
             try:
@@ -247,7 +248,8 @@ class BopFrame:
                 f"scene {self.scene_id} image {self.im_id}: no cam_R_w2c and "
                 f"{len(self.objects)} objects: pass world_obj to choose the world frame"
             )
-        return CalibratedImage(self.name, self.K, R, t, self.width, self.height, self.image_path)
+        name = self.name if name is None else name
+        return CalibratedImage(name, self.K, R, t, self.width, self.height, self.image_path)
 
 
 def _list_images(folder: Path) -> dict[int, Path]:

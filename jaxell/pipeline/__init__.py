@@ -11,6 +11,8 @@ What the experiments and ``python -m jaxell`` call (nothing below this layer imp
 - ``simulate``: detections from true boxes (jitter, misses, false positives; box noise).
 - ``scenes``: scene models from views with ground-truth boxes (the 3 views to annotate).
 - ``deploy``: a user's own scene step by step (``train_scene``, ``localize_images``).
+- ``alignment``: a reconstruction's frame (SfM's) against the truth's (``truth_cameras``,
+  ``align_cameras``, ``reconstruction_errors``; their tables).
 - ``losses``: the paper's study of the loss embeddings against the IoU (``pair_study``).
 
 Names are imported on first use, so ``import jaxell.pipeline`` stays cheap.
@@ -62,6 +64,11 @@ _EXPORTS = {
     "QueryImage": "deploy",
     "localize_images": "deploy",
     "train_scene": "deploy",
+    "align_cameras": "alignment",
+    "alignment_table": "alignment",
+    "reconstruction_table": "alignment",
+    "reconstruction_errors": "alignment",
+    "truth_cameras": "alignment",
 }
 
 __all__ = sorted(_EXPORTS)
