@@ -10,7 +10,8 @@ What the experiments and ``python -m jaxell`` call (nothing below this layer imp
 - ``localization``: many frames localised in one batched RANSAC (``localize_frames``).
 - ``simulate``: detections from true boxes (jitter, misses, false positives; box noise).
 - ``scenes``: scene models from views with ground-truth boxes (the 3 views to annotate).
-- ``deploy``: a user's own scene step by step (``train_scene``, ``localize_images``).
+- ``deploy``: a user's own scene step by step (``sfm_cameras``, ``train_scene``,
+  ``training_table``, ``localize_images``).
 - ``alignment``: a reconstruction's frame (SfM's) against the truth's (``truth_cameras``,
   ``align_cameras``, ``reconstruction_errors``; their tables).
 - ``losses``: the paper's study of the loss embeddings against the IoU (``pair_study``).
@@ -53,6 +54,7 @@ _EXPORTS = {
     "localize_frames": "localization",
     "pose_record": "localization",
     "usable_detections": "localization",
+    "frame_detections": "simulate",
     "perturb_boxes": "simulate",
     "simulate_detections": "simulate",
     "true_detections": "simulate",
@@ -60,10 +62,13 @@ _EXPORTS = {
     "pair_losses": "losses",
     "pair_study": "losses",
     "annotation_views": "scenes",
+    "registered_views": "scenes",
     "scene_from_views": "scenes",
     "QueryImage": "deploy",
     "localize_images": "deploy",
+    "sfm_cameras": "deploy",
     "train_scene": "deploy",
+    "training_table": "deploy",
     "align_cameras": "alignment",
     "alignment_table": "alignment",
     "reconstruction_table": "alignment",

@@ -1,6 +1,7 @@
 """A user's own scene, step by step (the paper's Sec. 4.1; the commands of ``python -m jaxell``).
 
-1. ``sfm``: calibrate the images (``jaxell.data.colmap.run_sfm``).
+1. ``sfm``: calibrate the images (``jaxell.data.colmap.run_sfm``; ``sfm_cameras``: cached, for
+   a set of image files).
 2. ``scene``: boxes around every object in ≥ 3 images → one ellipsoid each
    (``jaxell.data.scene.build_scene_model``).
 3. ``label``: the ellipsoids projected into every calibrated image
@@ -14,6 +15,9 @@
 
 from __future__ import annotations
 
+import json
+import os
+import time
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 
@@ -22,9 +26,39 @@ import numpy as np
 from jaxell.data import read_rgb
 from jaxell.data.views import label_views
 from jaxell.detections import Detections
+from jaxell.io import write_json_atomic
 from jaxell.pose.ransac import LocalizeConfig
 
-__all__ = ["train_scene", "QueryImage", "localize_images"]
+__all__ = ["sfm_cameras", "train_scene", "training_table", "QueryImage", "localize_images"]
+
+
+def sfm_cameras(images: Sequence[Path], out_dir) -> tuple[dict, dict]:
+    """Step 1, cached: the image files ``images`` (distinct file names) linked into
+    ``out_dir/images`` and calibrated by ``run_sfm`` into ``out_dir``, once (``out_dir/done.json``
+    marks a finished run; a later call only reads its model).
+
+    **Returns:** ``({name: CalibratedImage}`` of the registered images, named by file name,
+    ``{"model": folder relative to out_dir, "seconds": SfM wall time})``.
+    """
+    from jaxell.data.colmap import load_cameras, run_sfm
+
+    out_dir = Path(out_dir)
+    done = out_dir / "done.json"
+    if done.is_file():
+        info = json.loads(done.read_text())
+    else:
+        folder = out_dir / "images"
+        folder.mkdir(parents=True, exist_ok=True)
+        for path in images:
+            link = folder / Path(path).name
+            if not link.exists():
+                os.symlink(Path(path).absolute(), link)
+        t0 = time.perf_counter()
+        model = run_sfm(folder, out_dir)
+        info = {"model": str(model.relative_to(out_dir)), "seconds": time.perf_counter() - t0}
+        write_json_atomic(done, info)
+    cams = load_cameras(out_dir / info["model"], image_dir=out_dir / "images")
+    return {c.name: c for c in cams}, info
 
 
 def train_scene(
@@ -72,6 +106,18 @@ def train_scene(
     records = {o: {**r, "trained": True} for o, r in records.items()}
     records.update({o: {"object_id": o, "trained": False, "views": n} for o, n in few.items()})
     return nets, {o: records[o] for o in wanted}
+
+
+def training_table(records: Mapping) -> list[str]:
+    """The lines of a Markdown table of ``train_scene``'s ``records`` (``{object_id: dict}``):
+    per object, its crops (fit + validation) and best validation mean IoU, or its labelled
+    views where it was not trained."""
+    lines = ["| object | crops (fit + validation) | val IoU |", "|---|---|---|"]
+    for oid, n in records.items():
+        iou = f"{n['best_val_iou']:.3f}" if n["trained"] else "not trained"
+        crops = f"{n['train_crops']} + {n['val_crops']}" if n["trained"] else n["views"]
+        lines.append(f"| {oid} | {crops} | {iou} |")
+    return lines
 
 
 class QueryImage:

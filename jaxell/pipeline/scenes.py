@@ -1,9 +1,10 @@
 """Scene models from views of objects: the paper's "boxes in ≥ 3 images" step, automated.
 
-Where a dataset has ground-truth boxes (jaxell's synthetic scenes), ``annotation_views`` picks
-the 3 views a person would annotate (clearly visible, box clear of the image border, cameras
-spread apart) and ``scene_from_views`` reconstructs one ellipsoid per object from them
-(``jaxell.data.scene.build_scene_model``).
+Where a dataset has ground-truth boxes (jaxell's synthetic scenes), ``registered_views``
+collects every object's views in the frames a camera set holds (e.g. an SfM registration),
+``annotation_views`` picks the 3 views a person would annotate (clearly visible, box clear of
+the image border, cameras spread apart) and ``scene_from_views`` reconstructs one ellipsoid per
+object from them (``jaxell.data.scene.build_scene_model``).
 """
 
 from __future__ import annotations
@@ -13,12 +14,25 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from jaxell.data.types import BoxAnnotation
-from jaxell.data.views import ObjectView
+from jaxell.data.views import ObjectView, frame_views
 
-__all__ = ["annotation_views", "scene_from_views", "ANNOTATE_VISIB"]
+__all__ = ["registered_views", "annotation_views", "scene_from_views", "ANNOTATE_VISIB"]
 
 #: An annotated view shows at least this fraction of the object.
 ANNOTATE_VISIB = 0.9
+
+
+def registered_views(frames: Sequence, cameras: Mapping) -> dict[int, list[ObjectView]]:
+    """``{object_id: [ObjectView]}``: the instances with a visible part (``visib_fract > 0``)
+    of the ``BopFrame``s ``frames`` that ``cameras`` (``{file name: CalibratedImage}``, as
+    ``sfm_cameras`` names them) holds, each seen through that camera, in frame order."""
+    views: dict[int, list[ObjectView]] = {}
+    for f in frames:
+        if f.image_path.name in cameras:
+            for v in frame_views(f, camera=cameras[f.image_path.name]):
+                if v.visib_fract > 0:
+                    views.setdefault(v.object_id, []).append(v)
+    return views
 
 
 def annotation_views(

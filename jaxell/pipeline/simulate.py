@@ -1,6 +1,7 @@
 """Detections made from the true boxes of the objects: what a detector would report.
 
-``true_detections``: the views' boxes as they are (a perfect detector). ``simulate_detections``:
+``true_detections``: the views' boxes as they are (a perfect detector); ``frame_detections``:
+those of BOP frames, for the categories of a scene model. ``simulate_detections``:
 each box corner coordinate moved by N(0, jitter²) px, each true detection missed with
 probability ``miss``, Poisson(``fp``) false positives added (uniform centre in the image,
 side 20–150 px, a random category, score 0.5), boxes clipped to the image. ``perturb_boxes``:
@@ -14,10 +15,10 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from jaxell.data.views import ObjectView
+from jaxell.data.views import ObjectView, frame_views
 from jaxell.detections import Detections
 
-__all__ = ["true_detections", "simulate_detections", "perturb_boxes"]
+__all__ = ["true_detections", "frame_detections", "simulate_detections", "perturb_boxes"]
 
 
 def true_detections(views: Sequence[ObjectView]) -> Detections:
@@ -29,6 +30,19 @@ def true_detections(views: Sequence[ObjectView]) -> Detections:
         np.array([v.category_id for v in views]),
         np.ones(len(views)),
     )
+
+
+def frame_detections(
+    frames: Sequence, scene, min_visib: float = 0.0
+) -> tuple[dict[str, Detections], dict[str, list[ObjectView]]]:
+    """The ``true_detections`` of the ``BopFrame``s ``frames`` (a detector's output): their
+    instances at least ``min_visib`` visible whose category is in ``scene`` (``SceneModel``),
+    and those views (the instance of each detection, in order), both keyed by the image's file
+    name (``image_path.name``)."""
+    cats = {int(c) for c in scene.category_ids}
+    views = {f.image_path.name: [v for v in frame_views(f, min_visib) if v.category_id in cats]
+             for f in frames}  # fmt: skip
+    return {n: true_detections(vs) for n, vs in views.items()}, views
 
 
 def simulate_detections(
