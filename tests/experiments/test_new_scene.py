@@ -1,6 +1,7 @@
 """Smoke test of ``experiments.new_scene`` on a tiny room with the renderer's cameras (SfM
-itself is tested in tests/data/test_colmap.py, the alignment in
-tests/geometry/test_transforms.py)."""
+itself is tested in tests/data/test_colmap.py, its cache in tests/pipeline/test_deploy.py, the
+alignment in tests/geometry/test_transforms.py and tests/pipeline/test_alignment.py, the
+headline numbers in tests/pipeline/test_evaluation.py)."""
 
 import json
 
@@ -79,25 +80,3 @@ def test_bad_arguments(tmp_path):
         new_scene.main(["--images", "3", "--out", str(tmp_path)])
     with pytest.raises(SystemExit, match="--test-every"):
         new_scene.main(["--test-every", "1", "--out", str(tmp_path)])
-
-
-def test_headline_intervals_and_paired_difference():
-    """The report's numbers from per-frame rows (no rendering): medians with a failed frame as
-    an infinite error, fractions within 20 cm & 20°, the paired difference of the estimates."""
-    from jaxell.metrics import paired_difference
-
-    pe, oe = [0.05, 0.3, 0.12, 0.08, 0.15], [2.0, 25.0, 5.0, 12.0, 3.0]
-    rows = [{"ok": True, "position_error_m": p, "orientation_error_deg": o}
-            for p, o in zip(pe, oe, strict=True)] + [{"ok": False}]  # fmt: skip
-    a = new_scene._intervals(rows, [0.9, 0.7, 0.95])
-    s = new_scene._summary(rows, a)
-    assert s["images"] == 6 and s["localised"] == 5
-    assert s["median_position_error_m"]["mean"] == pytest.approx(np.median(pe + [np.inf]))
-    assert s["within_20cm_20deg"]["mean"] == pytest.approx(4 / 6)
-    assert s["ellipse_iou_gt_0.8"]["mean"] == pytest.approx(2 / 3)
-    for v in s.values():
-        if isinstance(v, dict) and v["hi"] is not None:
-            assert v["lo"] <= v["mean"] <= v["hi"]
-    b = new_scene._intervals(rows[:1] * 6, [0.5, 0.5, 0.5])
-    d = paired_difference(a["within_20cm_20deg"], b["within_20cm_20deg"])
-    assert d["mean"] == pytest.approx(4 / 6 - 1.0) and d["lo"] <= d["mean"] <= d["hi"]
