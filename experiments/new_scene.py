@@ -23,7 +23,7 @@ with the true cameras (``reconstruction_errors``); the test poses with the predi
 the inscribed ellipses (no training needed; ``localize_in_truth``) and the IoU of each
 detection's ellipse with its instance's projected ellipsoid (``ellipse_ious``). Every headline
 is ``{"mean", "lo", "hi"}``: the value and its 95 % bootstrap interval over the test frames (the
-IoUs: over the detections) of one training seed (``pose_intervals``; None where a median is
+IoUs: over the detections) of one training seed (``truth_pose_intervals``; None where a median is
 infinite): a scene's networks take most of the run's time, so there is no ``--seeds`` here.
 ``difference``: the paired predicted − inscribed, in words in the report (a tie when its
 interval holds 0).
@@ -111,16 +111,16 @@ def main(argv=None) -> dict:
         align_cameras,
         ellipse_ious,
         frame_detections,
-        headline_difference,
         localization_figure,
         localize_in_truth,
-        pose_intervals,
-        pose_summary,
         reconstruction_errors,
         registered_views,
         scene_from_views,
         sfm_cameras,
         truth_cameras,
+        truth_pose_difference,
+        truth_pose_intervals,
+        truth_pose_summary,
     )  # fmt: skip
     from jaxell.viz import cumulative_plot
 
@@ -190,12 +190,12 @@ def main(argv=None) -> dict:
         lap("training")
         localise("predicted", nets)
     write_json_atomic(loc_path, {**methods, "training": train_key})
-    got = {m: pose_intervals(rows, ellipse_ious(test, scene, q_sfm_t, used[m], test_views))
+    got = {m: truth_pose_intervals(rows, ellipse_ious(test, scene, q_sfm_t, used[m], test_views))
            for m, rows in methods.items()}  # fmt: skip
-    summary = {m: pose_summary(rows, got[m]) for m, rows in methods.items()}
+    summary = {m: truth_pose_summary(rows, got[m]) for m, rows in methods.items()}
     difference = None
     if "predicted" in got:
-        difference = headline_difference(got["predicted"], got["inscribed"])
+        difference = truth_pose_difference(got["predicted"], got["inscribed"])
 
     errors_cm = {f"{m} ellipses": 100 * np.array([r.get("position_error_m", np.inf) for r in rows])
                  for m, rows in methods.items()}  # fmt: skip
@@ -225,10 +225,10 @@ def main(argv=None) -> dict:
 def _report(r: dict, args) -> str:
     from jaxell.pipeline import (
         alignment_table,
-        headline_words,
-        pose_table,
         reconstruction_table,
         training_table,
+        truth_pose_table,
+        truth_pose_verdicts,
     )
 
     (w, h), mode = r["image_size"], r["sfm"]["mode"]
@@ -246,12 +246,12 @@ def _report(r: dict, args) -> str:
         lines += ["", f"Left out (fewer than 3 usable views): {r['skipped_objects']}."]
     if r["networks"]:
         lines += ["", "## Networks (best validation mean IoU)", "", *training_table(r["networks"])]
-    lines += ["", "## Test poses (truth frame)", "", *pose_table(r["localisation"]), "",
+    lines += ["", "## Test poses (truth frame)", "", *truth_pose_table(r["localisation"]), "",
               "Every cell: value [95 % bootstrap interval over the test frames (the IoUs: "
               "over the detections), one training seed]."]  # fmt: skip
     if r["difference"] is not None:
-        lines += ["", "Predicted − inscribed (paired; a tie when the interval holds 0): "
-                  + headline_words(r["difference"], "predicted", "inscribed") + "."]  # fmt: skip
+        words = truth_pose_verdicts(r["difference"], "predicted", "inscribed")
+        lines += ["", f"Predicted − inscribed (paired; a tie when the interval holds 0): {words}."]
     stages = ", ".join(f"{k} {v:.0f}" for k, v in r["stages_s"].items())
     figures = ["![position error](position_error.png)", "", "![a test image](localisation.png)"]
     lines += ["", f"Wall time per stage (s): {stages}.", "", *figures, ""]

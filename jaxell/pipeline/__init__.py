@@ -14,9 +14,9 @@ What the experiments and ``python -m jaxell`` call (nothing below this layer imp
   ``training_table``, ``localize_images``).
 - ``alignment``: a reconstruction's frame (SfM's) against the truth's (``truth_cameras``,
   ``align_cameras``, ``reconstruction_errors``; their tables).
-- ``evaluation``: a scene's test poses scored in the truth frame (``localize_in_truth``,
-  ``ellipse_ious``, ``pose_intervals``, ``pose_summary``, ``headline_difference``,
-  ``headline_words``, ``pose_table``, ``localization_figure``).
+- ``truth_frame``: a scene's test poses scored in the truth frame (``localize_in_truth``,
+  ``ellipse_ious``, ``truth_pose_intervals``, ``truth_pose_summary``, ``truth_pose_difference``,
+  ``truth_pose_verdicts``, ``truth_pose_table``, ``localization_figure``).
 - ``losses``: the paper's study of the loss embeddings against the IoU (``pair_study``).
 
 Names are imported on first use, so ``import jaxell.pipeline`` stays cheap.
@@ -77,16 +77,16 @@ _EXPORTS = {
     "reconstruction_table": "alignment",
     "reconstruction_errors": "alignment",
     "truth_cameras": "alignment",
-    "POSE_HEADLINE": "evaluation",
-    "ellipse_ious": "evaluation",
-    "headline_difference": "evaluation",
-    "headline_words": "evaluation",
-    "localization_figure": "evaluation",
-    "localize_in_truth": "evaluation",
-    "pose_intervals": "evaluation",
-    "pose_summary": "evaluation",
-    "pose_table": "evaluation",
-    "truth_pose_rows": "evaluation",
+    "TRUTH_POSE_HEADLINE": "truth_frame",
+    "ellipse_ious": "truth_frame",
+    "truth_pose_difference": "truth_frame",
+    "truth_pose_verdicts": "truth_frame",
+    "localization_figure": "truth_frame",
+    "localize_in_truth": "truth_frame",
+    "truth_pose_intervals": "truth_frame",
+    "truth_pose_summary": "truth_frame",
+    "truth_pose_table": "truth_frame",
+    "truth_pose_rows": "truth_frame",
 }
 
 __all__ = sorted(_EXPORTS)

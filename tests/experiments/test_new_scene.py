@@ -1,7 +1,7 @@
 """Smoke test of ``experiments.new_scene`` on a tiny room with the renderer's cameras (SfM
 itself is tested in tests/data/test_colmap.py, its cache in tests/pipeline/test_deploy.py, the
 alignment in tests/geometry/test_transforms.py and tests/pipeline/test_alignment.py, the
-headline numbers in tests/pipeline/test_evaluation.py)."""
+headline numbers in tests/pipeline/test_truth_frame.py)."""
 
 import json
 

@@ -7,10 +7,12 @@ truth's. Here:
   truth frame and scored (``truth_pose_rows``: position and orientation errors per frame);
 - ``ellipse_ious``: the IoU of each detection's ellipse (predicted or inscribed) with its
   instance's projected ellipsoid, the quality of the pose's input;
-- ``pose_intervals``, ``pose_summary``, ``headline_difference``: the ``POSE_HEADLINE`` metrics
-  with 95 % bootstrap intervals (``jaxell.metrics.with_interval``), and the paired difference
-  of two methods on the same frames (``headline_words``: in words); ``pose_table``: the
-  summaries as a Markdown table;
+- ``truth_pose_intervals``, ``truth_pose_summary``, ``truth_pose_difference``: the
+  ``TRUTH_POSE_HEADLINE`` metrics with 95 % bootstrap intervals
+  (``jaxell.metrics.with_interval``), and the paired difference of two methods on the same
+  frames (``truth_pose_verdicts``: in words); ``truth_pose_table``: the summaries as a Markdown
+  table. (The full-pose protocol's headline, valid fraction and median errors per group, is
+  ``jaxell.pipeline.evaluation``'s.)
 - ``localization_figure``: a test image with its detections' own ellipses and the ellipsoids at
   the estimated pose.
 """
@@ -29,12 +31,12 @@ __all__ = [
     "truth_pose_rows",
     "localize_in_truth",
     "ellipse_ious",
-    "POSE_HEADLINE",
-    "pose_intervals",
-    "pose_summary",
-    "headline_difference",
-    "headline_words",
-    "pose_table",
+    "TRUTH_POSE_HEADLINE",
+    "truth_pose_intervals",
+    "truth_pose_summary",
+    "truth_pose_difference",
+    "truth_pose_verdicts",
+    "truth_pose_table",
     "localization_figure",
 ]
 
@@ -137,7 +139,7 @@ def ellipse_ious(
 
 
 #: The headline of the test poses: (metric, name in words, higher is better).
-POSE_HEADLINE = (
+TRUTH_POSE_HEADLINE = (
     ("median_position_error_m", "median position error", False),
     ("median_orientation_error_deg", "median orientation error", False),
     ("within_20cm_20deg", "< 20 cm & 20°", True),
@@ -147,8 +149,8 @@ POSE_HEADLINE = (
 )
 
 
-def pose_intervals(rows: Sequence[dict], ious: Sequence[float]) -> dict[str, tuple]:
-    """``with_interval`` ``(interval, replicates)`` of each ``POSE_HEADLINE`` metric: over the
+def truth_pose_intervals(rows: Sequence[dict], ious: Sequence[float]) -> dict[str, tuple]:
+    """``with_interval`` ``(interval, replicates)`` of each ``TRUTH_POSE_HEADLINE`` metric: over the
     frames' ``rows`` (``truth_pose_rows``; a frame without a pose: infinite errors) and over
     the detections' ellipse ``ious``; a metric without values is left out."""
     from jaxell.metrics import with_interval
@@ -168,38 +170,44 @@ def pose_intervals(rows: Sequence[dict], ious: Sequence[float]) -> dict[str, tup
     return {k: with_interval(v, stat, seed=b) for k, (v, stat, b) in per.items() if len(v)}
 
 
-def pose_summary(rows: Sequence[dict], intervals: Mapping[str, tuple]) -> dict:
-    """``{"images", "localised", <each POSE_HEADLINE metric>: strict interval or None}`` of the
-    frames' ``rows`` and their ``pose_intervals``."""
+def truth_pose_summary(rows: Sequence[dict], intervals: Mapping[str, tuple]) -> dict:
+    """``{"images", "localised", <each TRUTH_POSE_HEADLINE metric>: strict interval or None}``
+    of the frames' ``rows`` and their ``truth_pose_intervals``."""
     from jaxell.metrics import strict
 
     return {
         "images": len(rows),
         "localised": int(sum(r["ok"] for r in rows)),
-        **{k: strict(intervals[k][0]) if k in intervals else None for k, _, _ in POSE_HEADLINE},
+        **{
+            k: strict(intervals[k][0]) if k in intervals else None
+            for k, _, _ in TRUTH_POSE_HEADLINE
+        },
     }
 
 
-def headline_difference(a: Mapping[str, tuple], b: Mapping[str, tuple]) -> dict:
-    """``a − b`` of two methods' ``pose_intervals`` on the same frames, per ``POSE_HEADLINE``
-    metric: ``jaxell.metrics.paired_difference`` made strict, or None where either lacks it."""
+def truth_pose_difference(a: Mapping[str, tuple], b: Mapping[str, tuple]) -> dict:
+    """``a − b`` of two methods' ``truth_pose_intervals`` on the same frames, per
+    ``TRUTH_POSE_HEADLINE`` metric: ``jaxell.metrics.paired_difference`` made strict, or None
+    where either lacks it."""
     from jaxell.metrics import paired_difference, strict
 
     return {k: strict(paired_difference(a[k], b[k])) if k in a and k in b else None
-            for k, _, _ in POSE_HEADLINE}  # fmt: skip
+            for k, _, _ in TRUTH_POSE_HEADLINE}  # fmt: skip
 
 
-def headline_words(difference: Mapping[str, dict | None], a: str, b: str) -> str:
-    """``headline_difference`` ``a − b`` in words, one ``jaxell.metrics.verdict`` per
-    ``POSE_HEADLINE`` metric, joined by ``"; "``."""
+def truth_pose_verdicts(difference: Mapping[str, dict | None], a: str, b: str) -> str:
+    """``truth_pose_difference`` ``a − b`` in words, one ``jaxell.metrics.verdict`` per
+    ``TRUTH_POSE_HEADLINE`` metric, joined by ``"; "``."""
     from jaxell.metrics import verdict
 
-    return "; ".join(verdict(label, difference[k], a, b, hi) for k, label, hi in POSE_HEADLINE)
+    return "; ".join(
+        verdict(label, difference[k], a, b, hi) for k, label, hi in TRUTH_POSE_HEADLINE
+    )
 
 
-def pose_table(summary: Mapping[str, dict]) -> list[str]:
-    """The lines of a Markdown table of ``{method: pose_summary}``: per method, the frames
-    localised and each ``POSE_HEADLINE`` metric as ``value [lo, hi]`` (``∞`` for a None bound,
+def truth_pose_table(summary: Mapping[str, dict]) -> list[str]:
+    """The lines of a Markdown table of ``{method: truth_pose_summary}``: per method, the frames
+    localised and each ``TRUTH_POSE_HEADLINE`` metric as ``value [lo, hi]`` (``∞`` for a None bound,
     ``–`` for a metric without values)."""
     lines = [
         "| ellipses | localised | median position (m) | median orientation (°) "
@@ -209,7 +217,7 @@ def pose_table(summary: Mapping[str, dict]) -> list[str]:
     num = lambda x: "∞" if x is None else f"{x:.3f}"
     cell = lambda d: "–" if d is None else f"{num(d['mean'])} [{num(d['lo'])}, {num(d['hi'])}]"
     for m, v in summary.items():
-        cells = " | ".join(cell(v[k]) for k, _, _ in POSE_HEADLINE)
+        cells = " | ".join(cell(v[k]) for k, _, _ in TRUTH_POSE_HEADLINE)
         lines.append(f"| {m} | {v['localised']}/{v['images']} | {cells} |")
     return lines
 

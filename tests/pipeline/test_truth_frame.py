@@ -23,16 +23,16 @@ from jaxell.geometry import (
 )
 from jaxell.metrics import paired_difference
 from jaxell.pipeline import (
-    POSE_HEADLINE,
+    TRUTH_POSE_HEADLINE,
     ellipse_ious,
-    headline_difference,
-    headline_words,
     localization_figure,
     localize_in_truth,
-    pose_intervals,
-    pose_summary,
-    pose_table,
+    truth_pose_difference,
+    truth_pose_intervals,
     truth_pose_rows,
+    truth_pose_summary,
+    truth_pose_table,
+    truth_pose_verdicts,
 )
 from jaxell.testing import CAMERA_K, perturb_pose, polygon_iou
 
@@ -138,10 +138,10 @@ def test_headline_intervals_are_numpy_s_numbers_on_the_rows():
     paired difference of the estimates."""
     pe, oe = [0.05, 0.3, 0.12, 0.08, 0.15], [2.0, 25.0, 5.0, 12.0, 3.0]
     rows = _rows(pe, oe, failed=1)
-    a = pose_intervals(rows, [0.9, 0.7, 0.95])
-    s = pose_summary(rows, a)
+    a = truth_pose_intervals(rows, [0.9, 0.7, 0.95])
+    s = truth_pose_summary(rows, a)
     assert s["images"] == 6 and s["localised"] == 5
-    assert set(s) == {"images", "localised", *(k for k, _, _ in POSE_HEADLINE)}
+    assert set(s) == {"images", "localised", *(k for k, _, _ in TRUTH_POSE_HEADLINE)}
     assert s["median_position_error_m"]["mean"] == pytest.approx(np.median(pe + [np.inf]))
     assert s["median_orientation_error_deg"]["mean"] == pytest.approx(np.median(oe + [np.inf]))
     assert s["within_20cm_20deg"]["mean"] == pytest.approx(4 / 6)
@@ -151,31 +151,31 @@ def test_headline_intervals_are_numpy_s_numbers_on_the_rows():
     for v in s.values():
         if isinstance(v, dict) and v["hi"] is not None:
             assert v["lo"] <= v["mean"] <= v["hi"]
-    b = pose_intervals(rows[:1] * 6, [0.5, 0.5, 0.5])
+    b = truth_pose_intervals(rows[:1] * 6, [0.5, 0.5, 0.5])
     d = paired_difference(a["within_20cm_20deg"], b["within_20cm_20deg"])
     assert d["mean"] == pytest.approx(4 / 6 - 1.0) and d["lo"] <= d["mean"] <= d["hi"]
     # No detections: no IoU metrics.
-    s = pose_summary(rows, pose_intervals(rows, []))
+    s = truth_pose_summary(rows, truth_pose_intervals(rows, []))
     assert s["ellipse_iou_mean"] is None and s["ellipse_iou_gt_0.8"] is None
 
 
 def test_the_difference_of_two_methods_in_numbers_words_and_a_table():
     good = _rows([0.05] * 6, [1.0] * 6)
     bad = _rows([0.05] * 2, [1.0] * 2, failed=4)  # its medians are infinite
-    a, b = pose_intervals(good, [0.9] * 4), pose_intervals(bad, [0.5] * 4)
-    d = headline_difference(a, b)
-    assert list(d) == [k for k, _, _ in POSE_HEADLINE]
+    a, b = truth_pose_intervals(good, [0.9] * 4), truth_pose_intervals(bad, [0.5] * 4)
+    d = truth_pose_difference(a, b)
+    assert list(d) == [k for k, _, _ in TRUTH_POSE_HEADLINE]
     assert d["median_position_error_m"] is None  # inf − finite: no interval
     assert (
         d["within_20cm_20deg"]["mean"] == pytest.approx(4 / 6) and d["within_20cm_20deg"]["lo"] > 0
     )
     assert d["ellipse_iou_mean"] == pytest.approx({"mean": 0.4, "lo": 0.4, "hi": 0.4})
-    words = headline_words(d, "predicted", "inscribed").split("; ")
-    assert len(words) == len(POSE_HEADLINE)
+    words = truth_pose_verdicts(d, "predicted", "inscribed").split("; ")
+    assert len(words) == len(TRUTH_POSE_HEADLINE)
     assert words[0] == "median position error: no interval (a median is infinite)"
     assert words[2].startswith("< 20 cm & 20° +0.667 [") and words[2].endswith("predicted better")
     assert words[4] == "ellipse IoU +0.400 [+0.400, +0.400]: predicted better"
-    table = pose_table({"inscribed": pose_summary(bad, pose_intervals(bad, []))})
+    table = truth_pose_table({"inscribed": truth_pose_summary(bad, truth_pose_intervals(bad, []))})
     assert len(table) == 3 and table[1] == "|---|---|---|---|---|---|---|---|"
     assert table[2].startswith("| inscribed | 2/6 | ∞ [")
     assert table[2].endswith("| – | – |")
