@@ -13,7 +13,13 @@ What the experiments and ``python -m jaxell`` call (nothing below this layer imp
   with intervals per group).
 - ``simulate``: detections from true boxes (jitter, misses, false positives; box noise).
 - ``scenes``: scene models from views with ground-truth boxes (the 3 views to annotate).
-- ``deploy``: a user's own scene step by step (``train_scene``, ``localize_images``).
+- ``deploy``: a user's own scene step by step (``sfm_cameras``, ``train_scene``,
+  ``training_table``, ``localize_images``).
+- ``alignment``: a reconstruction's frame (SfM's) against the truth's (``truth_cameras``,
+  ``align_cameras``, ``reconstruction_errors``; their tables).
+- ``truth_frame``: a scene's test poses scored in the truth frame (``localize_in_truth``,
+  ``ellipse_ious``, ``truth_pose_intervals``, ``truth_pose_summary``, ``truth_pose_difference``,
+  ``truth_pose_verdicts``, ``truth_pose_table``, ``localization_figure``).
 - ``losses``: the paper's study of the loss embeddings: gradient norms in training
   (``gradient_stats``), losses against the IoU (``pair_study``, ``cached_pair_study``), the
   paper's ordering of the forms (``PAPER_FORM_ORDER``, ``paper_ordering``, ``FORM_LABELS``).
@@ -70,6 +76,7 @@ _EXPORTS = {
     "simulate_test_detections": "evaluation",
     "split_description": "evaluation",
     "trajectory_split": "evaluation",
+    "frame_detections": "simulate",
     "perturb_boxes": "simulate",
     "simulate_detections": "simulate",
     "true_detections": "simulate",
@@ -82,10 +89,28 @@ _EXPORTS = {
     "FORM_LABELS": "losses",
     "paper_ordering": "losses",
     "annotation_views": "scenes",
+    "registered_views": "scenes",
     "scene_from_views": "scenes",
     "QueryImage": "deploy",
     "localize_images": "deploy",
+    "sfm_cameras": "deploy",
     "train_scene": "deploy",
+    "training_table": "deploy",
+    "align_cameras": "alignment",
+    "alignment_table": "alignment",
+    "reconstruction_table": "alignment",
+    "reconstruction_errors": "alignment",
+    "truth_cameras": "alignment",
+    "TRUTH_POSE_HEADLINE": "truth_frame",
+    "ellipse_ious": "truth_frame",
+    "truth_pose_difference": "truth_frame",
+    "truth_pose_verdicts": "truth_frame",
+    "localization_figure": "truth_frame",
+    "localize_in_truth": "truth_frame",
+    "truth_pose_intervals": "truth_frame",
+    "truth_pose_summary": "truth_frame",
+    "truth_pose_table": "truth_frame",
+    "truth_pose_rows": "truth_frame",
 }
 
 __all__ = sorted(_EXPORTS)
