@@ -24,14 +24,12 @@ and training runs are reused.
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
 import numpy as np
 
 from jaxell.io import write_json_atomic, write_text_atomic
-from jaxell.metrics import POSITION_METRICS
 
 #: Objects of the default run: chosen by measurement to finish in ≤ 15 min on a 2-core CPU
 #: (3 objects took 5.1 min), spanning small (ape, duck), compact (cat), elongated with a handle
@@ -48,11 +46,13 @@ DEFAULT_TTA = 9
 #: Ellipses compared: the regressor's, the box's inscribed one (the baseline), and the
 #: projected ellipsoid (an oracle: what is left is the orientation noise's effect).
 METHODS = ("predicted", "inscribed", "projected")
-_LABELS = {
-    "predicted": "predicted ellipse",
-    "inscribed": "inscribed ellipse (baseline)",
-    "projected": "projected ellipsoid (oracle)",
-}
+#: Per method: its curve's label and the title of its table in the report.
+_NAMES = {
+    "predicted": ("predicted ellipse", "Predicted ellipses (3D-aware regressor)"),
+    "inscribed": ("inscribed ellipse (baseline)", "Inscribed ellipses (baseline)"),
+    "projected": ("projected ellipsoid (oracle)", "Projected ellipsoid (the label itself: the "
+                  "floor left by the orientation noise)"),
+}  # fmt: skip
 #: Bumped when the cached per-object entries change meaning.
 CACHE_VERSION = 3
 
@@ -61,35 +61,25 @@ def _parser():
     p = argparse.ArgumentParser(
         prog="python -m experiments.linemod_position", description=__doc__.split("\n\n")[0]
     )
-    p.add_argument(
-        "--data", type=Path, help="BOP LINEMOD root (default: generate the synthetic one)"
-    )
-    p.add_argument(
-        "--synthetic-root",
-        type=Path,
-        default=DEFAULT_DATA,
-        help=f"where the synthetic dataset is generated and cached (default {DEFAULT_DATA})",
-    )
+    p.add_argument("--data", type=Path,
+                   help="BOP LINEMOD root (default: generate the synthetic one)")  # fmt: skip
+    p.add_argument("--synthetic-root", type=Path, default=DEFAULT_DATA,
+                   help=f"where the synthetic dataset is generated and cached (default "
+                   f"{DEFAULT_DATA})")  # fmt: skip
     p.add_argument("--split", default="test", help="BOP split holding the object scenes")
-    p.add_argument(
-        "--objects",
-        nargs="+",
-        help=f"names or obj_ids, or 'all' (default {' '.join(DEFAULT_OBJECTS)})",
-    )
+    p.add_argument("--objects", nargs="+", help="names or obj_ids, or 'all' (default "
+                   f"{' '.join(DEFAULT_OBJECTS)})")  # fmt: skip
     p.add_argument("--images", type=int, default=DEFAULT_IMAGES, help="synthetic images per object")
     p.add_argument("--preset", choices=["cpu", "paper"], default="cpu")
-    p.add_argument(
-        "--epochs", type=int, help="override the preset's epochs (lr halvings moved in proportion)"
-    )
+    p.add_argument("--epochs", type=int, help="override the preset's epochs (lr halvings "
+                   "moved in proportion)")  # fmt: skip
     p.add_argument("--batch-size", type=int, help="override the preset's batch size")
     p.add_argument("--out", type=Path, default=Path("results/linemod_position"))
     p.add_argument("--seed", type=int, default=0, help="split, noise and first training seed")
-    p.add_argument(
-        "--seeds", type=int, default=1, help="networks per object (training seeds; default 1)"
-    )
-    p.add_argument(
-        "--tta", type=int, default=DEFAULT_TTA, help=f"test-time views (default {DEFAULT_TTA})"
-    )
+    p.add_argument("--seeds", type=int, default=1,
+                   help="networks per object (training seeds; default 1)")  # fmt: skip
+    p.add_argument("--tta", type=int, default=DEFAULT_TTA,
+                   help=f"test-time views (default {DEFAULT_TTA})")  # fmt: skip
     p.add_argument("--conv-norm", choices=["none", "batch"], help="override the preset's")
     p.add_argument("--form", help="override the preset's loss (jaxell.nn.losses.LOSS_FORMS)")
     p.add_argument("--lr-decay", choices=["halve", "cosine"], help="override the preset's")
@@ -113,20 +103,11 @@ def _config(args, seed: int):
 
 def _settings(args) -> dict:
     """What a cached object entry holds for (a changed setting recomputes the object)."""
-    seeds = [args.seed + k for k in range(args.seeds)]
+    from jaxell.pipeline import training_seeds
+
+    seeds = training_seeds(args.seed, args.seeds)
     return {"seeds": seeds, "tta": args.tta, "noise_deg": args.noise_deg,
             "config": _config(args, seeds[0]).to_json()}  # fmt: skip
-
-
-def cached(out: Path, name: str, args) -> dict | None:
-    """The finished entry of an object (``out/objects/<name>.json``) for these settings, or
-    None."""
-    path = out / "objects" / f"{name}.json"
-    if path.is_file():
-        entry = json.loads(path.read_text())
-        if entry.get("version") == CACHE_VERSION and entry.get("settings") == _settings(args):
-            return entry
-    return None
 
 
 def run_object(root: Path, split: str, obj_id: int, name: str, args, out: Path):
@@ -134,181 +115,49 @@ def run_object(root: Path, split: str, obj_id: int, name: str, args, out: Path):
     write)`` (``save_object`` writes them; the entry holds the per-frame errors of every method
     and seed and the settings they hold for)."""
     from jaxell.data import read_rgb
-    from jaxell.geometry import ellipse_from_box
-    from jaxell.pipeline import (
-        evaluate_positions,
-        labelled,
-        model_sample,
-        noisy_orientations,
-        position_frames_json,
-        predict_views,
-        split_object,
-        train_object,
-    )
+    from jaxell.pipeline import position_object, seed_positions
     from jaxell.viz import GREEN, RED, crop_grid
 
-    settings = _settings(args)
-    seeds = settings["seeds"]
-    t0 = time.perf_counter()
+    settings, t0 = _settings(args), time.perf_counter()
     try:
-        obj = split_object(root, split, obj_id, args.seed)
+        o = position_object(root, split, obj_id, args.seed, args.noise_deg)
     except ValueError as e:
         raise SystemExit(str(e)) from None
-    ellipsoid = obj.ellipsoid
-    train_v, labels_tr = labelled(ellipsoid, obj.train)
-    test_v, labels_te = labelled(ellipsoid, obj.test)
-    images = [read_rgb(v.image_path) for v in test_v]
-    boxes = np.stack([v.box for v in test_v])
-    R_noisy = noisy_orientations(test_v, [args.seed, obj_id], args.noise_deg)
-    pts, diameter = model_sample(root, obj_id)
-
-    frames = position_frames_json
-
-    # "projected": the projected ellipsoid itself (the training label), the floor that the
-    # orientation noise alone leaves. Neither baseline depends on the training seed.
-    per = {m: [] for m in METHODS}
-    for m, ell in (("inscribed", ellipse_from_box(boxes)), ("projected", labels_te)):
-        per[m].append(frames(evaluate_positions(ell, ellipsoid, test_v, R_noisy, pts, labels_te)))
-    best_iou, pending = [], []
-    for k, seed in enumerate(seeds):
-        # A sixth of the training images validates (best checkpoint), as the reference does;
-        # the first seed's run keeps the folder other experiments reuse (runs/<object>).
-        run = out / "runs" / (name if k == 0 else f"{name}-seed{seed}")
-        net, result, _, run_pending = train_object(
-            train_v, labels_tr, _config(args, seed), run, seed=args.seed, progress=True
-        )
-        pending.append(run_pending)
-        pred = predict_views(test_v, net, images, tta=args.tta)
-        r = evaluate_positions(pred, ellipsoid, test_v, R_noisy, pts, labels_te)
-        per["predicted"].append(frames(r))
-        best_iou.append(float(result.best_iou))
-        if k == 0:
-            grid = crop_grid(images[:24], boxes[:24], [(labels_te[:24], RED), (pred[:24], GREEN)])
-    entry = {
-        "version": CACHE_VERSION,
-        "settings": settings,
-        "obj_id": obj_id,
-        "name": name,
-        "train_images": len(train_v),
-        "test_images": len(test_v),
-        "diameter_m": diameter,
-        "ellipsoid": {"center": ellipsoid.center.tolist(), "axes": ellipsoid.axes.tolist()},
-        "best_val_iou": best_iou,
-        # Strict JSON: a frame where P1E found no position is null (an infinite error).
-        "frames": per,
-        "seconds": time.perf_counter() - t0,
-    }
-    return entry, grid, pending
+    images = [read_rgb(v.image_path) for v in o.test]
+    # A sixth of the training images validates (best checkpoint), as the reference does; the
+    # first seed's run keeps the folder other experiments reuse (runs/<object>). Neither
+    # baseline depends on the training seed.
+    configs = [_config(args, seed) for seed in settings["seeds"]]
+    got = seed_positions(o, configs, out / "runs", name, tta=args.tta, images=images,
+                         baselines=("inscribed", "projected"), progress=True)  # fmt: skip
+    grid = crop_grid(images[:24], o.boxes[:24],
+                     [(o.test_labels[:24], RED), (got.predicted[0][:24], GREEN)])  # fmt: skip
+    q = {"center": o.ellipsoid.center.tolist(), "axes": o.ellipsoid.axes.tolist()}
+    entry = {"version": CACHE_VERSION, "settings": settings, "obj_id": obj_id, "name": name,
+             "train_images": len(o.train), "test_images": len(o.test), "diameter_m": o.diameter,
+             "ellipsoid": q, "best_val_iou": [n.best_iou for n in got.networks],
+             # Strict JSON: a frame where P1E found no position is null (an infinite error).
+             "frames": got.frames, "seconds": time.perf_counter() - t0}  # fmt: skip
+    return entry, grid, [n.pending for n in got.networks]
 
 
-def save_object(out: Path, entry: dict, grid: np.ndarray, pending) -> None:
+def save_object(out: Path, entry: dict, grid: np.ndarray, pending) -> dict:
     """Write an object's results (by the process that writes): its runs if trained in memory,
-    its crops figure and its entry (last: the entry marks the object finished)."""
+    its crops figure and its entry (last: the entry marks the object finished); the entry."""
     from jaxell.pipeline.training import write_pending
     from jaxell.viz import save_png
 
-    for run in pending:
-        if run is not None:
-            write_pending(run)
+    for run in filter(None, pending):
+        write_pending(run)
     save_png(out / f"crops_{entry['name']}.png", grid)
     write_json_atomic(out / "objects" / f"{entry['name']}.json", entry)
-
-
-def _result(entry: dict, method: str):
-    """The ``PositionResult (S·N,)`` of ``method`` in a cached entry, and the seed count."""
-    from jaxell.pipeline import position_result_json
-
-    return position_result_json(entry["frames"][method])
-
-
-def intervals(per_obj: dict) -> dict:
-    """Every method's metrics per object and their mean over objects, each ``{"mean", "lo",
-    "hi"}`` (95 % bootstrap over seeds × frames), and the paired differences predicted −
-    inscribed: ``{"objects": {name: {method: {metric: …}}}, "mean": {method: {metric: …}},
-    "difference": {name or "mean": {metric: …}}}``."""
-    from jaxell.metrics import bootstrap, interval, position_frames
-
-    stats = {"mean": lambda x: np.mean(x, axis=1), "median": lambda x: np.median(x, axis=1)}
-    est, rep = {}, {}
-    for name, e in per_obj.items():
-        for m in METHODS:
-            r, S = _result(e, m)
-            for k, (v, stat) in position_frames(r, e["diameter_m"]).items():
-                table = v.reshape(S, -1)
-                # One bootstrap seed per object: every method gets the same frames (paired).
-                rep[name, m, k] = bootstrap(table, stats[stat], seed=e["obj_id"])
-                est[name, m, k] = float(stats[stat](table.reshape(1, -1))[0])
-    names = list(per_obj)
-    objects = {n: {m: {k: interval(rep[n, m, k], est[n, m, k]) for k in POSITION_METRICS}
-                   for m in METHODS} for n in names}  # fmt: skip
-    mean = {
-        m: {
-            k: interval(
-                np.mean([rep[n, m, k] for n in names], axis=0),
-                float(np.mean([est[n, m, k] for n in names])),
-            )  # fmt: skip
-            for k in POSITION_METRICS
-        }
-        for m in METHODS
-    }
-    diff = {}
-    for n in [*names, "mean"]:
-        group = names if n == "mean" else [n]
-        diff[n] = {
-            k: interval(
-                np.mean([rep[g, "predicted", k] - rep[g, "inscribed", k] for g in group], 0),
-                float(np.mean([est[g, "predicted", k] - est[g, "inscribed", k] for g in group])),
-            )
-            for k in POSITION_METRICS
-        }
-    return {"objects": objects, "mean": mean, "difference": diff}
-
-
-def _errors(per_obj: dict, method: str) -> np.ndarray:
-    """Every test frame's position error (m) of ``method``, all objects and seeds."""
-    return np.concatenate([_result(e, method)[0].position_error for e in per_obj.values()])
-
-
-def _cell(v: dict) -> str:
-    return f"{v['mean']:.3f} [{v['lo']:.3f}, {v['hi']:.3f}]"
-
-
-def _table(rows: dict, method: str) -> str:
-    head = "| object | " + " | ".join(POSITION_METRICS) + " |"
-    rule = "|---" * (len(POSITION_METRICS) + 1) + "|"
-    lines = [head, rule]
-    for name, m in rows.items():
-        lines.append(f"| {name} | " + " | ".join(_cell(m[method][k]) for k in POSITION_METRICS)
-                     + " |")  # fmt: skip
-    return "\n".join(lines)
+    return entry
 
 
 #: The differences the report puts in words (metric, name, higher is better).
-_COMPARED = (
-    ("add_10", "ADD-10 %", True),
-    ("proj_5", "proj-5 px", True),
-    ("mean_iou", "mean IoU", True),
-    ("median_position_error_m", "median error", False),
-)
-
-
-def _verdicts(diff: dict) -> list[str]:
-    """One line per object (and the mean): predicted against inscribed, in words."""
-    from jaxell.metrics import within_noise
-
-    lines = []
-    for name, d in diff.items():
-        words = []
-        for k, label, higher in _COMPARED:
-            if within_noise(d[k]):
-                verdict = "tie (within noise)"
-            else:
-                better = (d[k]["mean"] > 0) == higher
-                verdict = "predicted better" if better else "inscribed better"
-            words.append(f"{label} {d[k]['mean']:+.3f} [{d[k]['lo']:+.3f}, {d[k]['hi']:+.3f}]: "
-                         f"{verdict}")  # fmt: skip
-        lines.append(f"- **{name}**: " + "; ".join(words) + ".")
-    return lines
+_COMPARED = (("add_10", "ADD-10 %", True), ("proj_5", "proj-5 px", True),
+             ("mean_iou", "mean IoU", True),
+             ("median_position_error_m", "median error", False))  # fmt: skip
 
 
 def main(argv=None) -> dict:
@@ -325,11 +174,9 @@ def main(argv=None) -> dict:
         _config(args, args.seed)
     except ValueError as e:
         p.error(str(e))
-    from tqdm import tqdm
-
+    from jaxell import pipeline as pl
+    from jaxell.metrics import interval_scope
     from jaxell.pipeline import distributed as dist
-    from jaxell.pipeline import linemod_dataset
-    from jaxell.viz import cumulative_plot
 
     try:
         dist.from_arguments(args)  # before any JAX computation
@@ -339,65 +186,47 @@ def main(argv=None) -> dict:
     out = args.out
     if dist.is_writer():
         out.mkdir(parents=True, exist_ok=True)
-        try:  # the synthetic dataset is rendered (or completed) by process 0 alone
-            setup = linemod_dataset(
-                args.data, args.objects, synthetic_root=args.synthetic_root,
-                default=DEFAULT_OBJECTS, images=args.images, seed=args.seed, split=args.split,
-            )  # fmt: skip
-        except ValueError as e:
-            setup = str(e)
-    setup = dist.broadcast(setup if dist.is_writer() else None)
-    if isinstance(setup, str):
-        raise SystemExit(f"--data/--objects: {setup}")
-    root, objects, synthetic = setup
+    try:  # the synthetic dataset is rendered (or completed) by process 0 alone
+        root, objects, synthetic = dist.on_writer(lambda: pl.linemod_dataset(
+            args.data, args.objects, synthetic_root=args.synthetic_root, default=DEFAULT_OBJECTS,
+            images=args.images, seed=args.seed, split=args.split,
+        ))  # fmt: skip
+    except ValueError as e:
+        raise SystemExit(f"--data/--objects: {e}") from None
     # Objects are jobs: process p runs the unfinished ones p, p + P, …; process 0 writes.
-    done = dist.broadcast({n: e for _, n in objects if (e := cached(out, n, args)) is not None})
-    todo = [(i, n) for i, n in objects if n not in done]
-    mine = []
-    for k in tqdm(dist.shard(len(todo)), desc="objects", unit="obj"):
-        result = run_object(root, args.split, *todo[k], args, out)
-        if dist.process_count() == 1:
-            save_object(out, *result)  # as it finishes: a later run resumes after it
-        mine.append(result)
-    finished = dist.gather(mine, len(todo))
-    if dist.process_count() > 1 and dist.is_writer():
-        for result in finished:
-            save_object(out, *result)
-    dist.barrier("linemod_position.objects")
+    key = {"version": CACHE_VERSION, "settings": _settings(args)}
+    entries = dist.map_resumable(
+        objects, lambda o: pl.cached_entry(out / "objects" / f"{o[1]}.json", key),
+        lambda o: run_object(root, args.split, *o, args, out), lambda r: save_object(out, *r),
+        desc="objects", unit="obj",
+    )  # fmt: skip
     if not dist.is_writer():
         return {}
-    per_obj = {n: done[n] if n in done else finished[[m for _, m in todo].index(n)][0]
-               for _, n in objects}  # fmt: skip
-    table = intervals(per_obj)
+    per_obj = {n: e for (_, n), e in zip(objects, entries, strict=True)}
+    # One bootstrap seed per object: every method gets the same frames (paired).
+    intervals = lambda e: pl.method_intervals(e["frames"], e["diameter_m"], e["obj_id"])
+    got = {n: intervals(e) for n, e in per_obj.items()}
+    table = pl.summarise_objects(got, "predicted", "inscribed")
     metrics, mean = table["objects"], table["mean"]
-    curves = {m: 100 * _errors(per_obj, m) for m in METHODS}
-    finite = np.concatenate(list(curves.values()))
-    cumulative_plot(
-        {_LABELS[m]: c for m, c in curves.items()},
-        out / "position_error.png",
-        "camera position error (cm)",
-        xmax=float(np.percentile(finite[np.isfinite(finite)], 95)),
-        title=f"P1E with ±{args.noise_deg:g}° orientation noise, test images of all objects",
-    )
+    errors = {_NAMES[m][0]: np.concatenate([pl.position_result_json(e["frames"][m])[0]
+                                          .position_error for e in per_obj.values()])
+              for m in METHODS}  # fmt: skip
+    title = f"P1E with ±{args.noise_deg:g}° orientation noise, test images of all objects"
+    pl.position_error_figure(errors, out / "position_error.png", title)
     seconds = time.perf_counter() - t0
-    results = {
-        **table,
-        "seconds": seconds,
-        "preset": args.preset,
-        "seeds": args.seeds,
-        "tta": args.tta,
-        "synthetic": synthetic,
-        "views": {
-            n: {"train": e["train_images"], "test": e["test_images"]} for n, e in per_obj.items()
-        },  # fmt: skip
-        "best_val_iou": {n: e["best_val_iou"] for n, e in per_obj.items()},
-    }
+    views = {n: {"train": e["train_images"], "test": e["test_images"]} for n, e in per_obj.items()}
+    results = {**table, "seconds": seconds, "preset": args.preset, "seeds": args.seeds,
+               "tta": args.tta, "synthetic": synthetic, "views": views,
+               "best_val_iou": {n: e["best_val_iou"] for n, e in per_obj.items()}}  # fmt: skip
     write_json_atomic(out / "results.json", results)
     beats = {n: table["difference"][n]["add_10"] for n in metrics}
     strictly = [n for n, d in beats.items() if d["lo"] > 0]
     ahead = [n for n, d in beats.items() if d["mean"] > 0]
-    views = next(iter(results["views"].values()))
-    over = "training seeds × test frames" if args.seeds > 1 else "test frames (one training seed)"
+    views = next(iter(views.values()))
+    tables = {m: pl.markdown_intervals({n: v[m] for n, v in metrics.items()}, "object")
+              for m in METHODS}  # fmt: skip
+    words = [pl.verdict_line(n, d, _COMPARED, "predicted", "inscribed")
+             for n, d in table["difference"].items()]  # fmt: skip
     report = [
         "# Camera position from one object (LINEMOD, the paper's Tables 2–4)",
         "",
@@ -405,32 +234,17 @@ def main(argv=None) -> dict:
         f"~{views['train']} training / {views['test']} test views per object; "
         f"preset `{args.preset}`, {args.seeds} seed(s), {args.tta} test-time view(s); "
         f"orientation noise U(−{args.noise_deg:g}°, {args.noise_deg:g}°) per Euler angle; "
-        f"{seconds / 60:.1f} min. Every cell: value [95 % bootstrap interval over {over}].",
+        f"{seconds / 60:.1f} min. Every cell: value [95 % bootstrap interval over "
+        f"{interval_scope(args.seeds)}].",
         "",
-        "## Predicted ellipses (3D-aware regressor)",
-        "",
-        _table(metrics, "predicted"),
-        "",
-        "## Inscribed ellipses (baseline)",
-        "",
-        _table(metrics, "inscribed"),
-        "",
-        "## Projected ellipsoid (the label itself: the floor left by the orientation noise)",
-        "",
-        _table(metrics, "projected"),
-        "",
+        *(x for m in METHODS for x in (f"## {_NAMES[m][1]}", "", tables[m], "")),
         "## Mean over objects",
         "",
-        "| method | " + " | ".join(POSITION_METRICS) + " |",
-        "|---" * (len(POSITION_METRICS) + 1) + "|",
-        *(
-            f"| {m} | " + " | ".join(_cell(mean[m][k]) for k in POSITION_METRICS) + " |"
-            for m in mean
-        ),  # fmt: skip
+        pl.markdown_intervals(mean, "method"),
         "",
         "## Predicted − inscribed (paired intervals; a tie when the interval holds 0)",
         "",
-        *_verdicts(table["difference"]),
+        *words,
         "",
         f"Predicted ahead of inscribed in ADD-10 % on {len(ahead)} of {len(beats)} objects, "
         f"beyond noise on {len(strictly)} ({', '.join(strictly) or 'none'}).",

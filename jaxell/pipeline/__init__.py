@@ -4,6 +4,9 @@ What the experiments and ``python -m jaxell`` call (nothing below this layer imp
 
 - ``objects``: one object of a BOP dataset prepared as the paper's LINEMOD experiments do
   (split, ellipsoid from 3 spread views' boxes, labels, P1E camera positions).
+- ``positions``: camera positions from one object over training seeds, as the position
+  experiments run them (``position_object``, ``seed_positions``), with their bootstrap
+  intervals, paired differences and report cells (``method_intervals``, ``summarise_objects``).
 - ``training``: one regressor per object instance (``train_object``, ``train_networks``,
   ``load_networks``) and its predictions on views.
 - ``ellipses``: the predicted ellipses of a frame's detections, one per candidate instance.
@@ -36,6 +39,29 @@ _EXPORTS = {
     "split_object": "objects",
     "spread": "objects",
     "spread_views": "objects",
+    "training_seeds": "positions",
+    "seed_runs": "positions",
+    "cached_entry": "positions",
+    "PositionObject": "positions",
+    "position_object": "positions",
+    "with_ellipsoid": "positions",
+    "SeedNetwork": "positions",
+    "train_seeds": "positions",
+    "SeedPositions": "positions",
+    "BASELINES": "positions",
+    "seed_positions": "positions",
+    "joined_results": "positions",
+    "position_intervals": "positions",
+    "method_intervals": "positions",
+    "interval_table": "positions",
+    "difference_table": "positions",
+    "averaged": "positions",
+    "replicate_difference": "positions",
+    "summarise_objects": "positions",
+    "interval_cell": "positions",
+    "markdown_intervals": "positions",
+    "verdict_line": "positions",
+    "position_error_figure": "positions",
     "RegressorData": "training",
     "crop_ious": "training",
     "regressor_data": "training",

@@ -6,10 +6,12 @@ frame — so a multi-process run gives each process a share of the items (``shar
 round-robin, item ``i`` to process ``i mod P``), each process computes its share on its own
 devices (``jax.local_devices()``; no collective inside a job), and the results are gathered
 (``gather``: pickled, exchanged with ``jax.experimental.multihost_utils.process_allgather``
-over JAX's CPU collectives, gloo) back into the items' order. Process 0 alone writes files
+over JAX's CPU collectives, gloo) back into the items' order (``map_resumable``: jobs that
+resume, the finished ones skipped and each saved as it is done). Process 0 alone writes files
 (``is_writer``), the trained networks' checkpoints included: another process trains its networks
 in memory and sends their states (``jaxell.pipeline.training.PendingRun``), so ``--out`` need
-only be on process 0's host; the input data must be readable by every process.
+only be on process 0's host; the input data must be readable by every process (``on_writer``:
+a value, e.g. a rendered dataset, computed by process 0 alone and sent to the others).
 
 ``initialize`` joins the run described by its arguments or the environment:
 ``JAXELL_COORDINATOR`` (``host:port`` of process 0), ``JAXELL_NUM_PROCESSES``,
@@ -46,6 +48,8 @@ __all__ = [
     "gather",
     "allgather",
     "map_sharded",
+    "map_resumable",
+    "on_writer",
     "broadcast",
     "barrier",
     "launch",
@@ -201,6 +205,52 @@ def map_sharded(fn: Callable, items: Sequence) -> list:
     """``[fn(x) for x in items]`` with the items sharded across the processes (``shard``) and
     the results gathered (``gather``) on every process."""
     return gather([fn(items[i]) for i in shard(len(items))], len(items))
+
+
+def map_resumable(
+    items: Sequence,
+    cached: Callable,
+    run: Callable,
+    save: Callable,
+    *,
+    desc: str = "jobs",
+    unit: str = "job",
+) -> list | None:
+    """``[cached(x) or save(run(x)) for x in items]``, resumable and sharded: process 0's
+    ``cached(x)`` (a finished item's value, or None) decides which items are left; each
+    process runs its share of them (``shard``, a progress bar titled ``desc``); the process
+    that writes calls ``save(result)``, which writes it and returns the item's value — alone as
+    each finishes (a later run resumes after it), else once gathered. Returns the values in
+    item order on the process that writes, None on the others."""
+    from tqdm import tqdm
+
+    done = broadcast({i: v for i, x in enumerate(items) if (v := cached(x)) is not None})
+    todo = [i for i in range(len(items)) if i not in done]
+    mine, values = [], dict(done)
+    for k in tqdm(shard(len(todo)), desc=desc, unit=unit):
+        result = run(items[todo[k]])
+        if process_count() == 1:
+            values[todo[k]] = save(result)
+        mine.append(result)
+    finished = gather(mine, len(todo))
+    if process_count() > 1 and is_writer():
+        values.update({i: save(r) for i, r in zip(todo, finished, strict=True)})
+    barrier("jaxell.map_resumable")
+    return [values[i] for i in range(len(items))] if is_writer() else None
+
+
+def on_writer(fn: Callable):
+    """``fn()`` computed by process 0 alone (e.g. a dataset it renders), its value on every
+    process; a ``ValueError`` it raises is raised on every process (with its message)."""
+    if is_writer():
+        try:
+            value = (fn(), None)
+        except ValueError as e:
+            value = (None, str(e))
+    value, error = broadcast(value if is_writer() else None)
+    if error is not None:
+        raise ValueError(error)
+    return value
 
 
 def broadcast(value):
