@@ -56,6 +56,7 @@ from jaxell.pipeline.training import PendingRun, predict_views, train_object
 
 __all__ = [
     "training_seeds",
+    "seed_configs",
     "seed_runs",
     "cached_entry",
     "PositionObject",
@@ -74,6 +75,10 @@ __all__ = [
     "averaged",
     "replicate_difference",
     "summarise_objects",
+    "ELLIPSOID_VARIANTS",
+    "deformed",
+    "ellipsoid_json",
+    "ellipsoid_from_json",
     "interval_cell",
     "markdown_intervals",
     "verdict_line",
@@ -86,6 +91,15 @@ def training_seeds(seed: int, n: int) -> list[int]:
     return [seed + k for k in range(n)]
 
 
+def seed_configs(preset: str, seed: int, n: int, **fields) -> list:
+    """The ``TrainConfig`` of ``preset`` with ``fields`` (``jaxell.nn.train.training_config``:
+    ``epochs=…``, ``batch_size=…``, …) for each of the training seeds ``training_seeds(seed,
+    n)``."""
+    from jaxell.nn.train import training_config
+
+    return [training_config(preset, seed=s, **fields) for s in training_seeds(seed, n)]
+
+
 def seed_runs(name: str, seeds: Sequence[int]) -> list[str]:
     """The run folders of one network per training seed: ``name`` for the first seed,
     ``name-seed<s>`` for the others (the names other experiments reuse)."""
@@ -94,11 +108,12 @@ def seed_runs(name: str, seeds: Sequence[int]) -> list[str]:
 
 def cached_entry(path, expected: Mapping) -> dict | None:
     """The JSON entry at ``path`` if it exists and holds every ``key: value`` of ``expected``
-    (the settings it was computed for), else None."""
+    (the settings it was computed for, compared as JSON stores them: a tuple is a list), else
+    None."""
     path = Path(path)
     if path.is_file():
         entry = json.loads(path.read_text())
-        if all(entry.get(k) == v for k, v in expected.items()):
+        if all(entry.get(k) == v for k, v in json.loads(json.dumps(dict(expected))).items()):
             return entry
     return None
 
@@ -140,6 +155,12 @@ class PositionObject:
     def frames(self, runs: Sequence[Ellipse]) -> list[dict]:
         """Per run (training seed), ``position_frames_json`` of its test ellipses ``(N,)``."""
         return [position_frames_json(self.positions(e)) for e in runs]
+
+    def intervals(self, runs: Sequence[Ellipse], metrics: Sequence[str] = POSITION_METRICS):
+        """``position_intervals`` of the positions from the test ellipses of each run (training
+        seed), the bootstrap seeded by ``obj_id`` (the methods of an object are paired)."""
+        r, seeds = joined_results([self.positions(e) for e in runs])
+        return position_intervals(r, seeds, self.diameter, self.obj_id, metrics)
 
 
 def _every_view(ellipsoid: Ellipsoid, views: Sequence[ObjectView]) -> Ellipse:
@@ -348,6 +369,38 @@ def summarise_objects(got: Mapping[str, Mapping], a: str, b: str) -> dict:
     difference = {n: {k: d[0] for k, d in diff[n].items()} for n in names}
     difference["mean"] = {k: averaged([diff[n][k] for n in names])[0] for k in metrics}
     return {"objects": objects, "mean": mean, "difference": difference}
+
+
+#: The ellipsoids of the paper's study of the ellipsoid's influence (Sec. 5.2, ``deformed``).
+ELLIPSOID_VARIANTS = ("reconstructed", "scaled", "scaled+rotated")
+
+
+def deformed(q: Ellipsoid, variant: str, pct: float, deg: float) -> Ellipsoid:
+    """The ellipsoid ``q`` (unbatched) of a variant of ``ELLIPSOID_VARIANTS``: ``q`` itself;
+    its semi-axes scaled by (1 + p, 1 − p, 1), p = ``pct`` / 100; or scaled by (1 − p, 1 + p,
+    1) and turned by ``deg`` degrees about the diagonal of its axes (not a symmetry axis)."""
+    from jaxell.geometry import axis_angle
+
+    p = pct / 100
+    c, a, R = (np.asarray(x, np.float64) for x in (q.center, q.axes, q.rotation))
+    if variant == "reconstructed":
+        return Ellipsoid(c, a, R)
+    if variant == "scaled":
+        return Ellipsoid(c, a * np.array([1 + p, 1 - p, 1.0]), R)
+    if variant == "scaled+rotated":
+        turn = axis_angle(R.sum(axis=1), np.radians(deg))
+        return Ellipsoid(c, a * np.array([1 - p, 1 + p, 1.0]), turn @ R)
+    raise ValueError(f"variant must be one of {ELLIPSOID_VARIANTS}, got {variant!r}")
+
+
+def ellipsoid_json(q: Ellipsoid) -> dict[str, list]:
+    """An unbatched ellipsoid as JSON: ``{"center", "axes", "rotation"}`` lists (metres)."""
+    return {k: np.asarray(getattr(q, k)).tolist() for k in ("center", "axes", "rotation")}
+
+
+def ellipsoid_from_json(d: Mapping) -> Ellipsoid:
+    """The inverse of ``ellipsoid_json``: an ``Ellipsoid`` of NumPy float64 fields."""
+    return Ellipsoid(*(np.asarray(d[k], np.float64) for k in ("center", "axes", "rotation")))
 
 
 def interval_cell(d: Mapping) -> str:

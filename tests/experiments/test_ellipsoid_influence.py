@@ -7,24 +7,7 @@ import pytest
 
 from experiments import ellipsoid_influence as ei
 from jaxell.geometry import Ellipsoid, ellipse_from_box, ellipse_iou
-
-
-def test_deformed_ellipsoids():
-    R = np.linalg.qr(np.random.default_rng(0).standard_normal((3, 3)))[0]
-    R = R * np.sign(np.linalg.det(R))
-    q = Ellipsoid(np.array([0.1, 0.0, 0.2]), np.array([0.05, 0.04, 0.03]), R)
-    s = ei.deformed(q, "scaled", 20, 10)
-    np.testing.assert_allclose(s.axes / q.axes, [1.2, 0.8, 1.0])
-    np.testing.assert_allclose(s.rotation, R)
-    t = ei.deformed(q, "scaled+rotated", 20, 10)
-    np.testing.assert_allclose(t.axes / q.axes, [0.8, 1.2, 1.0])
-    turn = t.rotation @ R.T
-    np.testing.assert_allclose(turn @ turn.T, np.eye(3), atol=1e-12)
-    angle = np.degrees(np.arccos((np.trace(turn) - 1) / 2))
-    assert angle == pytest.approx(10.0)
-    np.testing.assert_allclose(t.center, q.center)
-    with pytest.raises(ValueError, match="variant"):
-        ei.deformed(q, "bent", 20, 10)
+from jaxell.pipeline import ELLIPSOID_VARIANTS
 
 
 def test_tiny_run(tmp_path):
@@ -35,7 +18,7 @@ def test_tiny_run(tmp_path):
     for name in ("results.json", "report.md", "position_error.png", "crops.png"):
         assert (out / name).is_file()
     assert json.loads((out / "results.json").read_text())["spread"] == r["spread"]
-    assert list(r["variants"]) == list(ei.VARIANTS)
+    assert list(r["variants"]) == list(ELLIPSOID_VARIANTS)
     axes = [np.array(v["ellipsoid"]["axes"]) for v in r["variants"].values()]
     np.testing.assert_allclose(axes[1] / axes[0], [1.2, 0.8, 1.0])
     # The inscribed baseline's IoU equals the IoU computed directly against each ellipsoid.

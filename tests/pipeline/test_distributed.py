@@ -26,6 +26,25 @@ def test_one_process_is_the_identity():
     dist.barrier("alone")
 
 
+def test_one_process_resumable_jobs_skip_the_finished_ones():
+    """``map_resumable`` alone: a finished item is not run; each other one is run, then saved
+    (as it finishes), and its value is what ``save`` returns."""
+    calls = []
+    cached = lambda x: "done b" if x == "b" else None
+    run = lambda x: calls.append(("run", x)) or f"result {x}"
+    save = lambda r: calls.append(("save", r)) or f"value of {r}"
+    got = dist.map_resumable(["a", "b", "c"], cached, run, save)
+    assert got == ["value of result a", "done b", "value of result c"]
+    assert calls == [("run", "a"), ("save", "result a"), ("run", "c"), ("save", "result c")]
+    assert dist.on_writer(lambda: 42) == 42
+
+    def bad():
+        raise ValueError("no dataset here")
+
+    with pytest.raises(ValueError, match="no dataset here"):
+        dist.on_writer(bad)
+
+
 def test_bad_setups_name_the_argument(monkeypatch):
     monkeypatch.setenv("JAXELL_NUM_PROCESSES", "two")
     with pytest.raises(ValueError, match="JAXELL_NUM_PROCESSES"):
