@@ -37,7 +37,6 @@ Default: objects driller and cat, 160 synthetic images each (measured: ≤ 10 mi
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
@@ -52,11 +51,8 @@ DEFAULT_NOISE = (0.0, 2.0, 4.0, 8.0, 16.0)
 METRICS = ("median_position_error_m", "add_10", "mean_iou")
 METHODS = ("predicted", "inscribed")
 #: The differences the report puts in words (metric, name, higher is better).
-_COMPARED = (
-    ("median_position_error_m", "median error", False),
-    ("add_10", "ADD-10 %", True),
-    ("mean_iou", "mean IoU", True),
-)
+_COMPARED = (("median_position_error_m", "median error", False), ("add_10", "ADD-10 %", True),
+             ("mean_iou", "mean IoU", True))  # fmt: skip
 
 
 def _parser():
@@ -64,16 +60,14 @@ def _parser():
         prog="python -m experiments.detection_noise", description=__doc__.split("\n\n")[0]
     )
     p.add_argument("--data", type=Path, help="BOP LINEMOD(-like) root (default: generate one)")
-    p.add_argument(
-        "--synth", type=Path, default=DEFAULT_DATA, help="where the synthetic dataset is written"
-    )
+    p.add_argument("--synth", type=Path, default=DEFAULT_DATA,
+                   help="where the synthetic dataset is written")  # fmt: skip
     p.add_argument("--split", default="test")
     p.add_argument("--objects", nargs="+", help=f"names (default {' '.join(DEFAULT_OBJECTS)})")
     p.add_argument("--images", type=int, default=DEFAULT_IMAGES, help="synthetic images/object")
     p.add_argument("--scale", type=float, default=1.0, help="synthetic image scale")
-    p.add_argument(
-        "--noise", type=float, nargs="+", default=list(DEFAULT_NOISE), help="half-ranges (px)"
-    )
+    p.add_argument("--noise", type=float, nargs="+", default=list(DEFAULT_NOISE),
+                   help="half-ranges (px)")  # fmt: skip
     p.add_argument("--networks", type=Path, help="folder of trained runs <object>/best to reuse")
     p.add_argument("--preset", choices=["cpu", "paper"], default="cpu")
     p.add_argument("--epochs", type=int, help="override the preset's epochs")
@@ -81,25 +75,21 @@ def _parser():
     p.add_argument("--noise-deg", type=float, default=2.0, help="orientation noise per Euler angle")
     p.add_argument("--out", type=Path, default=Path("results/detection_noise"))
     p.add_argument("--seed", type=int, default=0, help="split, noise and first training seed")
-    p.add_argument(
-        "--seeds", type=int, default=1, help="networks per object (training seeds; default 1)"
-    )
+    p.add_argument("--seeds", type=int, default=1,
+                   help="networks per object (training seeds; default 1)")  # fmt: skip
     return p
 
 
 def _check(args, p):
     if any(h < 0 or not np.isfinite(h) for h in args.noise):
         p.error(f"--noise: half-ranges must be finite and >= 0, got {args.noise}")
-    if args.images < 10:
-        p.error(f"--images must be >= 10, got {args.images}")
+    for flag, v, lo in (("--images", args.images, 10), ("--epochs", args.epochs, 1),
+                        ("--batch-size", args.batch_size, 1),
+                        ("--seeds", args.seeds, 1)):  # fmt: skip
+        if v is not None and v < lo:
+            p.error(f"{flag} must be >= {lo}, got {v}")
     if not 0 < args.scale <= 2:
         p.error(f"--scale must be in (0, 2], got {args.scale}")
-    if args.epochs is not None and args.epochs < 1:
-        p.error(f"--epochs must be >= 1, got {args.epochs}")
-    if args.batch_size is not None and args.batch_size < 1:
-        p.error(f"--batch-size must be >= 1, got {args.batch_size}")
-    if args.seeds < 1:
-        p.error(f"--seeds must be >= 1, got {args.seeds}")
     if args.noise_deg < 0:
         p.error(f"--noise-deg must be >= 0, got {args.noise_deg}")
     if args.networks is not None and not args.networks.is_dir():
@@ -108,116 +98,55 @@ def _check(args, p):
         p.error(f"--data: not a folder: {args.data}")
 
 
-def _network(name, args, out, train_v, labels_tr, k: int):
-    """The object's network of training seed ``args.seed + k``: reused from ``--networks``
-    when there, else trained (cached); the first seed's run is ``<object>``, the others'
-    ``<object>-seed<s>`` (as ``experiments.linemod_position`` names them)."""
-    from jaxell.nn.predict import load_network
-    from jaxell.nn.train import training_config
-    from jaxell.pipeline import train_object
-
-    seed = args.seed + k
-    run_name = name if k == 0 else f"{name}-seed{seed}"
-    given = None if args.networks is None else args.networks / run_name / "best"
-    if given is not None and (given / "train.json").is_file():
-        return load_network(given), str(given)
-    run = out / "runs" / run_name
-    cfg = training_config(args.preset, epochs=args.epochs, batch_size=args.batch_size, seed=seed)
-    # A sixth of the training images validates (best checkpoint), as linemod_position does.
-    try:
-        net = train_object(train_v, labels_tr, cfg, run, seed=args.seed).network
-    except ValueError as e:
-        raise SystemExit(f"object {name}: {e}") from None
-    return net, str(run / "best")
-
-
 def run_object(root: Path, split: str, obj_id: int, name: str, args, out: Path) -> dict:
     """One object at every noise level; cached in ``out/objects/<name>.json``."""
+    from jaxell import pipeline as pl
     from jaxell.data import read_rgb
     from jaxell.geometry import ellipse_from_box
-    from jaxell.metrics import paired_difference, position_frames, strict, with_interval
-    from jaxell.pipeline import (
-        evaluate_positions,
-        labelled,
-        model_sample,
-        noisy_orientations,
-        perturb_boxes,
-        predict_boxes,
-        split_object,
-    )
 
     cache = out / "objects" / f"{name}.json"
     # v3: every metric an interval, per-seed networks, the paired difference.
     key = {"noise": list(args.noise), "networks": str(args.networks), "seed": args.seed,
            "seeds": args.seeds, "v": 3}  # fmt: skip
-    if cache.is_file():
-        got = json.loads(cache.read_text())
-        if got.get("key") == key:
-            return got
+    if (got := pl.cached_entry(cache, {"key": key})) is not None:
+        return got
     t0 = time.perf_counter()
     # The procedure of experiments.linemod_position, step for step (same split, same
-    # ellipsoid), so that its trained networks apply.
+    # ellipsoid), so that its trained networks apply (--networks: its runs/<object>[-seed<s>]).
     try:
-        obj = split_object(root, split, obj_id, args.seed)
+        o = pl.position_object(root, split, obj_id, args.seed, args.noise_deg)
     except ValueError as e:
         raise SystemExit(str(e)) from None
-    ellipsoid = obj.ellipsoid
-    train_v, labels_tr = labelled(ellipsoid, obj.train)
-    test_v, labels_te = labelled(ellipsoid, obj.test)
-    nets = [_network(name, args, out, train_v, labels_tr, k) for k in range(args.seeds)]
+    configs = pl.seed_configs(args.preset, args.seed, args.seeds, epochs=args.epochs,
+                              batch_size=args.batch_size)  # fmt: skip
+    try:  # a sixth of the training images validates (best checkpoint), as linemod_position does
+        nets = pl.train_seeds(o.train, o.train_labels, configs, out / "runs", name,
+                              seed=args.seed, reuse=args.networks)  # fmt: skip
+    except ValueError as e:
+        raise SystemExit(f"object {name}: {e}") from None
     t_net = time.perf_counter() - t0
-    images = [read_rgb(v.image_path) for v in test_v]
+    images = [read_rgb(v.image_path) for v in o.test]
     h, w = images[0].shape[:2]
-    boxes = np.stack([v.box for v in test_v])
-    rng = np.random.default_rng([args.seed, obj_id, 7])
-    unit = rng.uniform(-1.0, 1.0, boxes.shape)
-    R_noisy = noisy_orientations(test_v, [args.seed, obj_id], args.noise_deg)
-    pts, diameter = model_sample(root, obj_id)
-
-    def frames(r):  # per metric: per-frame values (N,) and the statistic over frames
-        f = position_frames(r, diameter)
-        return {**{k: f[k] for k in METRICS}, "p1e_solved": (r.valid.astype(np.float64), "mean")}
-
+    boxes = o.boxes
+    unit = np.random.default_rng([args.seed, obj_id, 7]).uniform(-1.0, 1.0, boxes.shape)
+    metrics = (*METRICS, "p1e_solved")  # the statistic over frames of each: position_intervals
     levels = []
     for half in args.noise:
-        noisy = perturb_boxes(boxes, unit, half, w, h)
-        ells = {
-            "predicted": [predict_boxes(net, images, noisy) for net, _ in nets],
-            "inscribed": [ellipse_from_box(noisy)],
-        }  # the baseline needs no seeds
+        noisy = pl.perturb_boxes(boxes, unit, half, w, h)
+        ells = {"predicted": [pl.predict_boxes(n.network, images, noisy) for n in nets],
+                "inscribed": [ellipse_from_box(noisy)]}  # the baseline needs no seeds  # fmt: skip
+        # One bootstrap seed per object: both methods get the same frames (paired).
+        got = {m: o.intervals(runs, metrics) for m, runs in ells.items()}
+        # Strict JSON: a median that is infinite (P1E failed on over half the frames) is null.
         row = {"half_range_px": half, "mean_box_shift_px": float(np.abs(noisy - boxes).mean())}
-        got = {}
-        for method, per_seed in ells.items():
-            runs = [frames(evaluate_positions(e, ellipsoid, test_v, R_noisy, pts, labels_te))
-                    for e in per_seed]  # fmt: skip
-            for k, (_, stat) in runs[0].items():
-                table = np.stack([r[k][0] for r in runs])  # (seeds, frames)
-                # One bootstrap seed per object: both methods get the same frames (paired).
-                got[method, k] = with_interval(table, stat, seed=obj_id)
-            # Strict JSON: a median that is infinite (P1E failed on over half the frames) is null.
-            row[method] = {k: strict(got[method, k][0]) for k in runs[0]}
-        row["difference"] = {
-            k: strict(paired_difference(got["predicted", k], got["inscribed", k]))
-            for k in row["inscribed"]
-        }
+        row.update({m: pl.interval_table(g) for m, g in got.items()})
+        row["difference"] = pl.difference_table(got["predicted"], got["inscribed"])
         levels.append(row)
-    entry = {
-        "key": key,
-        "obj_id": obj_id,
-        "name": name,
-        "test_images": len(test_v),
-        "diameter_m": diameter,
-        "test_images_files": [v.image_path.name for v in test_v],
-        "ellipsoid": {
-            "center": np.asarray(ellipsoid.center).tolist(),
-            "axes": np.asarray(ellipsoid.axes).tolist(),
-            "rotation": np.asarray(ellipsoid.rotation).tolist(),
-        },
-        "networks": [path for _, path in nets],
-        "network_seconds": t_net,
-        "levels": levels,
-        "seconds": time.perf_counter() - t0,
-    }
+    entry = {"key": key, "obj_id": obj_id, "name": name, "test_images": len(o.test),
+             "diameter_m": o.diameter, "test_images_files": [v.image_path.name for v in o.test],
+             "ellipsoid": pl.ellipsoid_json(o.ellipsoid),
+             "networks": [str(n.checkpoint) for n in nets], "network_seconds": t_net,
+             "levels": levels, "seconds": time.perf_counter() - t0}  # fmt: skip
     write_json_atomic(cache, entry)
     return entry
 
@@ -238,13 +167,12 @@ def noise_plot(per_obj: dict, path: Path, title: str) -> None:
             ok = [100 * lv[m]["p1e_solved"]["mean"] for lv in e["levels"]]
             label = f"{name}, {m}" + (" (median ∞ at some h)" if None in med else "")
             kw = dict(ls=styles[m], marker="o", ms=3, color=f"C{k}", label=label)
-            axs[0].plot(x, pe, **kw)
-            axs[1].plot(x, ad, **kw)
-            axs[2].plot(x, ok, **kw)
-    axs[0].set_ylabel("median position error (cm)")
-    axs[1].set_ylabel("ADD-10 % (% of test images)")
-    axs[2].set_ylabel("P1E solved (% of test images)")
-    for ax in axs:
+            for ax, y in zip(axs, (pe, ad, ok), strict=True):
+                ax.plot(x, y, **kw)
+    ylabels = ("median position error (cm)", "ADD-10 % (% of test images)",
+               "P1E solved (% of test images)")  # fmt: skip
+    for ax, y in zip(axs, ylabels, strict=True):
+        ax.set_ylabel(y)
         ax.set_xlabel("box corner shift half-range (px)")
         ax.grid(alpha=0.3)
     axs[1].set_ylim(0, 100)
@@ -273,25 +201,16 @@ def main(argv=None) -> dict:
         )  # fmt: skip
     except ValueError as e:
         raise SystemExit(f"--objects: {e}") from None
-    per_obj = {}
-    for obj_id, name in tqdm(objects, desc="objects", unit="obj"):
-        per_obj[name] = run_object(root, args.split, obj_id, name, args, out)
-    noise_plot(
-        per_obj,
-        out / "noise.png",
-        f"P1E, ±{args.noise_deg:g}° orientation noise, box corners shifted by U(−h, h)",
-    )
+    per_obj = {name: run_object(root, args.split, obj_id, name, args, out)
+               for obj_id, name in tqdm(objects, desc="objects", unit="obj")}  # fmt: skip
+    title = f"P1E, ±{args.noise_deg:g}° orientation noise, box corners shifted by U(−h, h)"
+    noise_plot(per_obj, out / "noise.png", title)
     seconds = time.perf_counter() - t0
-    results = {
-        "objects": per_obj,
-        "noise_half_ranges_px": list(args.noise),
-        "seconds": seconds,
-        "preset": args.preset,
-        "seeds": args.seeds,
-        "synthetic": synthetic,
-    }
+    results = {"objects": per_obj, "noise_half_ranges_px": list(args.noise), "seconds": seconds,
+               "preset": args.preset, "seeds": args.seeds, "synthetic": synthetic}  # fmt: skip
     write_json_atomic(out / "results.json", results)
-    from jaxell.metrics import interval_scope, verdict
+    from jaxell.metrics import interval_scope
+    from jaxell.pipeline import interval_cell, verdict_line
 
     lines = [
         "# Robustness to detection noise (camera position from one object)",
@@ -307,18 +226,14 @@ def main(argv=None) -> dict:
         "| insc. P1E solved |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
-    num = lambda v: "∞" if v is None else f"{v:.3f}"
-    cell = lambda d: f"{num(d['mean'])} [{num(d['lo'])}, {num(d['hi'])}]"
     words = []
     for name, e in per_obj.items():
         for lv in e["levels"]:
-            pr, ins = lv["predicted"], lv["inscribed"]
-            cells = [cell(x[k]) for k in (*METRICS, "p1e_solved") for x in (pr, ins)]
-            lines.append(f"| {name} | {lv['half_range_px']:g} | " + " | ".join(cells) + " |")
-            d = lv["difference"]
-            words.append(f"- **{name}, h = {lv['half_range_px']:g} px**: " + "; ".join(
-                verdict(label, d[k], "predicted", "inscribed", higher)
-                for k, label, higher in _COMPARED) + ".")  # fmt: skip
+            pr, ins, h = lv["predicted"], lv["inscribed"], lv["half_range_px"]
+            cells = [interval_cell(x[k]) for k in (*METRICS, "p1e_solved") for x in (pr, ins)]
+            lines.append(f"| {name} | {h:g} | " + " | ".join(cells) + " |")
+            words.append(verdict_line(f"{name}, h = {h:g} px", lv["difference"], _COMPARED,
+                                      "predicted", "inscribed"))  # fmt: skip
     lines += [
         "",
         "A frame where P1E finds no position counts as an infinite error; ∞: it failed on more "
