@@ -36,7 +36,6 @@ resumable (finished strategies and training runs are reused).
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
@@ -114,25 +113,22 @@ def _stats(ious: list[list[float]], seed: int) -> tuple[dict, dict]:
 def run_strategy(masking, train_v, labels_tr, tests, args, out) -> dict:
     """Train with one masking strategy (``args.seeds`` networks) and test on every background;
     cached (per-image IoUs of every seed, the first seed's ellipses)."""
-    from jaxell.nn.train import training_config
-    from jaxell.pipeline import predict_views, train_object
+    from jaxell import pipeline as pl
 
-    seeds = [args.seed + k for k in range(args.seeds)]
+    seeds = pl.training_seeds(args.seed, args.seeds)
     cache = out / "strategies" / f"{masking}.json"
-    if cache.is_file():
-        entry = json.loads(cache.read_text())
-        if entry.get("version") == CACHE_VERSION and entry.get("seeds") == seeds:
-            return entry
+    if (entry := pl.cached_entry(cache, {"version": CACHE_VERSION, "seeds": seeds})) is not None:
+        return entry
     t0 = time.perf_counter()
-    entry = {"version": CACHE_VERSION, "seeds": seeds, "masking": masking, "best_val_iou": [],
+    configs = pl.seed_configs(args.preset, args.seed, args.seeds, epochs=args.epochs,
+                              masking=masking)  # fmt: skip
+    nets = pl.train_seeds(train_v, labels_tr, configs, out / "runs", masking, seed=args.seed)
+    entry = {"version": CACHE_VERSION, "seeds": seeds, "masking": masking,
+             "best_val_iou": [n.best_iou for n in nets],
              "backgrounds": {bg: {"iou": []} for bg in tests}}  # fmt: skip
-    for k, seed in enumerate(seeds):
-        cfg = training_config(args.preset, epochs=args.epochs, seed=seed, masking=masking)
-        run = out / "runs" / (masking if k == 0 else f"{masking}-seed{seed}")
-        net, result, *_ = train_object(train_v, labels_tr, cfg, run, seed=args.seed)
-        entry["best_val_iou"].append(float(result.best_iou))
+    for k, net in enumerate(nets):
         for bg, (frames, labels) in tests.items():
-            pred = predict_views(frames, net)
+            pred = pl.predict_views(frames, net.network)
             entry["backgrounds"][bg]["iou"].append(_ious(pred, labels))
             if k == 0:  # for the figures
                 entry["backgrounds"][bg]["predicted"] = {
@@ -232,8 +228,8 @@ def main(argv=None) -> dict:
 
 def _report(r, args) -> str:
     from jaxell.metrics import interval_scope, verdict
+    from jaxell.pipeline import interval_cell as cell
 
-    cell = lambda v: f"{v['mean']:.3f} [{v['lo']:.3f}, {v['hi']:.3f}]"
     lines = [
         "# Background masking during training, on seen and unseen backgrounds",
         "",

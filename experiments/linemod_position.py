@@ -95,10 +95,8 @@ def _config(args, seed: int):
 
     over = {k: v for k, v in (("form", args.form), ("lr_decay", args.lr_decay)) if v is not None}
     model = {"conv_norm": args.conv_norm} if args.conv_norm else None
-    return training_config(
-        args.preset, epochs=args.epochs, batch_size=args.batch_size, seed=seed, model=model,
-        **over,
-    )  # fmt: skip
+    return training_config(args.preset, epochs=args.epochs, batch_size=args.batch_size, seed=seed,
+                           model=model, **over)  # fmt: skip
 
 
 def _settings(args) -> dict:
@@ -165,11 +163,9 @@ def main(argv=None) -> dict:
     args = p.parse_args(argv)
     for flag, v, lo in (("--images", args.images, 10), ("--epochs", args.epochs, 1),
                         ("--batch-size", args.batch_size, 1), ("--seeds", args.seeds, 1),
-                        ("--tta", args.tta, 1)):  # fmt: skip
+                        ("--tta", args.tta, 1), ("--noise-deg", args.noise_deg, 0)):  # fmt: skip
         if v is not None and v < lo:
             p.error(f"{flag} must be >= {lo}, got {v}")
-    if args.noise_deg < 0:
-        p.error(f"--noise-deg must be >= 0, got {args.noise_deg}")
     try:
         _config(args, args.seed)
     except ValueError as e:
@@ -182,8 +178,7 @@ def main(argv=None) -> dict:
         dist.from_arguments(args)  # before any JAX computation
     except ValueError as e:
         p.error(str(e))
-    t0 = time.perf_counter()
-    out = args.out
+    t0, out = time.perf_counter(), args.out
     if dist.is_writer():
         out.mkdir(parents=True, exist_ok=True)
     try:  # the synthetic dataset is rendered (or completed) by process 0 alone
@@ -223,37 +218,27 @@ def main(argv=None) -> dict:
     strictly = [n for n, d in beats.items() if d["lo"] > 0]
     ahead = [n for n, d in beats.items() if d["mean"] > 0]
     views = next(iter(views.values()))
-    tables = {m: pl.markdown_intervals({n: v[m] for n, v in metrics.items()}, "object")
-              for m in METHODS}  # fmt: skip
+    tables = [(_NAMES[m][1], pl.markdown_intervals({n: v[m] for n, v in metrics.items()},
+                                                  "object")) for m in METHODS]  # fmt: skip
+    tables.append(("Mean over objects", pl.markdown_intervals(mean, "method")))
     words = [pl.verdict_line(n, d, _COMPARED, "predicted", "inscribed")
              for n, d in table["difference"].items()]  # fmt: skip
     report = [
-        "# Camera position from one object (LINEMOD, the paper's Tables 2–4)",
-        "",
+        "# Camera position from one object (LINEMOD, the paper's Tables 2–4)", "",
         f"Data: {'synthetic LINEMOD-like (jaxell.data.synth)' if synthetic else root}; "
         f"~{views['train']} training / {views['test']} test views per object; "
         f"preset `{args.preset}`, {args.seeds} seed(s), {args.tta} test-time view(s); "
         f"orientation noise U(−{args.noise_deg:g}°, {args.noise_deg:g}°) per Euler angle; "
         f"{seconds / 60:.1f} min. Every cell: value [95 % bootstrap interval over "
-        f"{interval_scope(args.seeds)}].",
-        "",
-        *(x for m in METHODS for x in (f"## {_NAMES[m][1]}", "", tables[m], "")),
-        "## Mean over objects",
-        "",
-        pl.markdown_intervals(mean, "method"),
-        "",
-        "## Predicted − inscribed (paired intervals; a tie when the interval holds 0)",
-        "",
-        *words,
-        "",
+        f"{interval_scope(args.seeds)}].", "",
+        *(x for title, t in tables for x in (f"## {title}", "", t, "")),
+        "## Predicted − inscribed (paired intervals; a tie when the interval holds 0)", "",
+        *words, "",
         f"Predicted ahead of inscribed in ADD-10 % on {len(ahead)} of {len(beats)} objects, "
-        f"beyond noise on {len(strictly)} ({', '.join(strictly) or 'none'}).",
-        "",
-        "![cumulative position error](position_error.png)",
-        "",
-        *(f"![{n}](crops_{n}.png)" for n in per_obj),
-        "",
-    ]
+        f"beyond noise on {len(strictly)} ({', '.join(strictly) or 'none'}).", "",
+        "![cumulative position error](position_error.png)", "",
+        *(f"![{n}](crops_{n}.png)" for n in per_obj), "",
+    ]  # fmt: skip
     write_text_atomic(out / "report.md", "\n".join(report))
     print("\n".join(report[6 : -3 - len(per_obj)]))
     print(f"wrote {out}/results.json, report.md and figures in {seconds / 60:.1f} min")

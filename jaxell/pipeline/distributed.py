@@ -235,7 +235,7 @@ def map_resumable(
     finished = gather(mine, len(todo))
     if process_count() > 1 and is_writer():
         values.update({i: save(r) for i, r in zip(todo, finished, strict=True)})
-    barrier("jaxell.map_resumable")
+    barrier("jaxell.pipeline.distributed.map_resumable")
     return [values[i] for i in range(len(items))] if is_writer() else None
 
 

@@ -1,22 +1,24 @@
 """Camera positions from one object over training seeds: what the position experiments share.
 
 ``experiments.linemod_position`` (the paper's Tables 2–4), ``ellipsoid_influence`` and
-``detection_noise`` run the same procedure: one object prepared as ``split_object`` does, its
-test views' noisy orientations and model points (``position_object``, a ``PositionObject``;
-``with_ellipsoid`` relabels it with another ellipsoid); one regressor per training seed
-(``training_seeds``; ``train_seeds`` names the runs ``<name>``, ``<name>-seed<s>`` by
-``seed_runs``, and reuses a folder of such runs); per method (predicted, inscribed, …) the
-per-frame errors of P1E, one run per seed (``PositionObject.frames``), cached as JSON
-(``cached_entry``).
+``detection_noise`` run one procedure. The object: ``position_object`` prepares it as
+``split_object`` does, with its labels, its test views' noisy orientations and model points
+(a ``PositionObject``; ``with_ellipsoid`` relabels it with another ellipsoid, e.g. one of
+``deformed``'s ``ELLIPSOID_VARIANTS``). The networks: one per training seed
+(``training_seeds``, ``seed_configs``), trained by ``train_seeds`` into runs named by
+``seed_runs`` (``<name>``, ``<name>-seed<s>``; a folder of such runs is reused), each a
+``SeedNetwork``. The positions: ``seed_positions`` predicts each test ellipse with every
+network and gives the per-frame errors of P1E per method (predicted, one run per seed; the
+``BASELINES``, one run), as JSON cached between runs (``cached_entry``, ``ellipsoid_json``).
 
-Their intervals: ``position_intervals`` gives each metric of a ``PositionResult`` of ``S``
-seeds × ``N`` frames as ``with_interval`` does, ``(interval, replicates)``, the bootstrap seeded
-by the object (so the methods of an object are paired); ``method_intervals`` does so for the
-stored runs of every method; ``interval_table`` and ``difference_table`` give them, and the
-paired differences, as strict JSON. Over several objects (``summarise_objects``):
-``averaged``, the mean of objects' intervals (their replicates averaged), and
-``replicate_difference``, a difference that keeps its replicates so that it averages too.
-For the reports: ``interval_cell`` (a table cell), ``verdict_line`` (differences in words),
+The intervals: ``position_intervals`` gives each metric of a ``PositionResult`` of ``S`` seeds ×
+``N`` frames (``joined_results``) as ``jaxell.metrics.with_interval`` does, ``(interval,
+replicates)``, the bootstrap seeded by the object so that its methods are paired
+(``PositionObject.intervals``; ``method_intervals`` for the stored runs of every method);
+``interval_table`` and ``difference_table`` give them and the paired differences as strict
+JSON. Over objects (``summarise_objects``): ``averaged`` (the objects' replicates averaged) and
+``replicate_difference`` (a difference that keeps its replicates). The reports:
+``interval_cell``, ``markdown_intervals``, ``verdict_line`` (a difference in words) and
 ``position_error_figure`` (cumulative error curves).
 """
 
