@@ -120,7 +120,9 @@ class TrainConfig:
             raise ValueError(f"lr must be a positive number, got {self.lr!r}")
 
     def to_json(self) -> dict:
-        return dataclasses.asdict(self)
+        """The fields as JSON holds them (tuples as lists), so that a configuration read back
+        from a run's file compares equal to the one it was written from."""
+        return json.loads(json.dumps(dataclasses.asdict(self)))
 
     @staticmethod
     def from_json(d: dict) -> TrainConfig:

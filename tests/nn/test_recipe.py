@@ -40,3 +40,17 @@ def test_validation_split_is_a_seeded_sixth(n):
 def test_validation_split_rejects_too_few():
     with pytest.raises(ValueError, match="n must be"):
         validation_split(1, 0)
+
+
+def test_config_json_round_trip_compares_equal():
+    """A run's saved configuration, read back, equals the live one's ``to_json`` (the record
+    check of ``pipeline.train_networks`` compares them: with tuples on one side and lists on
+    the other no finished network was ever reused), and ``from_json`` restores the config."""
+    import json
+
+    from jaxell.nn.train import TRAIN_PRESETS, TrainConfig
+
+    for cfg in TRAIN_PRESETS.values():
+        saved = json.loads(json.dumps(cfg.to_json()))
+        assert saved == cfg.to_json()
+        assert TrainConfig.from_json(saved) == cfg
