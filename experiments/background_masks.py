@@ -26,9 +26,9 @@ ellipsoid and the fraction with IoU > 0.8, with the inscribed ellipse as a basel
 differences ``<strategy>-none`` (does masking help?) and ``<strategy>-inscribed``; the report
 says in words which are within noise. Default
 run, measured: ``cat``, 160 training-scene images (the data of ``linemod_position``), 80
-unseen-background images, three ``cpu`` trainings of 150 epochs: 4.8 min on the 2-core CPU
-shared with other jobs, with the training scene already rendered (it takes ~40 s more
-otherwise; docs/results/background_masks.md).
+unseen-background images, three ``cpu`` trainings of 180 epochs: 10.0 min on the 2-core CPU
+shared with other jobs (load 5–8), with the training scene already rendered
+(docs/results/background_masks.md).
 Writes ``results.json``, ``report.md`` and ``crops_<background>.png`` into ``--out``;
 resumable (finished strategies and training runs are reused).
 """

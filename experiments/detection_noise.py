@@ -26,12 +26,12 @@ Networks: ``--networks DIR`` reuses ``DIR/<object>/best`` where present (and
 ``DIR/<object>-seed<k>/best`` for the further seeds: e.g. the runs of
 ``experiments.linemod_position``; they are only valid with the data they were trained on, so
 pass that data with ``--data``); otherwise each object's network is trained into
-``--out/runs/<object>`` (``<object>-seed<k>``) with ``--preset`` (``cpu``: 150 epochs, ~1 min
+``--out/runs/<object>`` (``<object>-seed<k>``) with ``--preset`` (``cpu``: 180 epochs, ~2 min
 per object here).
-Default: objects driller and cat, 160 synthetic images each (measured: ≤ 10 min on the
-2-core CPU from a fresh clone, rendering and training included). Writes ``results.json``,
-``report.md`` and ``noise.png`` to ``--out``; resumable (finished objects are cached in
-``--out/objects``).
+Default: objects driller and cat, 160 synthetic images each (measured: 5.1 min on the
+2-core CPU shared with other jobs, the data already rendered; docs/results/detection_noise.md).
+Writes ``results.json``, ``report.md`` and ``noise.png`` to ``--out``; resumable (finished
+objects are cached in ``--out/objects``).
 """
 
 from __future__ import annotations

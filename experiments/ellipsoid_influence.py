@@ -25,8 +25,8 @@ seeds × test frames (``jaxell.metrics``; None where a median is infinite); ``di
 holds each deformed ellipsoid's predicted metrics minus the reconstructed one's, paired on the
 same frames, and the report says in words which differences are within noise (the claim is
 that all are). Default run, measured: the synthetic ``cat``
-(160 images, the data of ``linemod_position``), three ``cpu`` trainings of 150 epochs: 5.8 min
-on the 2-core CPU shared with other jobs, rendering included
+(160 images, the data of ``linemod_position``), three ``cpu`` trainings of 180 epochs: 9.7 min
+on the 2-core CPU shared with other jobs (load 5–8), the data already rendered
 (docs/results/ellipsoid_influence.md). Writes ``results.json``, ``report.md``,
 ``position_error.png`` and ``crops.png`` into ``--out``; resumable (finished variants and
 training runs are reused).
