@@ -19,7 +19,6 @@ mean over objects, and the paired differences the experiment compares (the same 
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
@@ -118,11 +117,16 @@ def object_data(root: Path, split: str, obj_id: int, name: str, seed: int):
         raise SystemExit(str(e)) from None
 
 
-def run_unit(obj, cfg, run_dir: Path, cache: Path, progress: bool = True) -> dict:
+def run_unit(obj, cfg, run_dir: Path, cache: Path, progress: bool = True, key=None) -> dict:
     """Train ``cfg`` on ``obj`` (resumable in ``run_dir``), score the best checkpoint on the
-    test crops; cached in ``cache``. Returns the entry (test IoUs, curves, timings)."""
-    if cache.is_file():
-        return json.loads(cache.read_text())
+    test crops; cached in ``cache`` with ``cfg`` and ``key`` (the data it depends on) and
+    reused only for the same. Returns the entry (test IoUs, curves, timings)."""
+    from jaxell.pipeline import cached_entry
+
+    expected = {"config": cfg.to_json(), "key": key}
+    if (entry := cached_entry(cache, expected)) is not None:
+        return entry
+    obj = obj() if callable(obj) else obj
     from jaxell.nn.model import decode
     from jaxell.nn.train import train
     from jaxell.pipeline import crop_ious
@@ -135,6 +139,7 @@ def run_unit(obj, cfg, run_dir: Path, cache: Path, progress: bool = True) -> dic
     iou = crop_ious(predict, obj.test, cfg.model.input_size)
     steps = len(obj.fit) // cfg.batch_size
     entry = {
+        **expected,
         "object": obj.name,
         "mean_iou": float(iou.mean()),
         "frac_iou_gt_0.8": float((iou > 0.8).mean()),
@@ -163,13 +168,16 @@ def run_seeds(data, over: dict, tag: str, out: Path, args) -> list[dict]:
     training seed: ``out/units/<tag>.json`` for the first seed (``<tag>-seed<k>.json`` for the
     others, runs alike). ``data``: a callable giving the object's data, called only when a
     unit must be trained."""
+    from jaxell.pipeline import settings_key
+
     units = []
     for k, seed in enumerate(training_seeds(args)):
         name = tag if k == 0 else f"{tag}-seed{seed}"
         cache = out / "units" / f"{name}.json"
-        obj = None if cache.is_file() else data()
         cfg = train_config(args, seed, **over)
-        units.append(run_unit(obj, cfg, out / "runs" / name, cache, not args.no_progress))
+        key = {"data": settings_key(args, ignore=("objects", "forms", "pairs", "seeds")),
+               "tag": tag}  # fmt: skip
+        units.append(run_unit(data, cfg, out / "runs" / name, cache, not args.no_progress, key))
     return units
 
 

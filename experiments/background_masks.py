@@ -117,13 +117,15 @@ def run_strategy(masking, train_v, labels_tr, tests, args, out) -> dict:
 
     seeds = pl.training_seeds(args.seed, args.seeds)
     cache = out / "strategies" / f"{masking}.json"
-    if (entry := pl.cached_entry(cache, {"version": CACHE_VERSION, "seeds": seeds})) is not None:
+    key = {"version": CACHE_VERSION, "seeds": seeds,
+           "args": pl.settings_key(args, ignore=("strategies",))}  # fmt: skip
+    if (entry := pl.cached_entry(cache, key)) is not None:
         return entry
     t0 = time.perf_counter()
     configs = pl.seed_configs(args.preset, args.seed, args.seeds, epochs=args.epochs,
                               masking=masking)  # fmt: skip
     nets = pl.train_seeds(train_v, labels_tr, configs, out / "runs", masking, seed=args.seed)
-    entry = {"version": CACHE_VERSION, "seeds": seeds, "masking": masking,
+    entry = {**key, "masking": masking,
              "best_val_iou": [n.best_iou for n in nets],
              "backgrounds": {bg: {"iou": []} for bg in tests}}  # fmt: skip
     for k, net in enumerate(nets):

@@ -106,8 +106,7 @@ def run_object(root: Path, split: str, obj_id: int, name: str, args, out: Path) 
 
     cache = out / "objects" / f"{name}.json"
     # v3: every metric an interval, per-seed networks, the paired difference.
-    key = {"noise": list(args.noise), "networks": str(args.networks), "seed": args.seed,
-           "seeds": args.seeds, "v": 3}  # fmt: skip
+    key = {"v": 3, "args": pl.settings_key(args, ignore=("objects",))}  # every setting
     if (got := pl.cached_entry(cache, {"key": key})) is not None:
         return got
     t0 = time.perf_counter()

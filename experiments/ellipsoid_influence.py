@@ -95,7 +95,8 @@ def run_variant(variant, base, q, args, out) -> dict:
 
     slug, seeds = variant.replace("+", "_"), pl.training_seeds(args.seed, args.seeds)
     cache = out / "variants" / f"{slug}.json"
-    if (entry := pl.cached_entry(cache, {"version": CACHE_VERSION, "seeds": seeds})) is not None:
+    key = {"version": CACHE_VERSION, "seeds": seeds, "args": pl.settings_key(args)}
+    if (entry := pl.cached_entry(cache, key)) is not None:
         return entry
     t0 = time.perf_counter()
     try:
@@ -105,7 +106,7 @@ def run_variant(variant, base, q, args, out) -> dict:
     configs = pl.seed_configs(args.preset, args.seed, args.seeds, epochs=args.epochs)
     got = pl.seed_positions(o, configs, out / "runs", slug)  # inscribed: one run, no seed
     pred = got.predicted[0]  # the first seed's ellipses are kept
-    entry = {"version": CACHE_VERSION, "seeds": seeds, "variant": variant,
+    entry = {**key, "variant": variant,
              "ellipsoid": pl.ellipsoid_json(q), "best_val_iou": [n.best_iou for n in got.networks],
              "frames": got.frames, "predicted": {k: np.asarray(getattr(pred, k)).tolist()
                                                  for k in ("center", "axes", "angle")},

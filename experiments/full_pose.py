@@ -136,7 +136,7 @@ def main(argv=None) -> dict:
     from jaxell.nn.train import training_config
     from jaxell.pipeline import distributed as dist
     from jaxell.pipeline import evaluation as ev
-    from jaxell.pipeline import train_networks
+    from jaxell.pipeline import settings_key, train_networks
     from jaxell.pose import LocalizeConfig
     from jaxell.viz import frame_error_plot
 
@@ -161,7 +161,7 @@ def main(argv=None) -> dict:
             ts = ev.room_test_set(args.room, args.images, args.objects, args.recon_views,
                                   args.min_visib, args.seed)  # fmt: skip
     except ValueError as e:
-        p.error(str(e))
+        p.error(f"--objects / --images: {e}" if args.data is None else f"--data: {e}")
     ts = ts if args.max_test is None else ts.every(args.max_test)
     if args.detections is not None:
         dets = ev.read_test_detections(ts, args.detections, args.bbox_format)
@@ -189,8 +189,9 @@ def main(argv=None) -> dict:
             raise SystemExit(f"{e} (or drop the object with --objects)") from None
         nets[seed], records[seed] = got
     t_train = time.perf_counter() - t_train
+    # Everything the rows depend on: the detections and every setting (the networks' too).
     key = {"detections": detections_json(named), "budget": args.budget, "refine": args.refine,
-           "tta": args.tta}  # fmt: skip
+           "tta": args.tta, "args": settings_key(args)}  # fmt: skip
     config = LocalizeConfig(budget=args.budget, seed=args.seed, refine=args.refine)
     runs, timings = ev.localize_runs(ts, dets, nets, config, args.tta, out, key)
     if not dist.is_writer():

@@ -101,11 +101,12 @@ def _config(args, seed: int):
 
 def _settings(args) -> dict:
     """What a cached object entry holds for (a changed setting recomputes the object)."""
-    from jaxell.pipeline import training_seeds
+    from jaxell.pipeline import settings_key, training_seeds
 
     seeds = training_seeds(args.seed, args.seeds)
     return {"seeds": seeds, "tta": args.tta, "noise_deg": args.noise_deg,
-            "config": _config(args, seeds[0]).to_json()}  # fmt: skip
+            "config": _config(args, seeds[0]).to_json(),
+            "args": settings_key(args, ignore=("objects",))}  # fmt: skip
 
 
 def run_object(root: Path, split: str, obj_id: int, name: str, args, out: Path):

@@ -54,6 +54,8 @@ _EXPORTS = {
     "seed_configs": "positions",
     "seed_runs": "positions",
     "cached_entry": "positions",
+    "settings_key": "positions",
+    "NOT_SETTINGS": "positions",
     "PositionObject": "positions",
     "position_object": "positions",
     "with_ellipsoid": "positions",

@@ -112,7 +112,8 @@ def room_test_set(
     """The synthetic room at ``root`` (its first ``images`` views, ``trajectory_split``): one
     ellipsoid per instance (``objects``, default all) from ``recon_views`` training views'
     boxes (``scene_from_views``), training views ≥ 50 % visible, test views' objects ≥
-    ``min_visib`` visible. Raises ValueError naming unknown or unmodellable instances."""
+    ``min_visib`` visible. Raises ValueError naming unknown or unmodellable instances (of
+    ``objects``)."""
     from jaxell.data import BopDataset, frame_views
     from jaxell.data.synth.objects import by_id
     from jaxell.pipeline.scenes import scene_from_views
@@ -127,7 +128,7 @@ def room_test_set(
     if objects is not None:
         unknown = set(objects) - set(ids)
         if unknown:
-            raise ValueError(f"objects: unknown instance ids {sorted(unknown)}; known: {ids}")
+            raise ValueError(f"unknown instance ids {sorted(unknown)}; known: {ids}")
         ids = [i for i in ids if i in set(objects)]
     train = {i: [] for i in ids}
     for f, r in zip(frames, roles, strict=True):
@@ -138,7 +139,7 @@ def room_test_set(
     scene, _, skipped = scene_from_views(train, recon_views, labels, np.array([0.0, 0, 1]))
     if skipped:
         raise ValueError(
-            f"objects {skipped}: visible in too few training views for {recon_views} "
+            f"instances {skipped} are visible in too few training views for {recon_views} "
             "annotations (use more images or leave them out)"
         )
     role_of = np.array(roles)

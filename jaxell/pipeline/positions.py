@@ -61,6 +61,8 @@ __all__ = [
     "seed_configs",
     "seed_runs",
     "cached_entry",
+    "settings_key",
+    "NOT_SETTINGS",
     "PositionObject",
     "position_object",
     "with_ellipsoid",
@@ -106,6 +108,21 @@ def seed_runs(name: str, seeds: Sequence[int]) -> list[str]:
     """The run folders of one network per training seed: ``name`` for the first seed,
     ``name-seed<s>`` for the others (the names other experiments reuse)."""
     return [name if k == 0 else f"{name}-seed{s}" for k, s in enumerate(seeds)]
+
+
+#: Arguments that do not change what a cached result holds (where it is written, progress
+#: bars, the processes of a multi-process run).
+NOT_SETTINGS = frozenset({"out", "no_progress", "coordinator", "num_processes", "process_id"})
+
+
+def settings_key(args, ignore: Sequence[str] = ()) -> dict:
+    """An experiment's parsed arguments (an ``argparse.Namespace``) as a cache key: every one
+    but ``NOT_SETTINGS`` and ``ignore``, paths made absolute, as JSON holds them. A cached
+    result stored with it is reused only by a run with the same data and settings."""
+    skip = NOT_SETTINGS | set(ignore)
+    d = {k: str(Path(v).absolute()) if isinstance(v, Path) else v
+         for k, v in sorted(vars(args).items()) if k not in skip}  # fmt: skip
+    return json.loads(json.dumps(d))
 
 
 def cached_entry(path, expected: Mapping) -> dict | None:

@@ -95,3 +95,12 @@ def test_bad_arguments_name_the_flag(capsys):
     with pytest.raises(SystemExit):
         full_pose.main(["--data", "somewhere"])
     assert "--scene-model" in capsys.readouterr().err
+
+
+def test_unknown_objects_name_the_flag_and_ids(run, capsys):
+    tmp, _ = run
+    with pytest.raises(SystemExit):
+        full_pose.main(["--room", str(tmp / "room"), "--images", "16", "--scale", "0.5",
+                        "--objects", "0", "99", "--out", str(tmp / "bad")])  # fmt: skip
+    err = capsys.readouterr().err
+    assert "--objects" in err and "unknown instance ids [99]" in err

@@ -101,4 +101,4 @@ def test_describe_says_the_schedule_the_run_uses():
     assert ("with batch-norm" in text) == (PRESETS["cpu"].conv_norm == "batch")
     halved = TrainConfig(model=PRESETS["paper"], epochs=100, lr_halve_at=(60, 90))
     assert "halved after epochs 60, 90" in reg.describe(halved)
-    assert "batch-norm" not in reg.describe(halved) or PRESETS["paper"].conv_norm == "batch"
+    assert ("with batch-norm" in reg.describe(halved)) == (PRESETS["paper"].conv_norm == "batch")

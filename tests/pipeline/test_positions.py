@@ -281,3 +281,28 @@ def test_train_seeds_names_the_runs_and_reuses_a_folder(tmp_path, monkeypatch):
     trained.clear()
     train_seeds([], None, configs, tmp_path / "runs", "cat", seed=9)
     assert [t[1].name for t in trained] == ["cat", "cat-seed5"]
+
+
+def test_settings_key_keeps_what_results_depend_on(tmp_path):
+    """Every argument but where the output goes, progress bars and the processes of a run;
+    paths absolute (a relative and an absolute spelling of one folder are one key); an entry
+    cached under one dataset is not reused for another (``cached_entry``)."""
+    import argparse
+    import os
+
+    from jaxell.pipeline import NOT_SETTINGS, cached_entry, settings_key
+
+    args = argparse.Namespace(data=Path("d"), images=40, split="test", out=Path("o"),
+                              no_progress=True, coordinator=None, num_processes=None,
+                              process_id=None, objects=["cat"])  # fmt: skip
+    key = settings_key(args, ignore=("objects",))
+    assert set(key) == {"data", "images", "split"} and not set(key) & NOT_SETTINGS
+    assert key["data"] == os.path.join(os.getcwd(), "d")
+    same = argparse.Namespace(**{**vars(args), "data": Path.cwd() / "d", "out": Path("x")})
+    assert settings_key(same, ignore=("objects",)) == key
+    path = tmp_path / "e.json"
+    path.write_text(json.dumps({"args": key, "x": 1}))
+    assert cached_entry(path, {"args": key}) == {"args": key, "x": 1}
+    for change in ({"images": 400}, {"data": Path("elsewhere")}, {"split": "val"}):
+        other = argparse.Namespace(**{**vars(args), **change})
+        assert cached_entry(path, {"args": settings_key(other, ignore=("objects",))}) is None
