@@ -224,15 +224,15 @@ def summarise(units: dict, obj_ids: dict, compared: list[tuple[str, str]]) -> di
 
 def verdicts(difference: dict, labels: dict) -> list[str]:
     """One line per object (and the mean) and compared pair, in words."""
-    from jaxell.metrics import verdict
+    from jaxell.metrics import verdicts
 
+    compared = [(k, label, True) for k, label in _HEADLINE_LABELS.items()]
     lines = []
     for n, pairs in difference.items():
         for pair, d in pairs.items():
             a, b = pair.split("-", 1)
             la, lb = labels.get(a, a), labels.get(b, b)
-            words = [verdict(label, d[k], la, lb) for k, label in _HEADLINE_LABELS.items()]
-            lines.append(f"- **{n}**, {la} − {lb}: " + "; ".join(words) + ".")
+            lines.append(f"- **{n}**, {la} − {lb}: {verdicts(d, compared, la, lb)}.")
     return lines
 
 
@@ -252,11 +252,6 @@ def describe(cfg) -> str:
         f"VGG-{m.depth} ×{m.width:g}{norm} on {m.input_size}-pixel crops, {cfg.epochs} epochs of "
         f"batches of {cfg.batch_size}, Adam {cfg.lr:g} {schedule}, seed {cfg.seed}"
     )
-
-
-def cell(v: dict) -> str:
-    """An interval ``{"mean", "lo", "hi"}`` as a table cell: ``"0.870 [0.850, 0.890]"``."""
-    return f"{v['mean']:.3f} [{v['lo']:.3f}, {v['hi']:.3f}]"
 
 
 def markdown_table(head: list[str], rows: list[list]) -> str:

@@ -230,7 +230,7 @@ def main(argv=None) -> dict:
 
 def _report(r, args) -> str:
     from jaxell.metrics import interval_scope, verdict
-    from jaxell.pipeline import interval_cell as cell
+    from jaxell.metrics import interval_text as cell
 
     lines = [
         "# Background masking during training, on seen and unseen backgrounds",

@@ -208,8 +208,8 @@ def main(argv=None) -> dict:
     results = {"objects": per_obj, "noise_half_ranges_px": list(args.noise), "seconds": seconds,
                "preset": args.preset, "seeds": args.seeds, "synthetic": synthetic}  # fmt: skip
     write_json_atomic(out / "results.json", results)
-    from jaxell.metrics import interval_scope
-    from jaxell.pipeline import interval_cell, verdict_line
+    from jaxell.metrics import interval_scope, interval_text
+    from jaxell.pipeline import verdict_line
 
     lines = [
         "# Robustness to detection noise (camera position from one object)",
@@ -229,7 +229,7 @@ def main(argv=None) -> dict:
     for name, e in per_obj.items():
         for lv in e["levels"]:
             pr, ins, h = lv["predicted"], lv["inscribed"], lv["half_range_px"]
-            cells = [interval_cell(x[k]) for k in (*METRICS, "p1e_solved") for x in (pr, ins)]
+            cells = [interval_text(x[k]) for k in (*METRICS, "p1e_solved") for x in (pr, ins)]
             lines.append(f"| {name} | {h:g} | " + " | ".join(cells) + " |")
             words.append(verdict_line(f"{name}, h = {h:g} px", lv["difference"], _COMPARED,
                                       "predicted", "inscribed"))  # fmt: skip

@@ -168,7 +168,10 @@ def main(argv=None) -> dict:
     stats = {"mean_iou": "mean IoU", "frac_iou_gt_0.8": "IoU>0.8"}
     head = ["form", *(f"{n} {s}" for n in names for s in stats.values()), *stats.values()]
     by = [*(table["objects"][n] for n in names), mean]  # the column groups: objects, then mean
-    rows = [[FORM_LABELS[f], *(reg.cell(t[f][k]) for t in by for k in stats)] for f in args.forms]
+    from jaxell.metrics import interval_text
+
+    cells = lambda f: [interval_text(t[f][k]) for t in by for k in stats]
+    rows = [[FORM_LABELS[f], *cells(f)] for f in args.forms]
     grad_rows = [
         [FORM_LABELS[f], *(grads[f].get(k, "–") for k in GRAD_COLUMNS)] for f in args.forms
     ]

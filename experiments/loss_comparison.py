@@ -144,9 +144,11 @@ def main(argv=None) -> dict:
         "sampling IoU>0.8",
     ]
     stats = ("mean_iou", "frac_iou_gt_0.8")
-    rows = [[n] + [reg.cell(table["objects"][n][loss][k]) for loss in LOSSES for k in stats]
+    from jaxell.metrics import interval_text
+
+    rows = [[n] + [interval_text(table["objects"][n][loss][k]) for loss in LOSSES for k in stats]
             for n in names]  # fmt: skip
-    rows.append(["mean"] + [reg.cell(mean[loss][k]) for loss in LOSSES for k in stats])
+    rows.append(["mean"] + [interval_text(mean[loss][k]) for loss in LOSSES for k in stats])
     paper = np.array(list(PAPER_TABLE.values()))
     u0 = units[names[0]]["sampling"][0]
     from jaxell.metrics import interval_scope

@@ -223,12 +223,13 @@ def main(argv=None) -> dict:
 
 
 def _report(r: dict, args) -> str:
+    from jaxell.metrics import verdicts
     from jaxell.pipeline import (
+        TRUTH_POSE_HEADLINE,
         alignment_table,
         reconstruction_table,
         training_table,
         truth_pose_table,
-        truth_pose_verdicts,
     )
 
     (w, h), mode = r["image_size"], r["sfm"]["mode"]
@@ -250,7 +251,7 @@ def _report(r: dict, args) -> str:
               "Every cell: value [95 % bootstrap interval over the test frames (the IoUs: "
               "over the detections), one training seed]."]  # fmt: skip
     if r["difference"] is not None:
-        words = truth_pose_verdicts(r["difference"], "predicted", "inscribed")
+        words = verdicts(r["difference"], TRUTH_POSE_HEADLINE, "predicted", "inscribed")
         lines += ["", f"Predicted − inscribed (paired; a tie when the interval holds 0): {words}."]
     stages = ", ".join(f"{k} {v:.0f}" for k, v in r["stages_s"].items())
     figures = ["![position error](position_error.png)", "", "![a test image](localisation.png)"]

@@ -48,6 +48,8 @@ __all__ = [
     "interval",
     "position_frames",
     "within_noise",
+    "interval_text",
+    "verdicts",
 ]
 
 
@@ -263,6 +265,22 @@ def verdict(label: str, diff: dict | None, a: str, b: str, higher_is_better: boo
     else:
         words = f"{a} better" if (diff["mean"] > 0) == higher_is_better else f"{b} better"
     return f"{label} {diff['mean']:+.3f} [{diff['lo']:+.3f}, {diff['hi']:+.3f}]: {words}"
+
+
+def verdicts(diff: dict, compared, a: str, b: str) -> str:
+    """``diff`` (``{metric: a − b}``, each ``paired_difference`` or None) in words for each
+    ``(metric, label, higher_is_better)`` of ``compared``: ``verdict``s joined by ``"; "``."""
+    return "; ".join(verdict(label, diff[k], a, b, higher) for k, label, higher in compared)
+
+
+def interval_text(d: dict | None, spec: str = ".3f", missing: str = "–") -> str:
+    """An interval ``{"mean", "lo", "hi"}`` as a table cell, ``"0.870 [0.850, 0.890]"`` in the
+    format ``spec``; a None or infinite value (an infinite median, None in strict JSON) is
+    ``∞``; no interval at all (None) is ``missing``."""
+    if d is None:
+        return missing
+    num = lambda v: "∞" if v is None or not np.isfinite(v) else format(v, spec)
+    return f"{num(d['mean'])} [{num(d['lo'])}, {num(d['hi'])}]"
 
 
 def interval_scope(seeds: int, frames: str = "test frames") -> str:

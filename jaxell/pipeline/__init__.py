@@ -22,7 +22,7 @@ What the experiments and ``python -m jaxell`` call (nothing below this layer imp
   ``align_cameras``, ``reconstruction_errors``; their tables).
 - ``truth_frame``: a scene's test poses scored in the truth frame (``localize_in_truth``,
   ``ellipse_ious``, ``truth_pose_intervals``, ``truth_pose_summary``, ``truth_pose_difference``,
-  ``truth_pose_verdicts``, ``truth_pose_table``, ``localization_figure``).
+  ``truth_pose_table``, ``localization_figure``).
 - ``losses``: the paper's study of the loss embeddings: gradient norms in training
   (``gradient_stats``), losses against the IoU (``pair_study``, ``cached_pair_study``), the
   paper's ordering of the forms (``PAPER_FORM_ORDER``, ``paper_ordering``, ``FORM_LABELS``).
@@ -76,7 +76,6 @@ _EXPORTS = {
     "deformed": "positions",
     "ellipsoid_json": "positions",
     "ellipsoid_from_json": "positions",
-    "interval_cell": "positions",
     "markdown_intervals": "positions",
     "verdict_line": "positions",
     "position_error_figure": "positions",
@@ -137,7 +136,6 @@ _EXPORTS = {
     "TRUTH_POSE_HEADLINE": "truth_frame",
     "ellipse_ious": "truth_frame",
     "truth_pose_difference": "truth_frame",
-    "truth_pose_verdicts": "truth_frame",
     "localization_figure": "truth_frame",
     "localize_in_truth": "truth_frame",
     "truth_pose_intervals": "truth_frame",

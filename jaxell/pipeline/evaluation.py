@@ -353,29 +353,21 @@ def group_summaries(runs: dict, groups: Sequence[str]) -> tuple[dict, dict]:
 
 def pose_verdicts(diff: dict) -> str:
     """A ``pose_difference`` predicted − inscribed in words (``jaxell.metrics.verdict``)."""
-    from jaxell.metrics import verdict
+    from jaxell.metrics import verdicts
 
-    parts = [
-        verdict("valid", diff["valid_20cm_20deg"], "predicted", "inscribed", True),
-        verdict("median position error", diff["median_position_error_m"], "predicted",
-                "inscribed", False),
-    ]  # fmt: skip
+    compared = (("valid_20cm_20deg", "valid", True),
+                ("median_position_error_m", "median position error", False))  # fmt: skip
+    parts = [verdicts(diff, compared, "predicted", "inscribed")]
     r = diff["position_error_ratio"]
     if r is not None:
         parts.append(f"median position error ratio predicted / inscribed {r:.2f}")
     return "; ".join(parts)
 
 
-def _cell(v, spec: str) -> str:
-    if v is None or v.get("mean") is None:
-        return "—"
-    lo, hi = ("∞" if v[k] is None or not np.isfinite(v[k]) else format(v[k], spec)
-              for k in ("lo", "hi"))  # fmt: skip
-    return f"{format(v['mean'], spec)} [{lo}, {hi}]"
-
-
 def pose_table(summary: dict) -> list[str]:
     """``group_summaries``'s summary as the lines of a Markdown table."""
+    from jaxell.metrics import interval_text as cell
+
     lines = [
         "| group | method | frames | localised | median pos. err. (m) | median rot. err. (°) "
         "| valid (<20 cm, <20°) | localise ms/frame (median) | predict ms/frame (median) |",
@@ -386,9 +378,9 @@ def pose_table(summary: dict) -> list[str]:
             if s.get("frames"):
                 lines.append(
                     f"| {group} | {m} | {s['frames']} | {s['localized']:.2f} "
-                    f"| {_cell(s['median_position_error_m'], '.3f')} "
-                    f"| {_cell(s['median_rotation_error_deg'], '.2f')} "
-                    f"| {_cell(s['valid_20cm_20deg'], '.2f')} | {s['localize_ms_median']:.1f} "
+                    f"| {cell(s['median_position_error_m'], '.3f')} "
+                    f"| {cell(s['median_rotation_error_deg'], '.2f')} "
+                    f"| {cell(s['valid_20cm_20deg'], '.2f')} | {s['localize_ms_median']:.1f} "
                     f"| {s['predict_ms_median']:.1f} |"
                 )
     return lines

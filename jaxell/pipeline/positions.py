@@ -18,7 +18,7 @@ replicates)``, the bootstrap seeded by the object so that its methods are paired
 ``interval_table`` and ``difference_table`` give them and the paired differences as strict
 JSON. Over objects (``summarise_objects``): ``averaged`` (the objects' replicates averaged) and
 ``replicate_difference`` (a difference that keeps its replicates). The reports:
-``interval_cell``, ``markdown_intervals``, ``verdict_line`` (a difference in words) and
+``markdown_intervals``, ``verdict_line`` (a difference in words) and
 ``position_error_figure`` (cumulative error curves).
 """
 
@@ -38,10 +38,11 @@ from jaxell.metrics import (
     POSITION_METRICS,
     PositionResult,
     interval,
+    interval_text,
     paired_difference,
     position_frames,
     strict,
-    verdict,
+    verdicts,
     with_interval,
 )
 from jaxell.pipeline.objects import (
@@ -83,7 +84,6 @@ __all__ = [
     "deformed",
     "ellipsoid_json",
     "ellipsoid_from_json",
-    "interval_cell",
     "markdown_intervals",
     "verdict_line",
     "position_error_figure",
@@ -422,21 +422,14 @@ def ellipsoid_from_json(d: Mapping) -> Ellipsoid:
     return Ellipsoid(*(np.asarray(d[k], np.float64) for k in ("center", "axes", "rotation")))
 
 
-def interval_cell(d: Mapping) -> str:
-    """An interval ``{"mean", "lo", "hi"}`` as a table cell, ``"0.870 [0.850, 0.890]"`` (None:
-    ``∞``, an infinite median in strict JSON)."""
-    num = lambda v: "∞" if v is None else f"{v:.3f}"
-    return f"{num(d['mean'])} [{num(d['lo'])}, {num(d['hi'])}]"
-
-
 def markdown_intervals(
     rows: Mapping[str, Mapping[str, dict]], first: str, metrics: Sequence[str] = POSITION_METRICS
 ) -> str:
     """A Markdown table of intervals ``{row: {metric: interval}}``, one column per metric (an
-    ``interval_cell`` each), the first one headed ``first``."""
+    ``jaxell.metrics.interval_text`` each), the first one headed ``first``."""
     lines = [f"| {first} | " + " | ".join(metrics) + " |", "|---" * (len(metrics) + 1) + "|"]
     for name, m in rows.items():
-        lines.append(f"| {name} | " + " | ".join(interval_cell(m[k]) for k in metrics) + " |")
+        lines.append(f"| {name} | " + " | ".join(interval_text(m[k]) for k in metrics) + " |")
     return "\n".join(lines)
 
 
@@ -444,8 +437,7 @@ def verdict_line(title: str, diff: Mapping, compared: Sequence[tuple], a: str, b
     """``"- **<title>**: <verdict>; <verdict>."``: ``diff[metric]`` (``a − b``) in words
     (``jaxell.metrics.verdict``) for each ``(metric, label, higher is better)`` of
     ``compared``."""
-    words = [verdict(label, diff[k], a, b, higher) for k, label, higher in compared]
-    return f"- **{title}**: " + "; ".join(words) + "."
+    return f"- **{title}**: {verdicts(diff, compared, a, b)}."
 
 
 def position_error_figure(errors: Mapping[str, np.ndarray], path, title: str) -> None:

@@ -10,9 +10,9 @@ truth's. Here:
 - ``truth_pose_intervals``, ``truth_pose_summary``, ``truth_pose_difference``: the
   ``TRUTH_POSE_HEADLINE`` metrics with 95 % bootstrap intervals
   (``jaxell.metrics.with_interval``), and the paired difference of two methods on the same
-  frames (``truth_pose_verdicts``: in words); ``truth_pose_table``: the summaries as a Markdown
-  table. (The full-pose protocol's headline, valid fraction and median errors per group, is
-  ``jaxell.pipeline.evaluation``'s.)
+  frames (in words: ``jaxell.metrics.verdicts`` over ``TRUTH_POSE_HEADLINE``);
+  ``truth_pose_table``: the summaries as a Markdown table. (The full-pose protocol's
+  headline, valid fraction and median errors per group, is ``jaxell.pipeline.evaluation``'s.)
 - ``localization_figure``: a test image with its detections' own ellipses and the ellipsoids at
   the estimated pose.
 """
@@ -35,7 +35,6 @@ __all__ = [
     "truth_pose_intervals",
     "truth_pose_summary",
     "truth_pose_difference",
-    "truth_pose_verdicts",
     "truth_pose_table",
     "localization_figure",
 ]
@@ -195,16 +194,6 @@ def truth_pose_difference(a: Mapping[str, tuple], b: Mapping[str, tuple]) -> dic
             for k, _, _ in TRUTH_POSE_HEADLINE}  # fmt: skip
 
 
-def truth_pose_verdicts(difference: Mapping[str, dict | None], a: str, b: str) -> str:
-    """``truth_pose_difference`` ``a − b`` in words, one ``jaxell.metrics.verdict`` per
-    ``TRUTH_POSE_HEADLINE`` metric, joined by ``"; "``."""
-    from jaxell.metrics import verdict
-
-    return "; ".join(
-        verdict(label, difference[k], a, b, hi) for k, label, hi in TRUTH_POSE_HEADLINE
-    )
-
-
 def truth_pose_table(summary: Mapping[str, dict]) -> list[str]:
     """The lines of a Markdown table of ``{method: truth_pose_summary}``: per method, the frames
     localised and each ``TRUTH_POSE_HEADLINE`` metric as ``value [lo, hi]`` (``∞`` for a None bound,
@@ -214,10 +203,10 @@ def truth_pose_table(summary: Mapping[str, dict]) -> list[str]:
         "| < 20 cm & 20° | < 10 cm & 10° | ellipse IoU mean | IoU > 0.8 |",
         "|---|---|---|---|---|---|---|---|",
     ]
-    num = lambda x: "∞" if x is None else f"{x:.3f}"
-    cell = lambda d: "–" if d is None else f"{num(d['mean'])} [{num(d['lo'])}, {num(d['hi'])}]"
+    from jaxell.metrics import interval_text
+
     for m, v in summary.items():
-        cells = " | ".join(cell(v[k]) for k, _, _ in TRUTH_POSE_HEADLINE)
+        cells = " | ".join(interval_text(v[k]) for k, _, _ in TRUTH_POSE_HEADLINE)
         lines.append(f"| {m} | {v['localised']}/{v['images']} | {cells} |")
     return lines
 

@@ -20,7 +20,6 @@ from jaxell.pipeline import (
     difference_table,
     ellipsoid_from_json,
     ellipsoid_json,
-    interval_cell,
     interval_table,
     joined_results,
     markdown_intervals,
@@ -163,7 +162,11 @@ def test_averaged_and_summarise_objects_over_objects(rng):
 
 
 def test_report_cells_tables_and_verdicts():
-    assert interval_cell({"mean": 0.87041, "lo": None, "hi": 0.9}) == "0.870 [∞, 0.900]"
+    from jaxell.metrics import interval_text
+
+    assert interval_text({"mean": 0.87041, "lo": None, "hi": 0.9}) == "0.870 [∞, 0.900]"
+    assert interval_text({"mean": 1.5, "lo": 1.25, "hi": float("inf")}, ".2f") == "1.50 [1.25, ∞]"
+    assert interval_text(None) == "–" and interval_text(None, missing="—") == "—"
     rows = {"duck": {"add_10": {"mean": 0.5, "lo": 0.25, "hi": 0.75}}}
     assert markdown_intervals(rows, "object", ["add_10"]) == (
         "| object | add_10 |\n|---|---|\n| duck | 0.500 [0.250, 0.750] |"

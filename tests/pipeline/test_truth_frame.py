@@ -32,7 +32,6 @@ from jaxell.pipeline import (
     truth_pose_rows,
     truth_pose_summary,
     truth_pose_table,
-    truth_pose_verdicts,
 )
 from jaxell.testing import CAMERA_K, perturb_pose, polygon_iou
 
@@ -170,7 +169,9 @@ def test_the_difference_of_two_methods_in_numbers_words_and_a_table():
         d["within_20cm_20deg"]["mean"] == pytest.approx(4 / 6) and d["within_20cm_20deg"]["lo"] > 0
     )
     assert d["ellipse_iou_mean"] == pytest.approx({"mean": 0.4, "lo": 0.4, "hi": 0.4})
-    words = truth_pose_verdicts(d, "predicted", "inscribed").split("; ")
+    from jaxell.metrics import verdicts
+
+    words = verdicts(d, TRUTH_POSE_HEADLINE, "predicted", "inscribed").split("; ")
     assert len(words) == len(TRUTH_POSE_HEADLINE)
     assert words[0] == "median position error: no interval (a median is infinite)"
     assert words[2].startswith("< 20 cm & 20° +0.667 [") and words[2].endswith("predicted better")
