@@ -88,11 +88,6 @@ def train_config(args, seed: int | None = None, **over):
     return training_config(args.preset, epochs=epochs, seed=seed, **over)
 
 
-def training_seeds(args) -> list[int]:
-    """The training seeds ``seed … seed+N−1`` of ``--seed`` and ``--seeds N``."""
-    return [args.seed + k for k in range(args.seeds)]
-
-
 def dataset_root(args) -> tuple[Path, list[tuple[int, str]]]:
     """The data root (generated when synthetic) and the ``(obj_id, name)`` to run."""
     from jaxell.pipeline import linemod_dataset
@@ -168,11 +163,11 @@ def run_seeds(data, over: dict, tag: str, out: Path, args) -> list[dict]:
     training seed: ``out/units/<tag>.json`` for the first seed (``<tag>-seed<k>.json`` for the
     others, runs alike). ``data``: a callable giving the object's data, called only when a
     unit must be trained."""
-    from jaxell.pipeline import settings_key
+    from jaxell.pipeline import seed_runs, settings_key, training_seeds
 
     units = []
-    for k, seed in enumerate(training_seeds(args)):
-        name = tag if k == 0 else f"{tag}-seed{seed}"
+    seeds = training_seeds(args.seed, args.seeds)
+    for name, seed in zip(seed_runs(tag, seeds), seeds, strict=True):
         cache = out / "units" / f"{name}.json"
         cfg = train_config(args, seed, **over)
         key = {"data": settings_key(args, ignore=("objects", "forms", "pairs", "seeds")),
@@ -196,7 +191,8 @@ def summarise(units: dict, obj_ids: dict, compared: list[tuple[str, str]]) -> di
     ``obj_ids[name]``, so methods are paired); the mean over objects averages the objects'
     replicates; ``difference`` holds ``a − b`` for each ``(a, b)`` of ``compared``.
     """
-    from jaxell.metrics import interval, paired_difference, with_interval
+    from jaxell.metrics import paired_difference, with_interval
+    from jaxell.pipeline import averaged
 
     got = {}
     for n, per in units.items():
@@ -210,9 +206,7 @@ def summarise(units: dict, obj_ids: dict, compared: list[tuple[str, str]]) -> di
 
     for m in methods:  # the mean over objects: the objects' replicates averaged
         for k in HEADLINE:
-            est = float(np.mean([got[n, m, k][0]["mean"] for n in names]))
-            rep = np.mean([got[n, m, k][1] for n in names], axis=0)
-            got["mean", m, k] = interval(rep, est), rep
+            got["mean", m, k] = averaged([got[n, m, k] for n in names])
     mean = {m: {k: got["mean", m, k][0] for k in HEADLINE} for m in methods}
     diff = {
         n: {f"{a}-{b}": {k: paired_difference(got[n, a, k], got[n, b, k]) for k in HEADLINE}
