@@ -103,6 +103,7 @@ def run_object(root: Path, split: str, obj_id: int, name: str, args, out: Path) 
     from jaxell import pipeline as pl
     from jaxell.data import read_rgb
     from jaxell.geometry import ellipse_from_box
+    from jaxell.metrics import difference_table
 
     cache = out / "objects" / f"{name}.json"
     # v3: every metric an interval, per-seed networks, the paired difference.
@@ -139,7 +140,7 @@ def run_object(root: Path, split: str, obj_id: int, name: str, args, out: Path) 
         # Strict JSON: a median that is infinite (P1E failed on over half the frames) is null.
         row = {"half_range_px": half, "mean_box_shift_px": float(np.abs(noisy - boxes).mean())}
         row.update({m: pl.interval_table(g) for m, g in got.items()})
-        row["difference"] = pl.difference_table(got["predicted"], got["inscribed"])
+        row["difference"] = difference_table(got["predicted"], got["inscribed"])
         levels.append(row)
     entry = {"key": key, "obj_id": obj_id, "name": name, "test_images": len(o.test),
              "diameter_m": o.diameter, "test_images_files": [v.image_path.name for v in o.test],

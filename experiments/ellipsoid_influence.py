@@ -41,7 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from jaxell.io import write_json_atomic, write_text_atomic
-from jaxell.metrics import POSITION_METRICS
+from jaxell.metrics import POSITION_METRICS, difference_table
 
 DEFAULT_OBJECT = "cat"
 DEFAULT_DATA = Path("data/synth_linemod")
@@ -163,7 +163,7 @@ def main(argv=None) -> dict:
     got = {v: pl.method_intervals(e["frames"], base.diameter, obj_id) for v, e in rows.items()}
     metrics = {v: {m: pl.interval_table(g) for m, g in got[v].items()} for v in got}
     ref = pl.ELLIPSOID_VARIANTS[0]
-    difference = {f"{v}-{ref}": pl.difference_table(got[v]["predicted"], got[ref]["predicted"])
+    difference = {f"{v}-{ref}": difference_table(got[v]["predicted"], got[ref]["predicted"])
                   for v in rows if v != ref and ref in rows}  # fmt: skip
     est = lambda v, m: metrics[v]["predicted"][m]["mean"]  # None: an infinite median
     failures = lambda e: {m: sum(x is None for r in runs for x in r["position_error_m"])

@@ -107,7 +107,9 @@ def main(argv=None) -> dict:
     from jaxell.data.synth import generate
     from jaxell.data.synth.objects import by_id
     from jaxell.geometry import similarity_ellipsoid
+    from jaxell.metrics import difference_table
     from jaxell.pipeline import (
+        TRUTH_POSE_HEADLINE,
         align_cameras,
         ellipse_ious,
         frame_detections,
@@ -118,7 +120,6 @@ def main(argv=None) -> dict:
         scene_from_views,
         sfm_cameras,
         truth_cameras,
-        truth_pose_difference,
         truth_pose_intervals,
         truth_pose_summary,
     )  # fmt: skip
@@ -195,7 +196,8 @@ def main(argv=None) -> dict:
     summary = {m: truth_pose_summary(rows, got[m]) for m, rows in methods.items()}
     difference = None
     if "predicted" in got:
-        difference = truth_pose_difference(got["predicted"], got["inscribed"])
+        metrics = [k for k, _, _ in TRUTH_POSE_HEADLINE]
+        difference = difference_table(got["predicted"], got["inscribed"], metrics)
 
     errors_cm = {f"{m} ellipses": 100 * np.array([r.get("position_error_m", np.inf) for r in rows])
                  for m, rows in methods.items()}  # fmt: skip

@@ -50,6 +50,7 @@ __all__ = [
     "within_noise",
     "interval_text",
     "verdicts",
+    "difference_table",
 ]
 
 
@@ -252,6 +253,15 @@ def paired_difference(a: tuple[dict, np.ndarray], b: tuple[dict, np.ndarray]) ->
     with np.errstate(invalid="ignore"):
         d, est = ra - rb, ia["mean"] - ib["mean"]
     return interval(d, est) if np.all(np.isfinite(d)) and np.isfinite(est) else None
+
+
+def difference_table(a, b, metrics=None) -> dict:
+    """``{metric: a − b}``: the ``paired_difference`` of two methods' ``with_interval`` results
+    ``{metric: (interval, replicates)}`` on the same frames and bootstrap seed, as strict JSON,
+    for each of ``metrics`` (default: ``a``'s); None where it has no interval or either method
+    lacks the metric."""
+    keys = list(a) if metrics is None else list(metrics)
+    return {k: strict(paired_difference(a[k], b[k])) if k in a and k in b else None for k in keys}
 
 
 def verdict(label: str, diff: dict | None, a: str, b: str, higher_is_better: bool = True) -> str:

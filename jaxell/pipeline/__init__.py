@@ -21,7 +21,7 @@ What the experiments and ``python -m jaxell`` call (nothing below this layer imp
 - ``alignment``: a reconstruction's frame (SfM's) against the truth's (``truth_cameras``,
   ``align_cameras``, ``reconstruction_errors``; their tables).
 - ``truth_frame``: a scene's test poses scored in the truth frame (``localize_in_truth``,
-  ``ellipse_ious``, ``truth_pose_intervals``, ``truth_pose_summary``, ``truth_pose_difference``,
+  ``ellipse_ious``, ``truth_pose_intervals``, ``truth_pose_summary``,
   ``truth_pose_table``, ``localization_figure``).
 - ``losses``: the paper's study of the loss embeddings: gradient norms in training
   (``gradient_stats``), losses against the IoU (``pair_study``, ``cached_pair_study``), the
@@ -68,7 +68,6 @@ _EXPORTS = {
     "position_intervals": "positions",
     "method_intervals": "positions",
     "interval_table": "positions",
-    "difference_table": "positions",
     "averaged": "positions",
     "replicate_difference": "positions",
     "summarise_objects": "positions",
@@ -135,7 +134,6 @@ _EXPORTS = {
     "truth_cameras": "alignment",
     "TRUTH_POSE_HEADLINE": "truth_frame",
     "ellipse_ious": "truth_frame",
-    "truth_pose_difference": "truth_frame",
     "localization_figure": "truth_frame",
     "localize_in_truth": "truth_frame",
     "truth_pose_intervals": "truth_frame",

@@ -11,15 +11,15 @@
 network and gives the per-frame errors of P1E per method (predicted, one run per seed; the
 ``BASELINES``, one run), as JSON cached between runs (``cached_entry``, ``ellipsoid_json``).
 
-The intervals: ``position_intervals`` gives each metric of a ``PositionResult`` of ``S`` seeds ×
-``N`` frames (``joined_results``) as ``jaxell.metrics.with_interval`` does, ``(interval,
+The intervals: ``position_intervals`` gives each metric of a ``PositionResult`` of ``S`` seeds
+× ``N`` frames (``joined_results``) as ``jaxell.metrics.with_interval`` does, ``(interval,
 replicates)``, the bootstrap seeded by the object so that its methods are paired
 (``PositionObject.intervals``; ``method_intervals`` for the stored runs of every method);
-``interval_table`` and ``difference_table`` give them and the paired differences as strict
-JSON. Over objects (``summarise_objects``): ``averaged`` (the objects' replicates averaged) and
-``replicate_difference`` (a difference that keeps its replicates). The reports:
-``markdown_intervals``, ``verdict_line`` (a difference in words) and
-``position_error_figure`` (cumulative error curves).
+``interval_table`` and ``jaxell.metrics.difference_table`` give them and the paired differences
+as strict JSON. Over objects (``summarise_objects``): ``averaged`` (the objects' replicates
+averaged) and ``replicate_difference`` (a difference that keeps its replicates). The reports:
+``markdown_intervals``, ``verdict_line`` (a difference in words) and ``position_error_figure``
+(cumulative error curves).
 """
 
 from __future__ import annotations
@@ -39,7 +39,6 @@ from jaxell.metrics import (
     PositionResult,
     interval,
     interval_text,
-    paired_difference,
     position_frames,
     strict,
     verdicts,
@@ -76,7 +75,6 @@ __all__ = [
     "position_intervals",
     "method_intervals",
     "interval_table",
-    "difference_table",
     "averaged",
     "replicate_difference",
     "summarise_objects",
@@ -350,12 +348,6 @@ def interval_table(got: Mapping[str, tuple[dict, np.ndarray]]) -> dict[str, dict
     """``{metric: interval}`` of ``position_intervals``' output, strict JSON (``strict``: an
     infinite bound is None)."""
     return {k: strict(v[0]) for k, v in got.items()}
-
-
-def difference_table(a: Mapping, b: Mapping) -> dict[str, dict | None]:
-    """``{metric: a − b}``: the paired differences of two methods' ``position_intervals`` on
-    the same frames and bootstrap seed, strict JSON (None: no interval, ``paired_difference``)."""
-    return {k: strict(paired_difference(a[k], b[k])) for k in a}
 
 
 def averaged(results: Sequence[tuple[dict, np.ndarray]]) -> tuple[dict, np.ndarray]:

@@ -7,12 +7,12 @@ truth's. Here:
   truth frame and scored (``truth_pose_rows``: position and orientation errors per frame);
 - ``ellipse_ious``: the IoU of each detection's ellipse (predicted or inscribed) with its
   instance's projected ellipsoid, the quality of the pose's input;
-- ``truth_pose_intervals``, ``truth_pose_summary``, ``truth_pose_difference``: the
-  ``TRUTH_POSE_HEADLINE`` metrics with 95 % bootstrap intervals
-  (``jaxell.metrics.with_interval``), and the paired difference of two methods on the same
-  frames (in words: ``jaxell.metrics.verdicts`` over ``TRUTH_POSE_HEADLINE``);
-  ``truth_pose_table``: the summaries as a Markdown table. (The full-pose protocol's
-  headline, valid fraction and median errors per group, is ``jaxell.pipeline.evaluation``'s.)
+- ``truth_pose_intervals``, ``truth_pose_summary`` (differences:
+  ``jaxell.metrics.difference_table``): the ``TRUTH_POSE_HEADLINE`` metrics with 95 % bootstrap
+  intervals (``jaxell.metrics.with_interval``), and the paired difference of two methods on the
+  same frames (in words: ``jaxell.metrics.verdicts`` over ``TRUTH_POSE_HEADLINE``);
+  ``truth_pose_table``: the summaries as a Markdown table. (The full-pose protocol's headline,
+  valid fraction and median errors per group, is ``jaxell.pipeline.evaluation``'s.)
 - ``localization_figure``: a test image with its detections' own ellipses and the ellipsoids at
   the estimated pose.
 """
@@ -34,7 +34,6 @@ __all__ = [
     "TRUTH_POSE_HEADLINE",
     "truth_pose_intervals",
     "truth_pose_summary",
-    "truth_pose_difference",
     "truth_pose_table",
     "localization_figure",
 ]
@@ -182,16 +181,6 @@ def truth_pose_summary(rows: Sequence[dict], intervals: Mapping[str, tuple]) -> 
             for k, _, _ in TRUTH_POSE_HEADLINE
         },
     }
-
-
-def truth_pose_difference(a: Mapping[str, tuple], b: Mapping[str, tuple]) -> dict:
-    """``a − b`` of two methods' ``truth_pose_intervals`` on the same frames, per
-    ``TRUTH_POSE_HEADLINE`` metric: ``jaxell.metrics.paired_difference`` made strict, or None
-    where either lacks it."""
-    from jaxell.metrics import paired_difference, strict
-
-    return {k: strict(paired_difference(a[k], b[k])) if k in a and k in b else None
-            for k, _, _ in TRUTH_POSE_HEADLINE}  # fmt: skip
 
 
 def truth_pose_table(summary: Mapping[str, dict]) -> list[str]:

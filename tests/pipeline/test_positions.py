@@ -10,14 +10,13 @@ import pytest
 
 from jaxell.data import CalibratedImage, ObjectView
 from jaxell.geometry import Ellipsoid, ellipse_from_box, look_at, project_ellipsoid
-from jaxell.metrics import POSITION_METRICS, PositionResult, summarise_positions
+from jaxell.metrics import POSITION_METRICS, PositionResult, difference_table, summarise_positions
 from jaxell.pipeline import (
     ELLIPSOID_VARIANTS,
     PositionObject,
     averaged,
     cached_entry,
     deformed,
-    difference_table,
     ellipsoid_from_json,
     ellipsoid_json,
     interval_table,

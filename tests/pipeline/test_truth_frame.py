@@ -27,7 +27,6 @@ from jaxell.pipeline import (
     ellipse_ious,
     localization_figure,
     localize_in_truth,
-    truth_pose_difference,
     truth_pose_intervals,
     truth_pose_rows,
     truth_pose_summary,
@@ -162,7 +161,9 @@ def test_the_difference_of_two_methods_in_numbers_words_and_a_table():
     good = _rows([0.05] * 6, [1.0] * 6)
     bad = _rows([0.05] * 2, [1.0] * 2, failed=4)  # its medians are infinite
     a, b = truth_pose_intervals(good, [0.9] * 4), truth_pose_intervals(bad, [0.5] * 4)
-    d = truth_pose_difference(a, b)
+    from jaxell.metrics import difference_table
+
+    d = difference_table(a, b, [k for k, _, _ in TRUTH_POSE_HEADLINE])
     assert list(d) == [k for k, _, _ in TRUTH_POSE_HEADLINE]
     assert d["median_position_error_m"] is None  # inf − finite: no interval
     assert (
