@@ -172,7 +172,7 @@ def main(argv=None) -> dict:
     rows = {}
     for m in tqdm(args.strategies, desc="strategies", unit="run"):
         rows[m] = run_strategy(m, train_v, labels_tr, tests, args, out)
-    from jaxell.metrics import paired_difference
+    from jaxell.metrics import difference_table
 
     # One bootstrap seed per background: every strategy and the baseline get the same images.
     got, table, difference = {}, {}, {}
@@ -184,9 +184,7 @@ def main(argv=None) -> dict:
             got[m, bg], table[m, bg] = _stats(e["backgrounds"][bg]["iou"], b)
         pairs = [(m, "none") for m in rows if m != "none" and "none" in rows]
         pairs += [(m, "inscribed") for m in rows]
-        difference[bg] = {f"{a}-{c}": {k: paired_difference(got[a, bg][k], got[c, bg][k])
-                                        for k in METRICS}
-                          for a, c in pairs}  # fmt: skip
+        difference[bg] = {f"{a}-{c}": difference_table(got[a, bg], got[c, bg]) for a, c in pairs}
     inscribed = {bg: table["inscribed", bg] for bg in tests}
 
     from jaxell.data import read_rgb
@@ -229,8 +227,10 @@ def main(argv=None) -> dict:
 
 
 def _report(r, args) -> str:
-    from jaxell.metrics import interval_scope, verdict
+    from jaxell.metrics import interval_scope, verdicts
     from jaxell.metrics import interval_text as cell
+
+    compared = [(k, label, True) for k, label in METRICS.items()]
 
     lines = [
         "# Background masking during training, on seen and unseen backgrounds",
@@ -255,9 +255,7 @@ def _report(r, args) -> str:
         "Paired differences (the same test images; a tie when the interval holds 0):",
         "",
         *(
-            f"- **{bg}**, {pair.replace('-', ' − ')}: "
-            + "; ".join(verdict(label, d[k], *pair.split("-")) for k, label in METRICS.items())
-            + "."
+            f"- **{bg}**, {pair.replace('-', ' − ')}: {verdicts(d, compared, *pair.split('-'))}."
             for bg, pairs in r["difference"].items()
             for pair, d in pairs.items()
         ),
