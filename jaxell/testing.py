@@ -325,3 +325,28 @@ def localization_frames(
         )
         frames.append({"detections": det, "R": R, "t": t, "truth": truth[order]})
     return (centers, axes, rots, cats), frames
+
+
+#: A similarity ``(s, R, T)``, ``X_truth = s R X + T``, between a reconstruction's frame (SfM's)
+#: and the truth's, to test alignments with.
+SIMILARITY = (0.37, axis_angle(np.array([0.3, -1.0, 0.4]), 1.1), np.array([1.0, -2.0, 0.5]))
+
+
+def pose_in_frame(R, t, similarity=SIMILARITY):
+    """A truth-frame world→camera pose ``(R, t)`` in the frame ``X`` where ``X_truth = s R0 X +
+    T0`` (``similarity = (s, R0, T0)``): rotation ``R R0``, centre ``R0ᵀ (C − T0) / s`` (the
+    depth scale does not change the image)."""
+    s, R0, T0 = similarity
+    Rs, C = R @ R0, R0.T @ (-R.T @ t - T0) / s
+    return Rs, -Rs @ C
+
+
+def bop_frame(i: int, R, t, objects=(), root="/data/room/test/000001"):
+    """A ``BopFrame`` of scene 1, image ``i`` (``root/rgb/<i>.png``, 640×480, ``CAMERA_K``)
+    with the world→camera pose ``(R, t)`` and the annotated ``objects``."""
+    from pathlib import Path
+
+    from jaxell.data.bop import BopFrame
+
+    path = Path(root) / "rgb" / f"{i:06d}.png"
+    return BopFrame(1, i, path, None, CAMERA_K, 640, 480, 1.0, tuple(objects), R, t)

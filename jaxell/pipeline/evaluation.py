@@ -131,8 +131,8 @@ def room_test_set(
             raise ValueError(f"unknown instance ids {sorted(unknown)}; known: {ids}")
         ids = [i for i in ids if i in set(objects)]
     train = {i: [] for i in ids}
-    for f, r in zip(frames, roles, strict=True):
-        for v in frame_views(f, 0.5) if r == "train" else ():
+    for f in (f for f, r in zip(frames, roles, strict=True) if r == "train"):
+        for v in frame_views(f, 0.5):
             if v.object_id in train:
                 train[v.object_id].append(v)
     labels = {c: by_id(c) for c in {o.obj_id for f in frames for o in f.objects}}
@@ -288,10 +288,12 @@ def _headline(runs: list[list[dict]]) -> dict:
     infinite error); methods on the same frames are paired."""
     from jaxell.metrics import with_interval
 
-    conv = {"valid": lambda r: float(r["valid"])}
-    table = lambda key: np.array(
-        [[conv.get(key, lambda r: np.inf if r[key] is None else r[key])(r) for r in rows]
-         for rows in runs], np.float64)  # fmt: skip
+    def value(r, key):
+        if key == "valid":
+            return float(r["valid"])
+        return np.inf if r[key] is None else r[key]
+
+    table = lambda key: np.array([[value(r, key) for r in rows] for rows in runs], np.float64)
     return {name: with_interval(table(key), stat) for name, key, stat in _HEADLINE}
 
 

@@ -2,14 +2,12 @@
 similarity give back that similarity with zero residuals; identical ellipsoids score no error
 and an IoU of 1; a known shift and scaling score their size."""
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 
 from jaxell.data import CalibratedImage, SceneModel
-from jaxell.data.bop import BopFrame, BopObject
-from jaxell.geometry import Ellipsoid, axis_angle, look_at, similarity_camera
+from jaxell.data.bop import BopObject
+from jaxell.geometry import Ellipsoid, look_at, similarity_camera
 from jaxell.pipeline import (
     align_cameras,
     alignment_table,
@@ -17,15 +15,17 @@ from jaxell.pipeline import (
     reconstruction_table,
     truth_cameras,
 )
-from jaxell.testing import CAMERA_K, random_rotations, room_scene
+from jaxell.testing import (
+    CAMERA_K,
+    SIMILARITY,
+    bop_frame,
+    pose_in_frame,
+    random_rotations,
+    room_scene,
+)
 
-S0, T0 = 0.37, np.array([1.0, -2.0, 0.5])
-R0 = axis_angle(np.array([0.3, -1.0, 0.4]), 1.1)
-
-
-def _frame(i, R, t, objects=()):
-    path = Path(f"/data/room/test/000001/rgb/{i:06d}.png")
-    return BopFrame(1, i, path, None, CAMERA_K, 640, 480, 1.0, tuple(objects), R, t)
+S0, R0, T0 = SIMILARITY
+_frame = bop_frame
 
 
 def _loop(n, radius=8.0):
@@ -38,11 +38,9 @@ def _loop(n, radius=8.0):
 
 
 def _in_sfm_frame(cam: CalibratedImage, name=None) -> CalibratedImage:
-    """The camera in a frame where the truth is ``X_t = S0 R0 X + T0``: centre
-    ``R0ᵀ (C − T0) / S0``, rotation ``R R0`` (the depth scale does not change the image)."""
-    R = cam.R @ R0
-    C = R0.T @ (cam.center - T0) / S0
-    return CalibratedImage(name or cam.name, cam.K, R, -R @ C, cam.width, cam.height, cam.path)
+    """The camera in the frame where the truth is ``X_t = S0 R0 X + T0``."""
+    R, t = pose_in_frame(cam.R, cam.t)
+    return CalibratedImage(name or cam.name, cam.K, R, t, cam.width, cam.height, cam.path)
 
 
 def test_truth_cameras_are_the_frames_poses_named_by_file():

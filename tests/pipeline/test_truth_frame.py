@@ -3,14 +3,12 @@ frame scores the error it was made with; each detection's own ellipse is the pro
 instance (IoU 1) or the box's inscribed ellipse (the shapely oracle's IoU); the headline numbers
 are those of NumPy on the per-frame rows."""
 
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 from jaxell.data import CalibratedImage, ObjectView, SceneModel
-from jaxell.data.bop import BopFrame
 from jaxell.detections import Detections
 from jaxell.geometry import (
     Ellipse,
@@ -32,21 +30,17 @@ from jaxell.pipeline import (
     truth_pose_summary,
     truth_pose_table,
 )
-from jaxell.testing import CAMERA_K, perturb_pose, polygon_iou
+from jaxell.testing import (
+    CAMERA_K,
+    SIMILARITY,
+    bop_frame,
+    perturb_pose,
+    polygon_iou,
+    pose_in_frame,
+)
 
-S0, T0 = 0.37, np.array([1.0, -2.0, 0.5])
-R0 = axis_angle(np.array([0.3, -1.0, 0.4]), 1.1)
-
-
-def _frame(i, R, t, objects=(), root=Path("/data/room/test/000001")):
-    path = root / "rgb" / f"{i:06d}.png"
-    return BopFrame(1, i, path, None, CAMERA_K, 640, 480, 1.0, tuple(objects), R, t)
-
-
-def _to_sfm(R, t):
-    """A truth-frame pose in the frame where ``X_t = S0 R0 X + T0``."""
-    Rs, C = R @ R0, R0.T @ (-R.T @ t - T0) / S0
-    return Rs, -Rs @ C
+S0, R0, T0 = SIMILARITY
+_frame, _to_sfm = bop_frame, pose_in_frame
 
 
 def _loc(R, t, ok=True, inliers=(0, -1, 2)):
