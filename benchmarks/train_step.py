@@ -1,7 +1,7 @@
 """Training speed of the ellipse regressor: jaxell (JAX/Flax NNX) against PyTorch, on this CPU.
 
     python -m benchmarks.train_step [--sizes 64 128 256] [--precisions float32 bfloat16]
-                                    [--threads 2] [--json PATH]
+                                    [--threads 2] [--devices N] [--json PATH]
 
 One training step = forward, sampling loss (25×25 grid), backward and Adam, on the same
 network (``jaxell.nn.model.EllipseRegressor`` and its PyTorch twin ``TorchRegressor`` below,
@@ -10,7 +10,10 @@ and the same batch. The two frameworks' steps are timed alternately in one proce
 a load change on the shared machine hits both; the best of ``--repeats`` is reported.
 Both use every core of the process's affinity mask (``--threads 1`` pins it to one core:
 on a shared machine, a one-thread comparison is far less sensitive to other jobs, which hit
-torch's OpenMP barriers much harder than XLA's thread pool).
+torch's OpenMP barriers much harder than XLA's thread pool): torch with one thread per core,
+jaxell as its command-line programs train (``jaxell.runtime``), data-parallel over one CPU
+device per core (``--devices N`` to choose; 1 is XLA's default of one device with a thread per
+core). Same global batch, same batch-norm statistics, same arithmetic either way.
 
 The headline is like for like: jaxell float32 against torch float32, and jaxell bfloat16
 (float32 parameters and accumulation, the ``im2col`` path of ``jaxell.nn.model``) against
@@ -35,12 +38,14 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 from flax import nnx
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from benchmarks._common import machine, parser, table, write_json
 from jaxell.geometry import Ellipse
 from jaxell.nn import model as nn_model
 from jaxell.nn.losses import sampling_loss
 from jaxell.nn.model import EllipseRegressor, ModelConfig, decode
+from jaxell.runtime import cpu_device_per_core, usable_cores
 
 DEFAULT_BATCH = {64: 16, 128: 8, 256: 2}
 
@@ -150,7 +155,8 @@ def _batch(px: int, batch: int, seed: int):
 
 
 def jaxell_step(cfg: ModelConfig, seed: int = 0):
-    """``(model, step, state)``: a jitted jaxell training step and its initial state."""
+    """``(model, step, state)``: a jitted jaxell training step and its initial state (on the
+    default device; ``measure`` replicates it over its devices)."""
     model = EllipseRegressor(cfg, seed=seed)
     model.train()
     graph, params, stats = nnx.split(model, nnx.Param, ...)
@@ -232,27 +238,34 @@ def measure(
     seed: int,
     precisions=("float32", "bfloat16"),
     conv: str = "auto",
+    conv_norm: str = "none",
+    devices: int = 1,
 ) -> dict:
     """Step times of jaxell and torch at one size, for each precision in ``precisions``.
 
     jaxell: ``ModelConfig(dtype=..., conv=conv)`` (bfloat16: float32 parameters and
-    accumulation). torch: eager, float32, or bfloat16 under ``torch.autocast``, each in both
+    accumulation), data-parallel over the first ``devices`` CPU devices as
+    ``jaxell.nn.train.Trainer`` runs it (the batch sharded, the state replicated). torch: eager,
+    float32, or bfloat16 under ``torch.autocast``, each in both
     memory formats (NCHW and ``channels_last``), the faster one reported as torch's time (a
     user picks the faster). Every step function is timed in the same alternated rounds.
     """
     import torch
 
     x, c, a, t = _batch(px, batch, seed)
-    jx = jnp.asarray(x)
-    gt = Ellipse.create(c, a, t, dtype=jnp.float32)
+    mesh = Mesh(np.array(jax.devices()[:devices]), ("data",))
+    replicated = NamedSharding(mesh, PartitionSpec())
+    sharded = NamedSharding(mesh, PartitionSpec("data"))
+    jx = jax.device_put(x, sharded)
+    gt = jax.device_put(Ellipse.create(c, a, t, dtype=jnp.float32), sharded)
     tx_ = torch.from_numpy(np.ascontiguousarray(x.transpose(0, 3, 1, 2)))
     tgt = tuple(torch.from_numpy(np.asarray(v, np.float32)) for v in (c, a, t))
     fns, compile_s = {}, {}
     for prec in precisions:
         cfg = ModelConfig(depth=depth, width=width, input_size=px, norm="batch", dtype=prec,
-                          conv=conv)  # fmt: skip
+                          conv=conv, conv_norm=conv_norm)  # fmt: skip
         model, step, state = jaxell_step(cfg, seed)
-        box = {"state": state}
+        box = {"state": jax.device_put(state, replicated)}
 
         def jstep(step=step, box=box):
             box["state"], loss = step(box["state"], jx, gt)
@@ -312,8 +325,13 @@ def main(argv=None) -> dict:
     p.add_argument("--conv", choices=("auto", "im2col", "xla"), default="auto")
     p.add_argument("--chunk-bytes", type=int,
                    help="bytes of one im2col chunk (jaxell.nn.model._CHUNK_BYTES)")  # fmt: skip
+    p.add_argument("--conv-norm", choices=("none", "batch"), default="none",
+                   help="batch-norm after every convolution (the cpu preset has it)")  # fmt: skip
     p.add_argument("--threads", type=int, choices=(1, 2), default=2,
                    help="1: pin the process to one core and give torch one thread")  # fmt: skip
+    p.add_argument("--devices", type=int,
+                   help="CPU devices jaxell's step is data-parallel over (default: one per "
+                        "core, as jaxell's command-line programs run, jaxell.runtime)")  # fmt: skip
     p.set_defaults(repeats=3)
     args = p.parse_args(argv)
     if args.chunk_bytes is not None:
@@ -324,16 +342,24 @@ def main(argv=None) -> dict:
         # Before XLA's CPU client exists: its thread pool follows the affinity mask.
         os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
     torch.set_num_threads(len(os.sched_getaffinity(0)))
+    devices = usable_cores() if args.devices is None else args.devices
+    if devices < 1:
+        p.error(f"--devices must be ≥ 1, got {devices}")
     batches = args.batch or [DEFAULT_BATCH.get(s, 4) for s in args.sizes]
+    for b in batches:
+        if b % devices:
+            p.error(f"every batch must be a multiple of --devices {devices}, got {b}")
+    if cpu_device_per_core(devices) is None:  # the user's XLA_FLAGS set the count
+        devices = min(devices, len(jax.devices()))
+    common = (args.depth, args.width, args.repeats, args.seed, args.precisions, args.conv)
     rows = [
-        measure(
-            px, b, args.depth, args.width, args.repeats, args.seed, args.precisions, args.conv
-        )  # fmt: skip
+        measure(px, b, *common, conv_norm=args.conv_norm, devices=devices)
         for px, b in zip(args.sizes, batches, strict=True)
     ]
     print(
         f"training step (forward, loss, backward, Adam), VGG-{args.depth} ×{args.width}, "
-        f"jaxell conv={args.conv} chunks={nn_model._CHUNK_BYTES} B, torch eager (the faster of "
+        f"conv batch-norm {args.conv_norm}, jaxell conv={args.conv} "
+        f"chunks={nn_model._CHUNK_BYTES} B on {devices} CPU device(s), torch eager (the faster of "
         f"NCHW and channels_last); {machine()['processor']}, {len(os.sched_getaffinity(0))} "
         f"cores, {matrix_features()}; jax {jax.__version__}, torch {torch.__version__}, "
         f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}"
@@ -358,7 +384,8 @@ def main(argv=None) -> dict:
     print(table(rows, cols[:1] + comp))
     out = {
         "depth": args.depth, "width": args.width, "precisions": args.precisions,
-        "conv": args.conv, "chunk_bytes": nn_model._CHUNK_BYTES, "threads": args.threads,
+        "conv": args.conv, "conv_norm": args.conv_norm, "devices": devices,
+        "chunk_bytes": nn_model._CHUNK_BYTES, "threads": args.threads,
         "matrix_features": matrix_features(), "machine": machine(), "sizes": rows,
     }  # fmt: skip
     write_json(args.json, out)

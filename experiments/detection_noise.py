@@ -253,7 +253,7 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-    from jaxell.cache import enable_compilation_cache
+    from jaxell.runtime import configure_cli
 
-    enable_compilation_cache()  # compiled programs reused by the next run (jaxell.cache)
+    configure_cli()  # one XLA device per core, compiled programs cached (jaxell.runtime)
     main()

@@ -328,5 +328,15 @@ def main(argv=None) -> int:
     return 0
 
 
+def cli() -> int:
+    """The ``jaxell`` command: ``main`` after the process setup of every jaxell command-line
+    program (``jaxell.runtime.configure_cli``: one XLA device per core, compiled programs
+    cached)."""
+    from jaxell.runtime import configure_cli
+
+    configure_cli()
+    return main()
+
+
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(cli())

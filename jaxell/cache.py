@@ -4,8 +4,9 @@ On a 2-core CPU one of jaxell's XLA programs (the localisation kernel, a trainin
 network's forward) takes 5–20 s to compile, every time a new process first calls it; the
 persistent cache writes each compiled program to disk, so that a second run of the same command
 loads it instead (``python -m benchmarks.compile`` measures both). The command-line programs
-(``python -m experiments.<name>``, ``python -m jaxell.nn.train``, ``python -m jaxell.data.synth``)
-call ``enable_compilation_cache()`` before their first compilation; the library itself, the
+(``python -m experiments.<name>``, ``jaxell``, ``python -m jaxell.nn.train``,
+``python -m jaxell.data.synth``) call ``enable_compilation_cache()`` before their first
+compilation, through ``jaxell.runtime.configure_cli``; the library itself, the
 benchmarks (which report compile times) and the test suite do not (a library should not write
 to a user's disk unasked; CI starts from an empty disk).
 

@@ -47,6 +47,9 @@ __all__ = [
     "photometric",
     "ellipse_mask",
     "make_batch",
+    "batch_homographies",
+    "batch_labels",
+    "batch_crops",
 ]
 
 MASKINGS = ("none", "ellipse", "mask")
@@ -328,6 +331,63 @@ def procedural_texture(rng: np.random.Generator, size: int) -> np.ndarray:
 _transform = jax.jit(transform_ellipse.kernel)
 
 
+def batch_homographies(
+    data: EllipseData, indices, size: int, rng: np.random.Generator, cfg: AugmentConfig
+) -> np.ndarray:
+    """Image → crop homographies ``(B, 3, 3)`` of ``data[indices]``: the square box crop, then a
+    random augmentation drawn from ``rng`` (its first draws; ``batch_crops`` continues)."""
+    M = crop_homography(square_boxes(data.boxes[np.asarray(indices)]), size)
+    return np.stack([sample_homography(rng, size, cfg) @ M[i] for i in range(len(M))])
+
+
+def batch_labels(data: EllipseData, indices, H: np.ndarray, size: int):
+    """Crop-normalised labels ``Ellipse (B,)`` float32 and ``valid (B,)`` bool (NumPy) of
+    ``data[indices]`` under homographies ``H (B, 3, 3)``, in one XLA call (any ``B``: a
+    training run transforms an epoch's labels at once, so that its batches are made on the
+    host alone)."""
+    e = data.ellipses[np.asarray(indices)]
+    # float32 is accurate here: transform_ellipse centres its factors (see the geometry docs).
+    NH = jnp.asarray(normalise_homography(size) @ H, jnp.float32)
+    lab, valid = _transform(Ellipse.create(e.center, e.axes, e.angle, dtype=jnp.float32), NH)
+    return Ellipse(*(np.asarray(v) for v in (lab.center, lab.axes, lab.angle))), np.asarray(valid)
+
+
+def batch_crops(
+    data: EllipseData,
+    indices,
+    H: np.ndarray,
+    labels: Ellipse,
+    valid: np.ndarray,
+    size: int,
+    rng: np.random.Generator,
+    cfg: AugmentConfig = NO_AUGMENT,
+    masking: str = "none",
+    backgrounds: Backgrounds | None = None,
+) -> np.ndarray:
+    """Crops ``(B, size, size, 3)`` uint8 of ``data[indices]`` warped by ``H`` (cv2, host only),
+    masked (``labels``/``valid`` for ``masking="ellipse"``) and photometrically augmented with
+    ``rng``."""
+    if masking not in MASKINGS:
+        raise ValueError(f"masking must be one of {MASKINGS}, got {masking!r}")
+    if masking == "mask" and data.masks is None:
+        raise ValueError("masking='mask' needs data.masks")
+    idx = np.asarray(indices)
+    bgs = backgrounds or Backgrounds()
+    out = np.empty((len(idx), size, size, 3), np.uint8)
+    for k, i in enumerate(idx):
+        crop = warp(data.images[i], H[k], size, "cubic")
+        if masking != "none":
+            if masking == "ellipse":
+                px = Ellipse(labels.center[k] * size - 0.5, labels.axes[k] * size, labels.angle[k])
+                keep = ellipse_mask(px, size) if valid[k] else np.ones((size, size), bool)
+            else:
+                m = warp(data.masks[i].astype(np.uint8) * 255, H[k], size, "linear")
+                keep = m >= 128
+            crop = np.where(keep[..., None], crop, bgs.sample(rng, size))
+        out[k] = photometric(crop, rng, cfg)
+    return out
+
+
 def make_batch(
     data: EllipseData,
     indices,
@@ -337,7 +397,8 @@ def make_batch(
     masking: str = "none",
     backgrounds: Backgrounds | None = None,
 ):
-    """Crops, labels and homographies for ``data[indices]``.
+    """Crops, labels and homographies for ``data[indices]`` (``batch_homographies``,
+    ``batch_labels``, ``batch_crops`` in turn).
 
     **Returns:** ``(images (B, size, size, 3) uint8, labels Ellipse (B,) float32
     crop-normalised, H (B, 3, 3) image → crop pixels, valid (B,) bool)``. ``valid`` is False
@@ -348,26 +409,7 @@ def make_batch(
         raise ValueError(f"masking must be one of {MASKINGS}, got {masking!r}")
     if masking == "mask" and data.masks is None:
         raise ValueError("masking='mask' needs data.masks")
-    idx = np.asarray(indices)
-    M = crop_homography(square_boxes(data.boxes[idx]), size)
-    H = np.stack([sample_homography(rng, size, cfg) @ M[i] for i in range(len(idx))])
-    e = data.ellipses[idx]
-    # float32 is accurate here: transform_ellipse centres its factors (see the geometry docs).
-    NH = jnp.asarray(normalise_homography(size) @ H, jnp.float32)
-    lab, valid = _transform(Ellipse.create(e.center, e.axes, e.angle, dtype=jnp.float32), NH)
-    lab = Ellipse(*(np.asarray(v) for v in (lab.center, lab.axes, lab.angle)))
-    valid = np.asarray(valid)
-    bgs = backgrounds or Backgrounds()
-    out = np.empty((len(idx), size, size, 3), np.uint8)
-    for k, i in enumerate(idx):
-        crop = warp(data.images[i], H[k], size, "cubic")
-        if masking != "none":
-            if masking == "ellipse":
-                px = Ellipse(lab.center[k] * size - 0.5, lab.axes[k] * size, lab.angle[k])
-                keep = ellipse_mask(px, size) if valid[k] else np.ones((size, size), bool)
-            else:
-                m = warp(data.masks[i].astype(np.uint8) * 255, H[k], size, "linear")
-                keep = m >= 128
-            crop = np.where(keep[..., None], crop, bgs.sample(rng, size))
-        out[k] = photometric(crop, rng, cfg)
+    H = batch_homographies(data, indices, size, rng, cfg)
+    lab, valid = batch_labels(data, indices, H, size)
+    out = batch_crops(data, indices, H, lab, valid, size, rng, cfg, masking, backgrounds)
     return out, lab, H, valid

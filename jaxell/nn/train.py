@@ -34,6 +34,7 @@ import time
 import warnings
 from pathlib import Path
 
+import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -49,6 +50,9 @@ from jaxell.nn.augment import (
     AugmentConfig,
     Backgrounds,
     EllipseData,
+    batch_crops,
+    batch_homographies,
+    batch_labels,
     make_batch,
 )
 from jaxell.nn.losses import LOSS_FORMS, ellipse_loss, multibin_loss
@@ -159,7 +163,9 @@ TRAIN_PRESETS = {
         lr=1e-3,
         lr_decay="cosine",
         eval_every=4,
-        checkpoint_every=4,
+        # One orbax save costs ~1 s on this CPU, against ~1 s per epoch of training: every 20
+        # epochs, a resumed run repeats at most 20 s of work.
+        checkpoint_every=20,
     ),
 }
 
@@ -329,8 +335,14 @@ class Trainer:
 
     def __init__(self, cfg: TrainConfig, steps_per_epoch: int, devices=None, init_weights=None):
         self.cfg = cfg
-        # This process's devices: in a multi-process run each trains its own networks.
-        devices = tuple(jax.local_devices() if devices is None else devices)
+        # This process's devices: in a multi-process run each trains its own networks. By
+        # default as many of them as divide the batch (one CPU device per core, see
+        # jaxell.runtime, may be more devices than a batch splits into).
+        if devices is None:
+            local = jax.local_devices()
+            devices = local[: max(k for k in range(1, len(local) + 1) if cfg.batch_size % k == 0)]
+        devices = tuple(devices)
+        self.devices = devices
         if cfg.batch_size % len(devices):
             raise ValueError(
                 f"batch_size {cfg.batch_size} must be a multiple of the {len(devices)} devices"
@@ -370,9 +382,11 @@ class Trainer:
         """Raw network outputs ``(N, k)`` for uint8 crops ``(N, S, S, 3)``, in eval mode;
         ``obj (N,)``: the head of each crop (default 0).
 
-        Runs in fixed-size chunks (padded), so that any ``N`` reuses one compiled program.
+        Runs in fixed-size chunks (padded; ``chunk`` rounded up to a multiple of the devices),
+        so that any ``N`` reuses one compiled program.
         """
-        chunk = chunk or self.cfg.batch_size
+        k = len(self.devices)
+        chunk = -(-(chunk or self.cfg.batch_size) // k) * k  # split evenly over the devices
         n = len(images)
         obj = np.zeros(n, np.int32) if obj is None else np.asarray(obj, np.int32)
         outs = []
@@ -393,8 +407,9 @@ class Trainer:
 
     # -- checkpoints ----------------------------------------------------------------------
 
-    def save(self, path: Path, extra: dict) -> None:
-        """Write the state to the checkpoint folder ``path``, replacing it crash-safely.
+    def save(self, path: Path, extra: dict, state: dict | None = None) -> None:
+        """Write ``state`` (default: the current one) to the checkpoint folder ``path``,
+        replacing it crash-safely.
 
         The new checkpoint is written beside it (``path.tmp``; complete once its
         ``train.json`` exists, written last and atomically) and swapped in by two renames,
@@ -406,7 +421,8 @@ class Trainer:
         tmp, old = _siblings(path)
         _discard(tmp)
         ckpt = checkpointer()
-        ckpt.save(tmp, self.state if jax.process_count() == 1 else jax.device_get(self.state))
+        state = self.state if state is None else state
+        ckpt.save(tmp, state if jax.process_count() == 1 else jax.device_get(state))
         ckpt.wait_until_finished()
         ckpt.close()
         write_json_atomic(tmp / "train.json", {"config": self.cfg.to_json(), **extra})
@@ -698,20 +714,23 @@ def train(
         val = (crops, labels, val_data.object_ids())
 
     def make(epoch):
+        """The epoch's batch maker. Its labels are transformed here, in one XLA call, so that
+        the prefetch thread does host work only (an XLA call from it queued behind the
+        training step on the same device, ~60 ms a batch); the same draws as ``make_batch``."""
         order = _epoch_order(cfg.seed, epoch, n)
+        bs = cfg.batch_size
+        idx = [order[b * bs : (b + 1) * bs] for b in range(steps)]
+        rngs = [_batch_rng(cfg.seed, epoch, b) for b in range(steps)]
+        aug = cfg.augment
+        H = [batch_homographies(train_data, idx[b], size, rngs[b], aug) for b in range(steps)]
+        lab, valid = batch_labels(train_data, np.concatenate(idx), np.concatenate(H), size)
 
         def f(b):
-            idx = order[b * cfg.batch_size : (b + 1) * cfg.batch_size]
-            imgs, lab, _, valid = make_batch(
-                train_data,
-                idx,
-                size,
-                _batch_rng(cfg.seed, epoch, b),
-                cfg.augment,
-                cfg.masking,
-                backgrounds,
-            )
-            return imgs, lab, valid, train_data.object_ids(idx)
+            rows = slice(b * bs, (b + 1) * bs)
+            lb = Ellipse(lab.center[rows], lab.axes[rows], lab.angle[rows])
+            imgs = batch_crops(train_data, idx[b], H[b], lb, valid[rows], size, rngs[b],
+                               cfg.augment, cfg.masking, backgrounds)  # fmt: skip
+            return imgs, lb, valid[rows], train_data.object_ids(idx[b])
 
         return f
 
@@ -726,8 +745,15 @@ def train(
     )
     last_iou = float("nan")
     best_state = best_info = None
+    best_unsaved = False
     t_run = time.perf_counter()
     elapsed0 = metrics[-1].get("elapsed_s", 0.0) if metrics else 0.0
+    # On CPU devices, cv2's pool (a thread per core) in the prefetch thread would take the
+    # cores from the devices' threads, which wait for each other at every batch-norm: one
+    # cv2 thread while training there.
+    cv_threads = cv2.getNumThreads()
+    if trainer.devices[0].platform == "cpu":
+        cv2.setNumThreads(1)
     try:
         for epoch in range(start, cfg.epochs):
             t0 = time.perf_counter()
@@ -773,18 +799,20 @@ def train(
                 last_iou = m["val_mean_iou"]
                 m["best"] = last_iou > best
                 if m["best"]:
+                    # Kept in memory, written with the next "last" checkpoint: one orbax save
+                    # costs ~1 s here, and the best epoch changes at most evaluations.
                     best = last_iou
-                    info = {"epoch": epoch, "best_iou": best, **m}
-                    if out is not None:
-                        trainer.save(out / "best", info)
-                    else:  # kept in memory (a multi-process worker's run)
-                        best_state, best_info = jax.device_get(trainer.state), dict(info)
+                    best_state = jax.tree.map(jnp.copy, trainer.state)  # the step donates it
+                    best_info, best_unsaved = {"epoch": epoch, "best_iou": best, **m}, True
             m["elapsed_s"] = elapsed0 + time.perf_counter() - t_run
             metrics.append(m)
             if out is not None:
                 with open(out / "metrics.jsonl", "a") as f:
                     f.write(json.dumps(m) + "\n")
                 if (epoch + 1) % cfg.checkpoint_every == 0 or epoch + 1 == cfg.epochs:
+                    if best_unsaved:
+                        trainer.save(out / "best", best_info, best_state)
+                        best_unsaved = False
                     trainer.save(out / "last", {"epoch": epoch, "best_iou": best, **m})
             bar.set_postfix(
                 loss=f"{m['loss']:.4g}", iou=f"{last_iou:.3f}", img_s=f"{m['images_per_s']:.1f}"
@@ -793,6 +821,11 @@ def train(
                 on_epoch_end(epoch, m)
     finally:
         bar.close()
+        cv2.setNumThreads(cv_threads)
+    if out is not None:  # on disk
+        best_state = best_info = None
+    elif best_state is not None:
+        best_state = jax.device_get(best_state)
     return TrainResult(losses, metrics, best, out, trainer, diagnostics, best_state, best_info)
 
 
@@ -1000,7 +1033,7 @@ def main(argv=None) -> TrainResult:
 
 
 if __name__ == "__main__":
-    from jaxell.cache import enable_compilation_cache
+    from jaxell.runtime import configure_cli
 
-    enable_compilation_cache()  # compiled programs reused by the next run (jaxell.cache)
+    configure_cli()  # one XLA device per core, compiled programs cached (jaxell.runtime)
     main()
