@@ -8,7 +8,8 @@ call (one call per object: networks are per object instance, as in the paper). I
 
 - draws each epoch's order and each batch's augmentation from ``(seed, epoch, batch)`` alone,
   so a run is deterministic for its seed and a resumed run sees the same batches;
-- prepares batches on a background thread (``cv2`` releases the GIL) while the device computes;
+- prepares batches on a background thread (``cv2`` releases the GIL) while the device computes,
+  through all the run's batches (their labels transformed beforehand, an epoch per XLA call);
 - runs one jitted step (forward, loss, backward, Adam) with the batch sharded over the given
   devices and the parameters replicated (``jax.sharding``; with batch-norm, the statistics
   are those of the whole global batch, so the trajectory does not depend on the device count);
@@ -88,7 +89,8 @@ class TrainConfig:
       multibin head uses ``multibin_loss`` instead.
     - `augment`, `masking` (``"none"``, ``"ellipse"``, ``"mask"``): see ``jaxell.nn.augment``.
     - `checkpoint_every`: period of the ``last`` checkpoint in epochs (the last epoch is
-      always saved); a resumed run restarts after the latest saved epoch.
+      always saved), and of the ``best`` one (kept in memory from its epoch until then); a
+      resumed run restarts after the latest saved epoch.
     - `seed`: initialisation, data order and augmentation.
     """
 
@@ -162,9 +164,9 @@ TRAIN_PRESETS = {
         batch_size=16,
         lr=1e-3,
         lr_decay="cosine",
-        eval_every=4,
-        # One orbax save costs ~1 s on this CPU, against ~1 s per epoch of training: every 20
-        # epochs, a resumed run repeats at most 20 s of work.
+        # A validation pass (~0.3 s) and an orbax save (~1 s) cost about an epoch of training
+        # each on this CPU: every 10 and 20 epochs (a resumed run repeats at most 20 epochs).
+        eval_every=10,
         checkpoint_every=20,
     ),
 }
@@ -713,10 +715,9 @@ def train(
         )
         val = (crops, labels, val_data.object_ids())
 
-    def make(epoch):
-        """The epoch's batch maker. Its labels are transformed here, in one XLA call, so that
-        the prefetch thread does host work only (an XLA call from it queued behind the
-        training step on the same device, ~60 ms a batch); the same draws as ``make_batch``."""
+    def plan(epoch):
+        """An epoch's batches before their crops: indices, generators, homographies and
+        labels (the draws of ``make_batch``, its labels transformed in one XLA call)."""
         order = _epoch_order(cfg.seed, epoch, n)
         bs = cfg.batch_size
         idx = [order[b * bs : (b + 1) * bs] for b in range(steps)]
@@ -724,15 +725,21 @@ def train(
         aug = cfg.augment
         H = [batch_homographies(train_data, idx[b], size, rngs[b], aug) for b in range(steps)]
         lab, valid = batch_labels(train_data, np.concatenate(idx), np.concatenate(H), size)
+        return idx, rngs, H, lab, valid
 
-        def f(b):
-            rows = slice(b * bs, (b + 1) * bs)
-            lb = Ellipse(lab.center[rows], lab.axes[rows], lab.angle[rows])
-            imgs = batch_crops(train_data, idx[b], H[b], lb, valid[rows], size, rngs[b],
-                               cfg.augment, cfg.masking, backgrounds)  # fmt: skip
-            return imgs, lb, valid[rows], train_data.object_ids(idx[b])
+    # Every epoch planned here, so that the prefetch thread, which runs through all the
+    # run's batches without stopping at epochs, does host work only: an XLA call from it
+    # would queue behind the training step on the same device (~60 ms a batch).
+    plans = [plan(e) for e in range(start, cfg.epochs)]
 
-        return f
+    def make(g):
+        idx, rngs, H, lab, valid = plans[g // steps]
+        b = g % steps
+        rows = slice(b * cfg.batch_size, (b + 1) * cfg.batch_size)
+        lb = Ellipse(lab.center[rows], lab.axes[rows], lab.angle[rows])
+        imgs = batch_crops(train_data, idx[b], H[b], lb, valid[rows], size, rngs[b],
+                           cfg.augment, cfg.masking, backgrounds)  # fmt: skip
+        return imgs, lb, valid[rows], train_data.object_ids(idx[b])
 
     losses: list[float] = []
     diagnostics: dict[str, list[float]] = {k: [] for k in DIAGNOSTICS}
@@ -754,31 +761,28 @@ def train(
     cv_threads = cv2.getNumThreads()
     if trainer.devices[0].platform == "cpu":
         cv2.setNumThreads(1)
+    pre = _Prefetch(make, len(plans) * steps)
     try:
         for epoch in range(start, cfg.epochs):
             t0 = time.perf_counter()
-            pre = _Prefetch(make(epoch), steps)
             epoch_losses = []
             epoch_diag = {k: [] for k in DIAGNOSTICS}
-            try:
-                pending = None
-                for _ in range(steps):
-                    imgs, lab, valid, obj = pre.get()
-                    loss = trainer.step(imgs, lab, valid, obj), trainer.last_diagnostics
-                    if pending is not None:  # read the previous loss: the device stays busy
-                        epoch_losses.append(_read(pending, epoch_diag))
-                        bar.update(1)
-                        dt = time.perf_counter() - t0
-                        bar.set_postfix(
-                            loss=f"{epoch_losses[-1]:.4g}",
-                            iou=f"{last_iou:.3f}",
-                            img_s=f"{len(epoch_losses) * cfg.batch_size / dt:.1f}",
-                        )
-                    pending = loss
-                epoch_losses.append(_read(pending, epoch_diag))
-                bar.update(1)
-            finally:
-                pre.close()
+            pending = None
+            for _ in range(steps):
+                imgs, lab, valid, obj = pre.get()
+                loss = trainer.step(imgs, lab, valid, obj), trainer.last_diagnostics
+                if pending is not None:  # read the previous loss: the device stays busy
+                    epoch_losses.append(_read(pending, epoch_diag))
+                    bar.update(1)
+                    dt = time.perf_counter() - t0
+                    bar.set_postfix(
+                        loss=f"{epoch_losses[-1]:.4g}",
+                        iou=f"{last_iou:.3f}",
+                        img_s=f"{len(epoch_losses) * cfg.batch_size / dt:.1f}",
+                    )
+                pending = loss
+            epoch_losses.append(_read(pending, epoch_diag))
+            bar.update(1)
             dt = time.perf_counter() - t0
             losses.extend(epoch_losses)
             for k, v in epoch_diag.items():
@@ -820,6 +824,7 @@ def train(
             if on_epoch_end is not None:
                 on_epoch_end(epoch, m)
     finally:
+        pre.close()
         bar.close()
         cv2.setNumThreads(cv_threads)
     if out is not None:  # on disk

@@ -10,6 +10,9 @@ from jaxell.nn.augment import (
     AugmentConfig,
     Backgrounds,
     EllipseData,
+    batch_crops,
+    batch_homographies,
+    batch_labels,
     ellipse_mask,
     make_batch,
     photometric,
@@ -107,6 +110,31 @@ def test_batches_are_deterministic_for_a_seed():
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
         np.testing.assert_array_equal(x, y)
     assert not np.array_equal(a[0], c[0])
+
+
+def test_an_epochs_labels_in_one_call_give_the_batches_of_make_batch():
+    # What train() does: each batch's homographies drawn first, the epoch's labels transformed
+    # in one call, then each batch's crops from its own generator, where make_batch left it.
+    data = toy(6, seed=3)
+    batches, seeds = [[4, 0], [2, 5], [1, 3]], [7, 8, 9]
+    want = [
+        make_batch(data, b, 32, np.random.default_rng(s), STRONG, "ellipse")
+        for b, s in zip(batches, seeds, strict=True)
+    ]
+    rngs = [np.random.default_rng(s) for s in seeds]
+    H = [batch_homographies(data, b, 32, r, STRONG) for b, r in zip(batches, rngs, strict=True)]
+    lab, valid = batch_labels(data, np.concatenate(batches), np.concatenate(H), 32)
+    for k, (b, r) in enumerate(zip(batches, rngs, strict=True)):
+        rows = slice(2 * k, 2 * k + 2)
+        lb = Ellipse(lab.center[rows], lab.axes[rows], lab.angle[rows])
+        imgs = batch_crops(data, b, H[k], lb, valid[rows], 32, r, STRONG, "ellipse")
+        w_imgs, w_lab, w_H, w_valid = want[k]
+        np.testing.assert_array_equal(H[k], w_H)
+        np.testing.assert_array_equal(valid[rows], w_valid)
+        for got, exp in zip(jax.tree.leaves(lb), jax.tree.leaves(w_lab), strict=True):
+            np.testing.assert_allclose(got, exp, rtol=0, atol=1e-6)
+        assert np.abs(imgs.astype(int) - w_imgs).max() <= 1  # the ellipse mask's rounding
+        assert not np.array_equal(imgs, want[(k + 1) % 3][0])
 
 
 @pytest.mark.parametrize("masking", ["ellipse", "mask"])
