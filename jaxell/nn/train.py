@@ -164,9 +164,9 @@ TRAIN_PRESETS = {
         batch_size=16,
         lr=1e-3,
         lr_decay="cosine",
-        # A validation pass (~0.3 s) and an orbax save (~1 s) cost about an epoch of training
-        # each on this CPU: every 10 and 20 epochs (a resumed run repeats at most 20 epochs).
-        eval_every=10,
+        eval_every=4,
+        # An orbax save costs ~1 s on this CPU, about an epoch of training: every 20 epochs (a
+        # resumed run repeats at most 20 epochs; the best one is written with the last).
         checkpoint_every=20,
     ),
 }
