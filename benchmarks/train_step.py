@@ -7,7 +7,9 @@ One training step = forward, sampling loss (25×25 grid), backward and Adam, on 
 network (``jaxell.nn.model.EllipseRegressor`` and its PyTorch twin ``TorchRegressor`` below,
 with the same weights: ``tests/nn/test_model.py`` checks that they compute the same outputs)
 and the same batch. The two frameworks' steps are timed alternately in one process, so that
-a load change on the shared machine hits both; the best of ``--repeats`` is reported.
+a load change on the shared machine hits both; the best of ``--repeats`` rounds of
+``--steps`` consecutive steps is reported (one step by default; ten measure the sustained
+rate a training run sees, where the best single step of a noisy machine can be a lucky one).
 Both use every core of the process's affinity mask (``--threads 1`` pins it to one core:
 on a shared machine, a one-thread comparison is far less sensitive to other jobs, which hit
 torch's OpenMP barriers much harder than XLA's thread pool): torch with one thread per core,
@@ -215,17 +217,20 @@ def _torch_step(net, opt, x, gt, bf16: bool, channels_last: bool):
     return step
 
 
-def _best(fns: dict, repeats: int) -> dict:
-    """Best wall time of each step function over ``repeats`` rounds, alternated within each
-    round (a load change on the shared machine hits them all), after one warm-up each."""
+def _best(fns: dict, repeats: int, steps: int = 1) -> dict:
+    """Best wall time per step of each step function over ``repeats`` rounds of ``steps``
+    consecutive steps, alternated within each round (a load change on the shared machine hits
+    them all), after one warm-up each. More than one step per round measures the sustained
+    rate a training run sees, where the best single step can be a lucky one."""
     for f in fns.values():
         f()
     best = dict.fromkeys(fns, float("inf"))
     for _ in range(repeats):
         for k, f in fns.items():
             t0 = time.perf_counter()
-            f()
-            best[k] = min(best[k], time.perf_counter() - t0)
+            for _ in range(steps):
+                f()
+            best[k] = min(best[k], (time.perf_counter() - t0) / steps)
     return best
 
 
@@ -240,6 +245,7 @@ def measure(
     conv: str = "auto",
     conv_norm: str = "none",
     devices: int = 1,
+    steps: int = 1,
 ) -> dict:
     """Step times of jaxell and torch at one size, for each precision in ``precisions``.
 
@@ -282,7 +288,7 @@ def measure(
         jstep()
         compile_s[prec] = time.perf_counter() - t0
         fns[f"jaxell {prec}"] = jstep
-    best = _best(fns, repeats)
+    best = _best(fns, repeats, steps)
     row = {"load1": os.getloadavg()[0], "px": px, "batch": batch}
     for prec in precisions:
         short = {"float32": "f32", "bfloat16": "bf16"}[prec]
@@ -332,8 +338,12 @@ def main(argv=None) -> dict:
     p.add_argument("--devices", type=int,
                    help="CPU devices jaxell's step is data-parallel over (default: one per "
                         "core, as jaxell's command-line programs run, jaxell.runtime)")  # fmt: skip
+    p.add_argument("--steps", type=int, default=1,
+                   help="consecutive steps per timed round (the best round is kept)")  # fmt: skip
     p.set_defaults(repeats=3)
     args = p.parse_args(argv)
+    if args.steps < 1:
+        p.error(f"--steps must be ≥ 1, got {args.steps}")
     if args.chunk_bytes is not None:
         if args.chunk_bytes < 1:
             p.error(f"--chunk-bytes must be positive, got {args.chunk_bytes}")
@@ -353,13 +363,14 @@ def main(argv=None) -> dict:
         devices = min(devices, len(jax.devices()))
     common = (args.depth, args.width, args.repeats, args.seed, args.precisions, args.conv)
     rows = [
-        measure(px, b, *common, conv_norm=args.conv_norm, devices=devices)
+        measure(px, b, *common, conv_norm=args.conv_norm, devices=devices, steps=args.steps)
         for px, b in zip(args.sizes, batches, strict=True)
     ]
     print(
         f"training step (forward, loss, backward, Adam), VGG-{args.depth} ×{args.width}, "
         f"conv batch-norm {args.conv_norm}, jaxell conv={args.conv} "
-        f"chunks={nn_model._CHUNK_BYTES} B on {devices} CPU device(s), torch eager (the faster of "
+        f"chunks={nn_model._CHUNK_BYTES} B on {devices} CPU device(s), best of {args.repeats} "
+        f"rounds of {args.steps} step(s), torch eager (the faster of "
         f"NCHW and channels_last); {machine()['processor']}, {len(os.sched_getaffinity(0))} "
         f"cores, {matrix_features()}; jax {jax.__version__}, torch {torch.__version__}, "
         f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}"
@@ -384,7 +395,7 @@ def main(argv=None) -> dict:
     print(table(rows, cols[:1] + comp))
     out = {
         "depth": args.depth, "width": args.width, "precisions": args.precisions,
-        "conv": args.conv, "conv_norm": args.conv_norm, "devices": devices,
+        "conv": args.conv, "conv_norm": args.conv_norm, "devices": devices, "steps": args.steps,
         "chunk_bytes": nn_model._CHUNK_BYTES, "threads": args.threads,
         "matrix_features": matrix_features(), "machine": machine(), "sizes": rows,
     }  # fmt: skip
