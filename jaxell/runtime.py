@@ -2,15 +2,16 @@
 persistent compilation cache (``jaxell.cache``).
 
 XLA:CPU runs each operation of a program over one shared pool of threads. The regressor's
-training step at the ``cpu`` preset (VGG-11 ×0.25 on 64 px crops, batch 16) is a chain of
-small operations, and on two cores the pool's synchronisation between them costs most of what
-the second thread brings. Data parallelism over one CPU device per core does not pay it: each
-device runs its half of the batch on its own thread, and ``jaxell.nn.train.Trainer`` shards
-its batch over the devices (the same global batch, batch-norm statistics over all of it, the
-gradients summed across devices). Measured on a 2-core AMD EPYC (AVX2), the median of 15
-rounds of 10 steps: 127 img/s on one device against 211 img/s on two (the `cpu` preset's step,
-``benchmarks/train_step.py``'s step function). Programs that are not sharded (prediction,
-localisation) run on the first device as before.
+training step at the ``cpu`` preset (VGG-11 ×0.25 on 64 px crops, batch 16) is a chain of small
+operations, and the pool's threads meet at every one of them. Data parallelism over one CPU
+device per core does not pay that: each device runs its half of the batch on its own thread,
+and ``jaxell.nn.train.Trainer`` shards its batch over the devices (the same global batch,
+batch-norm statistics over all of it, the gradients summed across devices). Measured on a
+2-core AMD EPYC (AVX2), rounds of ten consecutive steps of the `cpu` preset (``python -m
+benchmarks.train_step --depth 11 --width 0.25 --sizes 64 --batch 16 --conv-norm batch
+--precisions float32 --steps 10 --repeats 5 --devices 1``, then ``2``): 206 against 301
+images/s. Programs that are not sharded (prediction, localisation) run on the first device as
+before.
 
 ``configure_cli()`` is what every ``python -m experiments.<name>``, ``jaxell …``,
 ``python -m jaxell.nn.train`` and ``python -m jaxell.data.synth`` calls before its first JAX

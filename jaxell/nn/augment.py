@@ -405,10 +405,6 @@ def make_batch(
     where the warped label is not an ellipse (never for the default magnitudes); such slots
     should be left out of the loss.
     """
-    if masking not in MASKINGS:
-        raise ValueError(f"masking must be one of {MASKINGS}, got {masking!r}")
-    if masking == "mask" and data.masks is None:
-        raise ValueError("masking='mask' needs data.masks")
     H = batch_homographies(data, indices, size, rng, cfg)
     lab, valid = batch_labels(data, indices, H, size)
     out = batch_crops(data, indices, H, lab, valid, size, rng, cfg, masking, backgrounds)

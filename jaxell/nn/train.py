@@ -35,7 +35,6 @@ import time
 import warnings
 from pathlib import Path
 
-import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -165,7 +164,7 @@ TRAIN_PRESETS = {
         lr=1e-3,
         lr_decay="cosine",
         eval_every=4,
-        # An orbax save costs ~1 s on this CPU, about an epoch of training: every 20 epochs (a
+        # An orbax save costs 1–2 s on this CPU, 1–2 epochs of training: every 20 epochs (a
         # resumed run repeats at most 20 epochs; the best one is written with the last).
         checkpoint_every=20,
     ),
@@ -755,12 +754,6 @@ def train(
     best_unsaved = False
     t_run = time.perf_counter()
     elapsed0 = metrics[-1].get("elapsed_s", 0.0) if metrics else 0.0
-    # On CPU devices, cv2's pool (a thread per core) in the prefetch thread would take the
-    # cores from the devices' threads, which wait for each other at every batch-norm: one
-    # cv2 thread while training there.
-    cv_threads = cv2.getNumThreads()
-    if trainer.devices[0].platform == "cpu":
-        cv2.setNumThreads(1)
     pre = _Prefetch(make, len(plans) * steps)
     try:
         for epoch in range(start, cfg.epochs):
@@ -826,7 +819,6 @@ def train(
     finally:
         pre.close()
         bar.close()
-        cv2.setNumThreads(cv_threads)
     if out is not None:  # on disk
         best_state = best_info = None
     elif best_state is not None:
