@@ -83,6 +83,9 @@ def _parser():
     p.add_argument("--conv-norm", choices=["none", "batch"], help="override the preset's")
     p.add_argument("--form", help="override the preset's loss (jaxell.nn.losses.LOSS_FORMS)")
     p.add_argument("--lr-decay", choices=["halve", "cosine"], help="override the preset's")
+    p.add_argument("--select", choices=["val", "last"], help="override the preset's network: "
+                   "the best epoch on a held-out sixth of the training views, or the last epoch "
+                   "with every view training")  # fmt: skip
     p.add_argument("--noise-deg", type=float, default=2.0, help="orientation noise per Euler angle")
     from jaxell.pipeline.distributed import add_arguments
 
@@ -93,7 +96,8 @@ def _parser():
 def _config(args, seed: int):
     from jaxell.nn.train import training_config
 
-    over = {k: v for k, v in (("form", args.form), ("lr_decay", args.lr_decay)) if v is not None}
+    over = {k: v for k, v in (("form", args.form), ("lr_decay", args.lr_decay),
+                              ("select", args.select)) if v is not None}  # fmt: skip
     model = {"conv_norm": args.conv_norm} if args.conv_norm else None
     return training_config(args.preset, epochs=args.epochs, batch_size=args.batch_size, seed=seed,
                            model=model, **over)  # fmt: skip
@@ -123,8 +127,9 @@ def run_object(root: Path, split: str, obj_id: int, name: str, args, out: Path):
     except ValueError as e:
         raise SystemExit(str(e)) from None
     images = [read_rgb(v.image_path) for v in o.test]
-    # A sixth of the training images validates (best checkpoint), as the reference does; the
-    # first seed's run keeps the folder other experiments reuse (runs/<object>). Neither
+    # The cpu preset's network is the last epoch's, every training view fitting (``--select
+    # val``: the reference's best epoch on a held-out sixth of them); the first seed's run
+    # keeps the folder other experiments reuse (runs/<object>). Neither
     # baseline depends on the training seed.
     configs = [_config(args, seed) for seed in settings["seeds"]]
     got = seed_positions(o, configs, out / "runs", name, tta=args.tta, images=images,

@@ -7,7 +7,13 @@ so every candidate object's network is run on every box (paper, "Data associatio
 Test-time augmentation (``tta=n``): each box is also cropped through ``n − 1`` fixed in-plane
 rotations and shifts of the crop (``tta_homographies``, magnitudes inside the training
 augmentation's), every prediction is mapped back to the image exactly (a conic maps to a
-conic) and the ``n`` ellipses are averaged as Gaussians (mean centre, mean shape matrix Σ).
+conic) and the ``n`` ellipses are averaged: the mean centre, the orientation and aspect of the
+mean shape matrix Σ, and the geometric mean of their areas. The mean Σ alone is larger than
+its parts whenever their orientations differ (√det of a mean of positive-definite matrices is
+at least the mean of their √det: Minkowski's determinant inequality), and the area is what
+sets the depth of a P1E position: on the main job's networks the mean Σ's scale was
++0.97 % / +0.87 % too large on average on the ape and the driller, the geometric mean's
++0.68 % / +0.61 % (docs/results/linemod_position.md, the levers).
 """
 
 from __future__ import annotations
@@ -62,12 +68,15 @@ def _fields(e: Ellipse) -> tuple:
     return e.center, e.axes, e.angle
 
 
-def _mean_gaussian(e: Ellipse, axis: int) -> Ellipse:
-    """The ellipse of the mean centre and mean shape matrix along ``axis`` (NumPy float64)."""
+def _mean_ellipse(e: Ellipse, axis: int) -> Ellipse:
+    """The mean of ellipses along ``axis`` (NumPy float64): mean centre, the orientation and
+    aspect ratio of the mean shape matrix, the geometric mean of the areas (``π a b``)."""
     c = np.asarray(e.center, np.float64).mean(axis)
     S = np.asarray(shape_matrix(e), np.float64).mean(axis)
     w, v = np.linalg.eigh(S)  # ascending
     axes = np.sqrt(np.maximum(w[..., ::-1], 0.0))
+    log_ab = np.log(np.asarray(e.axes, np.float64)).sum(-1).mean(axis)
+    axes = axes * np.exp(0.5 * (log_ab - np.log(axes).sum(-1)))[..., None]
     major = v[..., :, 1]
     angle = np.arctan2(major[..., 1], major[..., 0])
     angle = (angle + np.pi / 2) % np.pi - np.pi / 2
@@ -211,7 +220,7 @@ def _predict_tta(image, boxes, nets: list, n: int) -> Ellipse:
         e = net(crops)  # (B·n,) crop-normalised
         e = Ellipse(*(np.asarray(v, np.float64).reshape((B, n) + v.shape[1:]) for v in _fields(e)))
         img, _ = transform_ellipse(e, back)
-        parts.append(_mean_gaussian(Ellipse(*(np.asarray(v) for v in _fields(img))), axis=1))
+        parts.append(_mean_ellipse(Ellipse(*(np.asarray(v) for v in _fields(img))), axis=1))
     return Ellipse(
         *(np.stack([getattr(p, f) for p in parts], axis=1) for f in ("center", "axes", "angle"))
     )

@@ -72,6 +72,10 @@ __all__ = [
 ]
 
 
+#: ``TrainConfig.select``: the best validation epoch's weights, or the last epoch's.
+SELECTIONS = ("val", "last")
+
+
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
     """One object's training run.
@@ -91,6 +95,10 @@ class TrainConfig:
       always saved), and of the ``best`` one (kept in memory from its epoch until then); a
       resumed run restarts after the latest saved epoch.
     - `seed`: initialisation, data order and augmentation.
+    - `select`: which weights are the run's network (its ``best`` checkpoint): ``"val"``, the
+      epoch of the best validation IoU (the reference; ``jaxell.pipeline.train_object`` then
+      holds out a sixth of the views to validate), or ``"last"``, the last epoch's (every view
+      trains; a validation set, if given, is still scored every `eval_every` epochs).
     """
 
     model: ModelConfig = PRESETS["cpu"]
@@ -105,12 +113,15 @@ class TrainConfig:
     masking: str = "none"
     checkpoint_every: int = 1
     seed: int = 0
+    select: str = "val"
 
     def __post_init__(self):
         if self.masking not in MASKINGS:
             raise ValueError(f"masking must be one of {MASKINGS}, got {self.masking!r}")
         if self.lr_decay not in ("halve", "cosine"):
             raise ValueError(f"lr_decay must be 'halve' or 'cosine', got {self.lr_decay!r}")
+        if self.select not in SELECTIONS:
+            raise ValueError(f"select must be one of {SELECTIONS}, got {self.select!r}")
         if self.form not in LOSS_FORMS:
             raise ValueError(f"form must be one of {LOSS_FORMS}, got {self.form!r}")
         for name in ("epochs", "batch_size", "eval_every", "checkpoint_every"):
@@ -167,6 +178,10 @@ TRAIN_PRESETS = {
         # An orbax save costs 1–2 s on this CPU, 1–2 epochs of training: every 20 epochs (a
         # resumed run repeats at most 20 epochs; the best one is written with the last).
         checkpoint_every=20,
+        # The last epoch's weights, every view training: a fifth more steps per epoch, and no
+        # choice among epochs by the IoU of ~33 views (docs/results/linemod_position.md, the
+        # levers: the gain is the steps' more than the views').
+        select="last",
     ),
 }
 
@@ -181,7 +196,9 @@ class TrainResult:
 
     losses: list[float]
     metrics: list[dict]
-    best_iou: float
+    #: The validation IoU of the ``best`` checkpoint's epoch (``select="last"``: the last
+    #: epoch's, None without a validation set; ``"val"`` without one: −1).
+    best_iou: float | None
     out_dir: Path | None
     trainer: Trainer
     #: Per-step diagnostics of the steps this call ran, aligned with ``losses``:
@@ -204,13 +221,22 @@ def _loss_values(out, labels: Ellipse, cfg: TrainConfig):
     return multibin_loss(out, labels, cfg.model.bins)
 
 
-@functools.lru_cache(maxsize=16)
 def _compiled(cfg: TrainConfig, steps_per_epoch: int, devices: tuple):
     """Graph definitions, optimiser and jitted functions for one (config, devices).
 
-    Cached, so that every ``Trainer`` of the same configuration in a process (a resumed run,
-    the tests) shares one compilation.
+    Cached on the fields the programs depend on, so that every ``Trainer`` of the same
+    network, loss and schedule in a process (another seed, augmentation, validation period or
+    ``select``, a resumed run, the tests) shares one compilation.
     """
+    program = dataclasses.replace(
+        cfg, eval_every=1, checkpoint_every=1, seed=0, select="val", augment=AugmentConfig(),
+        masking="none", batch_size=1,
+    )  # fmt: skip
+    return _programs(program, steps_per_epoch, devices)
+
+
+@functools.lru_cache(maxsize=16)
+def _programs(cfg: TrainConfig, steps_per_epoch: int, devices: tuple):
     mesh = Mesh(np.array(devices), ("data",))
     replicated = NamedSharding(mesh, PartitionSpec())
     sharded = NamedSharding(mesh, PartitionSpec("data"))
@@ -791,16 +817,20 @@ def train(
             for k, v in epoch_diag.items():
                 m[k] = float(np.mean(v))
                 m[f"{k}_max"] = float(np.max(v))
-            if val is not None and ((epoch + 1) % cfg.eval_every == 0 or epoch + 1 == cfg.epochs):
+            final = epoch + 1 == cfg.epochs
+            if val is not None and ((epoch + 1) % cfg.eval_every == 0 or final):
                 m.update(evaluate(trainer, *val))
                 last_iou = m["val_mean_iou"]
+            if cfg.select == "val" and "val_mean_iou" in m:
                 m["best"] = last_iou > best
-                if m["best"]:
-                    # Kept in memory, written with the next "last" checkpoint: one orbax save
-                    # costs ~1 s here, and the best epoch changes at most evaluations.
-                    best = last_iou
-                    best_state = jax.tree.map(jnp.copy, trainer.state)  # the step donates it
-                    best_info, best_unsaved = {"epoch": epoch, "best_iou": best, **m}, True
+            elif cfg.select == "last":
+                m["best"] = final
+            if m.get("best"):
+                # Kept in memory, written with the next "last" checkpoint: one orbax save
+                # costs ~1 s here, and the best epoch changes at most evaluations.
+                best = m.get("val_mean_iou")  # None: "last" without a validation set
+                best_state = jax.tree.map(jnp.copy, trainer.state)  # the step donates it
+                best_info, best_unsaved = {"epoch": epoch, "best_iou": best, **m}, True
             m["elapsed_s"] = elapsed0 + time.perf_counter() - t_run
             metrics.append(m)
             if out is not None:
@@ -919,6 +949,11 @@ def _parser():
     p.add_argument("--form", choices=LOSS_FORMS)
     p.add_argument("--head", choices=("sampling", "multibin"))
     p.add_argument("--masking", choices=MASKINGS)
+    p.add_argument(
+        "--select",
+        choices=SELECTIONS,
+        help="the network: the best validation epoch's or the last epoch's weights",
+    )
     p.add_argument("--backgrounds", help="folder of background images (default: procedural)")
     p.add_argument("--no-augment", action="store_true")
     p.add_argument("--init-weights", help="local torchvision vgg state_dict (.pth or .npz)")
@@ -974,6 +1009,7 @@ def main(argv=None) -> TrainResult:
             "form",
             "masking",
             "seed",
+            "select",
         )
         if getattr(args, k) is not None
     }
@@ -1016,15 +1052,14 @@ def main(argv=None) -> TrainResult:
     except ValueError as e:  # bad data, or a checkpoint of another configuration in --out
         p.exit(2, f"{p.prog}: error: {e}\n")
     total = time.perf_counter() - t0
-    best = max(
-        (m for m in res.metrics if "val_mean_iou" in m),
-        key=lambda m: m["val_mean_iou"],
-        default=None,
-    )
-    summary = {"preset": args.preset, "wall_s": total, "best_iou": res.best_iou}
+    # The epoch of the ``best`` checkpoint (``--select``): the last one marked best.
+    best = next((m for m in reversed(res.metrics) if m.get("best")), None)
+    summary = {"preset": args.preset, "select": cfg.select, "wall_s": total,
+               "best_iou": res.best_iou}  # fmt: skip
     if best is not None:
-        summary.update(best_epoch=best["epoch"], best_frac_iou_gt_0_8=best["val_frac_iou_gt_0.8"])
-        summary["time_to_best_s"] = best["elapsed_s"]
+        summary.update(best_epoch=best["epoch"], time_to_best_s=best["elapsed_s"])
+        if "val_frac_iou_gt_0.8" in best:
+            summary["best_frac_iou_gt_0_8"] = best["val_frac_iou_gt_0.8"]
     print(json.dumps(summary))
     return res
 

@@ -54,7 +54,7 @@ from jaxell.pipeline.objects import (
     project_labels,
     split_object,
 )
-from jaxell.pipeline.training import PendingRun, predict_views, train_object
+from jaxell.pipeline.training import PendingRun, _iou_or_none, predict_views, train_object
 
 __all__ = [
     "training_seeds",
@@ -227,8 +227,8 @@ def with_ellipsoid(o: PositionObject, ellipsoid: Ellipsoid) -> PositionObject:
 
 class SeedNetwork(NamedTuple):
     """One training seed's network: the ``network``, its best validation IoU (None when
-    reused), the folder of its ``checkpoint``, and the ``PendingRun`` a process of a
-    multi-process run leaves to process 0 (else None)."""
+    reused or not validated), the folder of its ``checkpoint``, and the ``PendingRun`` a
+    process of a multi-process run leaves to process 0 (else None)."""
 
     network: object
     best_iou: float | None
@@ -262,8 +262,8 @@ def train_seeds(
             out.append(SeedNetwork(load_network(given), None, given))
             continue
         t = train_object(views, labels, cfg, Path(runs) / run, seed=seed, progress=progress)
-        out.append(SeedNetwork(t.network, float(t.result.best_iou), Path(runs) / run / "best",
-                               t.pending))  # fmt: skip
+        iou = _iou_or_none(t.result.best_iou)
+        out.append(SeedNetwork(t.network, iou, Path(runs) / run / "best", t.pending))
     return out
 
 

@@ -103,6 +103,11 @@ def write_pending(run: PendingRun) -> None:
     write_text_atomic(out / "metrics.jsonl", text)
 
 
+def _iou_or_none(v):
+    """A ``TrainResult.best_iou`` as JSON holds it: None without a validation set."""
+    return None if v is None or v < 0 else float(v)
+
+
 def train_object(
     views: Sequence[ObjectView],
     labels: Ellipse,
@@ -116,7 +121,8 @@ def train_object(
     """One object's regressor trained on ``views`` with ``labels (N,)``, as the paper does.
 
     **Arguments:** `config`: a ``jaxell.nn.train.TrainConfig``; `run_dir`: the run's folder
-    (resumed if it holds one); `seed`: of the validation split (``validation_split``);
+    (resumed if it holds one); `seed`: of the validation split (``validation_split``; with
+    ``config.select == "last"`` every view trains and none validates);
     `samples`: resample the fitting views to this many (with replacement when fewer, seeded
     by ``seed``) so that every object has the same steps per epoch and shares one
     compilation; `progress`: a progress bar per step.
@@ -130,7 +136,10 @@ def train_object(
     from jaxell.pipeline.distributed import process_count
 
     data = ellipse_data(views, labels, masks=config.masking == "mask")
-    fit, val = validation_split(len(data), seed)
+    if config.select == "last":  # the last epoch's weights: every view trains
+        fit, val = np.arange(len(data)), np.arange(0)
+    else:
+        fit, val = validation_split(len(data), seed)
     if samples is not None:
         fit = np.random.default_rng(seed).choice(fit, samples, replace=len(fit) < samples)
     if len(fit) < config.batch_size:
@@ -138,12 +147,13 @@ def train_object(
             f"{len(fit)} training crops (of {len(data)} views, {len(val)} validating) are fewer "
             f"than the batch size {config.batch_size}: use more images"
         )
+    val_data = data.subset(val) if len(val) else None
     if process_count() == 1:
-        result = train(data.subset(fit), data.subset(val), config, run_dir, progress=progress)
+        result = train(data.subset(fit), val_data, config, run_dir, progress=progress)
         return Trained(load_network(Path(run_dir) / "best"), result, (fit, val))
     import jax
 
-    result = train(data.subset(fit), data.subset(val), config, None, progress=progress)
+    result = train(data.subset(fit), val_data, config, None, progress=progress)
     state, last = result.best_state, jax.device_get(result.trainer.state)
     pending = PendingRun(
         Path(run_dir), config, len(fit) // config.batch_size, state, result.best_info, last,
@@ -216,7 +226,7 @@ def train_networks(
             "train_crops": len(t.split[0]),
             "val_crops": len(t.split[1]),
             "epochs": config.epochs,
-            "best_val_iou": float(t.result.best_iou),
+            "best_val_iou": _iou_or_none(t.result.best_iou),
             "train_seconds": time.perf_counter() - t0,
         }
         if t.pending is None:  # written as it finishes: a later run resumes after it

@@ -4,7 +4,7 @@ The scene model lives in its own frame (SfM's); ``align_cameras`` gives the simi
 truth's. Here:
 
 - ``localize_in_truth``: step 5 (``localize_images``) on test frames, each pose moved to the
-  truth frame and scored (``truth_pose_rows``: position and orientation errors per frame);
+  truth frame and scored (``truth_pose_rows``: position and rotation errors per frame);
 - ``ellipse_ious``: the IoU of each detection's ellipse (predicted or inscribed) with its
   instance's projected ellipsoid, the quality of the pose's input;
 - ``truth_pose_intervals``, ``truth_pose_summary`` (differences:
@@ -44,7 +44,7 @@ def truth_pose_rows(
 ) -> list[dict]:
     """One row per ``BopFrame`` of ``frames``, its ``Localization`` (in the scene model's frame)
     and the ``Detections`` it used: ``{"image": file name, "detections": count, "ok"}`` and,
-    with a pose, ``position_error_m`` and ``orientation_error_deg`` of the pose moved by
+    with a pose, ``position_error_m`` and ``rotation_error_deg`` of the pose moved by
     ``similarity`` ``(s, R, t)`` (``jaxell.geometry.similarity_camera``) against the frame's
     ``cam_*_w2c``, the pose itself (``R``, ``t``: lists, model frame) and its ``inliers``."""
     from jaxell.geometry import similarity_camera
@@ -57,7 +57,7 @@ def truth_pose_rows(
             R, C = similarity_camera(loc.R, loc.t, *similarity)
             C_true = -f.R_w2c.T @ f.t_w2c
             row["position_error_m"] = float(np.linalg.norm(C - C_true))
-            row["orientation_error_deg"] = float(rotation_error_deg(R, f.R_w2c))
+            row["rotation_error_deg"] = float(rotation_error_deg(R, f.R_w2c))
             row["R"], row["t"] = loc.R.tolist(), loc.t.tolist()
             row["inliers"] = int(np.sum(loc.inliers >= 0))
         rows.append(row)
@@ -139,7 +139,7 @@ def ellipse_ious(
 #: The headline of the test poses: (metric, name in words, higher is better).
 TRUTH_POSE_HEADLINE = (
     ("median_position_error_m", "median position error", False),
-    ("median_orientation_error_deg", "median orientation error", False),
+    ("median_rotation_error_deg", "median rotation error", False),
     ("within_20cm_20deg", "< 20 cm & 20°", True),
     ("within_10cm_10deg", "< 10 cm & 10°", True),
     ("ellipse_iou_mean", "ellipse IoU", True),
@@ -154,11 +154,11 @@ def truth_pose_intervals(rows: Sequence[dict], ious: Sequence[float]) -> dict[st
     from jaxell.metrics import with_interval
 
     pe = np.array([r.get("position_error_m", np.inf) for r in rows])
-    oe = np.array([r.get("orientation_error_deg", np.inf) for r in rows])
+    oe = np.array([r.get("rotation_error_deg", np.inf) for r in rows])
     iou = np.asarray(ious, np.float64)
     per = {
         "median_position_error_m": (pe, "median", 0),
-        "median_orientation_error_deg": (oe, "median", 0),
+        "median_rotation_error_deg": (oe, "median", 0),
         "within_20cm_20deg": (((pe < 0.2) & (oe < 20.0)).astype(np.float64), "mean", 0),
         "within_10cm_10deg": (((pe < 0.1) & (oe < 10.0)).astype(np.float64), "mean", 0),
         # Bootstrap seed 1 over the detections, 0 over the frames: methods are paired.

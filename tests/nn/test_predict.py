@@ -85,3 +85,27 @@ def test_tta_homographies_start_with_the_identity_and_are_distinct():
     for bad in (0, 10, 2.5):
         with pytest.raises(ValueError, match="tta"):
             tta_homographies(64, bad)
+
+
+def test_tta_mean_keeps_the_geometric_mean_area_of_differently_oriented_views():
+    # Four views of one ellipse whose angle disagrees by up to ±30°: the mean shape matrix is
+    # rounder and larger (Minkowski); the average keeps the views' area, π·40·10, the mean
+    # centre, and the orientation the views agree on (0°).
+    from jaxell.nn.predict import _mean_ellipse
+
+    ang = np.radians([-30.0, -10.0, 10.0, 30.0])
+    views = Ellipse(np.array([[10.0, 20.0], [12.0, 20.0], [10.0, 22.0], [12.0, 22.0]]),
+                    np.tile([40.0, 10.0], (4, 1)), ang)  # fmt: skip
+    m = _mean_ellipse(views, axis=0)
+    np.testing.assert_allclose(m.center, [11.0, 21.0])
+    np.testing.assert_allclose(np.prod(m.axes), 400.0, rtol=1e-12)
+    assert abs(float(m.angle)) < 1e-9
+    # Its aspect is that of the mean shape matrix: [[a²c̄² + b²s̄², ·], [·, a²s̄² + b²c̄²]],
+    # c̄² = mean cos², s̄² = mean sin² (the off-diagonal term cancels by symmetry).
+    c2 = np.mean(np.cos(ang) ** 2)
+    big, small = 1600 * c2 + 100 * (1 - c2), 1600 * (1 - c2) + 100 * c2
+    np.testing.assert_allclose(m.axes[0] / m.axes[1], np.sqrt(big / small), rtol=1e-12)
+    assert np.sqrt(big * small) > 400.0  # what the mean shape matrix alone would give
+    # Views of different sizes and one orientation: the geometric mean of the areas.
+    sized = Ellipse(np.zeros((2, 2)), np.array([[20.0, 10.0], [80.0, 40.0]]), np.zeros(2))
+    np.testing.assert_allclose(_mean_ellipse(sized, axis=0).axes, [40.0, 20.0], rtol=1e-12)

@@ -99,6 +99,35 @@ def test_resume_after_an_interruption_gives_the_same_weights(tmp_path):
     assert la[-1]["val_mean_iou"] == pytest.approx(lb[-1]["val_mean_iou"], abs=1e-6)
 
 
+def test_select_last_makes_the_last_epoch_the_network(tmp_path):
+    # The resume test's run (one compilation for both): with select="last" the "best"
+    # checkpoint holds the last epoch's weights, with or without a validation set.
+    data = toy(16, seed=3)
+    cfg = dataclasses.replace(OVERFIT, epochs=3, batch_size=8, eval_every=3, seed=7,
+                              augment=AugmentConfig(p=0.5), checkpoint_every=1,
+                              select="last")  # fmt: skip
+    res = train(data, None, cfg, tmp_path / "a", progress=False)
+    assert res.best_iou is None
+    lines = [json.loads(s) for s in (tmp_path / "a/metrics.jsonl").read_text().splitlines()]
+    assert [m.get("best") for m in lines] == [False, False, True]
+    best, last = (load_network(tmp_path / "a" / k) for k in ("best", "last"))
+    for a, b in zip(jax_leaves(best), jax_leaves(last), strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert json.loads((tmp_path / "a/best/train.json").read_text())["epoch"] == 2
+    # Validated: scored, but the network is still the last epoch's (its IoU is best_iou).
+    scored = train(data, data, dataclasses.replace(cfg, eval_every=1), None, progress=False)
+    assert scored.best_iou == scored.metrics[-1]["val_mean_iou"]
+    assert scored.best_info["epoch"] == 2
+    for a, b in zip(jax.tree.leaves(scored.best_state["params"]), _params(scored), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), b)
+    with pytest.raises(ValueError, match="select must be one of"):
+        dataclasses.replace(cfg, select="best")
+
+
+def jax_leaves(net):
+    return [np.asarray(x) for x in jax.tree.leaves((net.params, net.stats))]
+
+
 _SHARDED = textwrap.dedent(
     """
     import dataclasses, json

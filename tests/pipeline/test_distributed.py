@@ -87,6 +87,46 @@ d.barrier("test.wait")  # process 0 waits here for a process that is gone (or ha
 """
 
 
+_RESUMABLE = """
+import json, sys
+from pathlib import Path
+from jaxell.pipeline import distributed as d
+c = d.initialize(timeout_s=120, heartbeat_s=5)
+work = Path(sys.argv[1])
+items = ["a", "b", "c", "d", "e"]
+cached = lambda x: "finished b" if x == "b" else None
+def run(x):
+    with open(work / f"runs_{c.index}.txt", "a") as f:
+        f.write(x + "\\n")
+    return (x, c.index)
+def save(r):
+    with open(work / f"saves_{c.index}.txt", "a") as f:
+        f.write(r[0] + "\\n")
+    return f"value of {r[0]} from process {r[1]}"
+got = d.map_resumable(items, cached, run, save)
+(work / f"got_{c.index}.json").write_text(json.dumps(got))
+"""
+
+
+def test_two_processes_share_resumable_jobs(tmp_path):
+    """``map_resumable`` over two processes: the finished item is run by neither, every other
+    item by exactly one (``shard``: the k-th item left goes to process k mod 2), only process 0
+    saves (each item once, after gathering), and process 0 gets every value in item order
+    while process 1 gets None."""
+    codes = dist.launch(["-c", _RESUMABLE, str(tmp_path)], 2, cwd=ROOT, log_dir=tmp_path,
+                        timeout_s=240)  # fmt: skip
+    logs = "".join((tmp_path / f"process_{i}.log").read_text()[-2000:] for i in range(2))
+    assert codes == [0, 0], logs
+    runs = [(tmp_path / f"runs_{i}.txt").read_text().split() for i in range(2)]
+    assert runs == [["a", "d"], ["c", "e"]]  # left: a c d e
+    assert sorted((tmp_path / "saves_0.txt").read_text().split()) == ["a", "c", "d", "e"]
+    assert not (tmp_path / "saves_1.txt").exists()
+    got = [json.loads((tmp_path / f"got_{i}.json").read_text()) for i in range(2)]
+    assert got[0] == ["value of a from process 0", "finished b", "value of c from process 1",
+                      "value of d from process 0", "value of e from process 1"]  # fmt: skip
+    assert got[1] is None
+
+
 @pytest.mark.parametrize("mode", ["fail", "hang"])
 def test_every_process_stops_when_one_fails_or_hangs(mode, tmp_path):
     marker = f"jaxell-test-{uuid.uuid4().hex}"

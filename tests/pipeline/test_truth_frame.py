@@ -60,9 +60,9 @@ def test_pose_rows_score_the_error_a_pose_was_made_with():
     assert [r["image"] for r in rows] == ["000000.png", "000001.png", "000002.png"]
     assert [r["ok"] for r in rows] == [True, True, False]
     assert [r["detections"] for r in rows] == [3, 3, 1]
-    assert rows[0]["position_error_m"] < 1e-9 and rows[0]["orientation_error_deg"] < 1e-5
+    assert rows[0]["position_error_m"] < 1e-9 and rows[0]["rotation_error_deg"] < 1e-5
     assert rows[1]["position_error_m"] == pytest.approx(0.1, rel=1e-9)
-    assert rows[1]["orientation_error_deg"] == pytest.approx(5.0, rel=1e-9)
+    assert rows[1]["rotation_error_deg"] == pytest.approx(5.0, rel=1e-9)
     assert rows[0]["inliers"] == 2 and rows[0]["R"] == locs[0].R.tolist()
     assert set(rows[2]) == {"image", "detections", "ok"}
 
@@ -120,7 +120,7 @@ def test_each_detection_is_scored_with_its_own_instance_s_ellipse():
 
 
 def _rows(pe, oe, failed=0):
-    rows = [{"ok": True, "position_error_m": p, "orientation_error_deg": o}
+    rows = [{"ok": True, "position_error_m": p, "rotation_error_deg": o}
             for p, o in zip(pe, oe, strict=True)]  # fmt: skip
     return rows + [{"ok": False}] * failed
 
@@ -135,7 +135,7 @@ def test_headline_intervals_are_numpy_s_numbers_on_the_rows():
     assert s["images"] == 6 and s["localised"] == 5
     assert set(s) == {"images", "localised", *(k for k, _, _ in TRUTH_POSE_HEADLINE)}
     assert s["median_position_error_m"]["mean"] == pytest.approx(np.median(pe + [np.inf]))
-    assert s["median_orientation_error_deg"]["mean"] == pytest.approx(np.median(oe + [np.inf]))
+    assert s["median_rotation_error_deg"]["mean"] == pytest.approx(np.median(oe + [np.inf]))
     assert s["within_20cm_20deg"]["mean"] == pytest.approx(4 / 6)
     assert s["within_10cm_10deg"]["mean"] == pytest.approx(1 / 6)
     assert s["ellipse_iou_mean"]["mean"] == pytest.approx(np.mean([0.9, 0.7, 0.95]))
