@@ -99,6 +99,9 @@ class TrainConfig:
       epoch of the best validation IoU (the reference; ``jaxell.pipeline.train_object`` then
       holds out a sixth of the views to validate), or ``"last"``, the last epoch's (every view
       trains; a validation set, if given, is still scored every `eval_every` epochs).
+    - `weight_decay`: AdamW's decoupled weight decay (0: Adam, the reference).
+    - `clean_epochs`: the last this many epochs train on crops without augmentation (the test
+      crops' distribution; 0: augmented to the end, the reference).
     """
 
     model: ModelConfig = PRESETS["cpu"]
@@ -114,6 +117,8 @@ class TrainConfig:
     checkpoint_every: int = 1
     seed: int = 0
     select: str = "val"
+    weight_decay: float = 0.0
+    clean_epochs: int = 0
 
     def __post_init__(self):
         if self.masking not in MASKINGS:
@@ -128,8 +133,15 @@ class TrainConfig:
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
                 raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+        c = self.clean_epochs
+        if isinstance(c, bool) or not (isinstance(c, int) and 0 <= c <= self.epochs):
+            raise ValueError(f"clean_epochs must be an integer in [0, epochs], got {c!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"seed must be an integer >= 0, got {self.seed!r}")
+        if isinstance(self.weight_decay, bool) or not (
+            isinstance(self.weight_decay, int | float) and 0 <= self.weight_decay < 1
+        ):
+            raise ValueError(f"weight_decay must be in [0, 1), got {self.weight_decay!r}")
         if isinstance(self.lr, bool) or not (
             isinstance(self.lr, int | float) and 0 < self.lr < 1e300
         ):
@@ -230,7 +242,7 @@ def _compiled(cfg: TrainConfig, steps_per_epoch: int, devices: tuple):
     """
     program = dataclasses.replace(
         cfg, eval_every=1, checkpoint_every=1, seed=0, select="val", augment=AugmentConfig(),
-        masking="none", batch_size=1,
+        masking="none", batch_size=1, clean_epochs=0,
     )  # fmt: skip
     return _programs(program, steps_per_epoch, devices)
 
@@ -252,7 +264,10 @@ def _programs(cfg: TrainConfig, steps_per_epoch: int, devices: tuple):
     else:
         boundaries = {e * steps_per_epoch: 0.5 for e in halve}
         schedule = optax.piecewise_constant_schedule(cfg.lr, boundaries)
-    tx = optax.adam(schedule)
+    if cfg.weight_decay:  # decoupled from the gradient (AdamW), scaled by the schedule
+        tx = optax.adamw(schedule, weight_decay=cfg.weight_decay)
+    else:
+        tx = optax.adam(schedule)
 
     def train_step(state, images, labels: Ellipse, valid, obj):
         x = images.astype(jnp.float32) / 255.0
@@ -747,10 +762,10 @@ def train(
         bs = cfg.batch_size
         idx = [order[b * bs : (b + 1) * bs] for b in range(steps)]
         rngs = [_batch_rng(cfg.seed, epoch, b) for b in range(steps)]
-        aug = cfg.augment
+        aug = NO_AUGMENT if epoch >= cfg.epochs - cfg.clean_epochs else cfg.augment
         H = [batch_homographies(train_data, idx[b], size, rngs[b], aug) for b in range(steps)]
         lab, valid = batch_labels(train_data, np.concatenate(idx), np.concatenate(H), size)
-        return idx, rngs, H, lab, valid
+        return idx, rngs, H, lab, valid, aug
 
     # Every epoch planned here, so that the prefetch thread, which runs through all the
     # run's batches without stopping at epochs, does host work only: an XLA call from it
@@ -758,12 +773,12 @@ def train(
     plans = [plan(e) for e in range(start, cfg.epochs)]
 
     def make(g):
-        idx, rngs, H, lab, valid = plans[g // steps]
+        idx, rngs, H, lab, valid, aug = plans[g // steps]
         b = g % steps
         rows = slice(b * cfg.batch_size, (b + 1) * cfg.batch_size)
         lb = Ellipse(lab.center[rows], lab.axes[rows], lab.angle[rows])
         imgs = batch_crops(train_data, idx[b], H[b], lb, valid[rows], size, rngs[b],
-                           cfg.augment, cfg.masking, backgrounds)  # fmt: skip
+                           aug, cfg.masking, backgrounds)  # fmt: skip
         return imgs, lb, valid[rows], train_data.object_ids(idx[b])
 
     losses: list[float] = []
@@ -873,7 +888,8 @@ def training_config(
     **Arguments:**
     - `epochs`: run for this many epochs instead of the preset's; the learning-rate halvings
       move in proportion (``round(h · epochs / preset epochs)``, at least 1, repeats merged),
-      and the evaluation and checkpoint periods are capped at ``epochs``.
+      and so do the clean epochs; the evaluation and checkpoint periods are capped at
+      ``epochs``.
     - `batch_size`, `seed`: replace the preset's.
     - `model`: fields of the ``ModelConfig`` to replace (e.g. ``{"head": "multibin"}``).
     - `fields`: other ``TrainConfig`` fields to replace (e.g. ``masking="mask"``).
@@ -896,6 +912,7 @@ def training_config(
             lr_halve_at=halve,
             eval_every=min(cfg.eval_every, epochs),
             checkpoint_every=min(cfg.checkpoint_every, epochs),
+            clean_epochs=round(cfg.clean_epochs * epochs / cfg.epochs),
         )
     if batch_size is not None:
         fields["batch_size"] = batch_size

@@ -124,6 +124,46 @@ def test_select_last_makes_the_last_epoch_the_network(tmp_path):
         dataclasses.replace(cfg, select="best")
 
 
+def test_weight_decay_is_adamw_decoupled_from_the_gradient():
+    # One step from the same weights on the same batch: Adam's update is the same, so AdamW's
+    # weights differ by exactly −lr · weight_decay · w (optax.adamw, decoupled).
+    from jaxell.nn.augment import make_batch
+    from jaxell.nn.train import Trainer
+
+    data = toy(16, seed=3)
+    base = dataclasses.replace(OVERFIT, epochs=3, batch_size=8, eval_every=3, seed=7,
+                               augment=AugmentConfig(p=0.5), checkpoint_every=1)  # fmt: skip
+    crops, labels, _, valid = make_batch(data, np.arange(8), 32, np.random.default_rng(0))
+    after = []
+    for wd in (0.0, 0.1):
+        t = Trainer(dataclasses.replace(base, weight_decay=wd), steps_per_epoch=2)
+        w0 = jax.tree.leaves(t.params_numpy())
+        t.step(crops, labels, valid)
+        after.append(jax.tree.leaves(t.params_numpy()))
+    for w, a, b in zip(w0, *after, strict=True):
+        # float32 weights: their difference is exact to ~1e-8 (the rounding of w itself)
+        np.testing.assert_allclose(b - a, -base.lr * 0.1 * w, rtol=1e-3, atol=2e-8)
+    with pytest.raises(ValueError, match="weight_decay"):
+        dataclasses.replace(base, weight_decay=-1e-4)
+
+
+def test_clean_epochs_train_the_last_epochs_without_augmentation():
+    # The resume test's run (one compilation): clean_epochs=3 of 3 is the run without
+    # augmentation, step for step; clean_epochs=1 is the augmented run until its last epoch.
+    from jaxell.nn.augment import NO_AUGMENT
+
+    data = toy(16, seed=3)
+    cfg = dataclasses.replace(OVERFIT, epochs=3, batch_size=8, eval_every=3, seed=7,
+                              augment=AugmentConfig(p=0.5), checkpoint_every=1)  # fmt: skip
+    run = lambda c: train(data, None, c, None, progress=False).losses
+    augmented, plain = run(cfg), run(dataclasses.replace(cfg, augment=NO_AUGMENT))
+    assert run(dataclasses.replace(cfg, clean_epochs=3)) == plain
+    last_clean = run(dataclasses.replace(cfg, clean_epochs=1))
+    assert last_clean[:4] == augmented[:4] and last_clean[4:] != augmented[4:]
+    with pytest.raises(ValueError, match="clean_epochs"):
+        dataclasses.replace(cfg, clean_epochs=4)
+
+
 def jax_leaves(net):
     return [np.asarray(x) for x in jax.tree.leaves((net.params, net.stats))]
 

@@ -1,0 +1,157 @@
+"""Issue 12's lever measurements on the main job's objects (docs/results/linemod_position.md).
+
+    python scripts/linemod_levers.py errors                     # the main job's networks
+    python scripts/linemod_levers.py errors --checkpoint last --tta 1 --views train
+    python scripts/linemod_levers.py train rot180 ape --rotation-deg 180
+
+Both run on the main job's synthetic data (``--data``, default ``data/synth_linemod``: what
+``python -m experiments.linemod_position`` rendered) and its split (``--seed``).
+
+``errors``: every object's network of a finished main job (``--runs``) predicts the test
+ellipses again (``--tta`` views) and their errors are split: median centre error (image
+pixels), median and mean of the relative scale error ``√(ab / a*b*) − 1`` (a, b the axes; *
+the projected ellipsoid), and ADD-10 % / proj-5 px as predicted, with the predicted ellipse
+rescaled to the true area, and with it moved to the true centre: what is left when one part
+is exact. ``--views train`` scores the training views instead (the fit, not the test).
+
+``train``: one object's network with a variant of the ``cpu`` recipe (``--epochs``,
+``--select``, ``--rotation-deg``, ``--weight-decay``, ``--clean-epochs``, ``--train-seed``) on
+the main job's split, into ``--out/NAME/OBJECT``, then the same scores at 1 and 9 test-time
+views: one JSON line, printed and appended to ``--out/levers.jsonl``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def _objects(args):
+    from jaxell.pipeline import linemod_dataset
+
+    _, objects, _ = linemod_dataset(None, args.objects, synthetic_root=args.data,
+                                    default=("ape", "cat", "driller", "duck", "iron"),
+                                    images=args.images, progress=False)  # fmt: skip
+    return objects
+
+
+def _scores(o, views, labels, net, tta: int, images=None) -> dict:
+    """The split of one network's errors on ``views`` (see the module docstring)."""
+    from jaxell.geometry import Ellipse
+    from jaxell.metrics import summarise_positions
+    from jaxell.pipeline import evaluate_positions, noisy_orientations
+    from jaxell.pipeline.training import predict_views
+
+    p = predict_views(views, net, images, tta=tta)
+    R = o.R_noisy if views is o.test else noisy_orientations(views, [o.seed, o.obj_id], 2.0)
+    score = lambda e: summarise_positions(
+        evaluate_positions(e, o.ellipsoid, views, R, o.points, labels), o.diameter)  # fmt: skip
+    axes, true_axes = np.asarray(p.axes), np.asarray(labels.axes)
+    scale = np.sqrt(np.prod(axes, 1) / np.prod(true_axes, 1)) - 1
+    s = score(p)
+    exact_scale = score(Ellipse(p.center, axes / (1 + scale)[:, None], p.angle))
+    exact_centre = score(Ellipse(labels.center, p.axes, p.angle))
+    centre = np.linalg.norm(np.asarray(p.center) - np.asarray(labels.center), axis=1)
+    return {
+        "add_10": s["add_10"], "proj_5": s["proj_5"], "mean_iou": s["mean_iou"],
+        "centre_px": float(np.median(centre)),
+        "scale_pct": float(np.median(np.abs(scale)) * 100),
+        "scale_bias_pct": float(np.mean(scale) * 100),
+        "add_10_exact_scale": exact_scale["add_10"],
+        "proj_5_exact_centre": exact_centre["proj_5"],
+    }  # fmt: skip
+
+
+def errors(args) -> None:
+    from jaxell.nn.predict import load_network
+    from jaxell.pipeline import position_object
+
+    rows = {}
+    for obj_id, name in _objects(args):
+        o = position_object(args.data, "test", obj_id, args.seed, 2.0)
+        net = load_network(args.runs / name / args.checkpoint)
+        test = args.views == "test"
+        views, labels = (o.test, o.test_labels) if test else (o.train, o.train_labels)
+        rows[name] = _scores(o, views, labels, net, args.tta)
+        print(json.dumps({"object": name, **{k: round(v, 4) for k, v in rows[name].items()}}),
+              flush=True)  # fmt: skip
+    mean = {k: float(np.mean([r[k] for r in rows.values()])) for k in next(iter(rows.values()))}
+    print(json.dumps({"object": "mean", **{k: round(v, 4) for k, v in mean.items()}}))
+
+
+def train_variant(args) -> None:
+    from jaxell.data import read_rgb
+    from jaxell.nn.predict import load_network
+    from jaxell.nn.train import training_config
+    from jaxell.pipeline import position_object, train_object
+
+    ((obj_id, name),) = [o for o in _objects(args) if o[1] == args.object]
+    fields = {k: v for k, v in (("select", args.select), ("weight_decay", args.weight_decay),
+                                ("clean_epochs", args.clean_epochs)) if v is not None}  # fmt: skip
+    cfg = training_config("cpu", epochs=args.epochs, seed=args.train_seed, **fields)
+    if args.rotation_deg is not None:
+        cfg = dataclasses.replace(
+            cfg, augment=dataclasses.replace(cfg.augment, rotation_deg=args.rotation_deg)
+        )
+    o = position_object(args.data, "test", obj_id, args.seed, 2.0)
+    run = args.out / args.name / name
+    t0 = time.perf_counter()
+    t = train_object(o.train, o.train_labels, cfg, run, seed=o.seed)
+    seconds = time.perf_counter() - t0
+    net = load_network(run / "best")
+    images = [read_rgb(v.image_path) for v in o.test]
+    line = {"name": args.name, "object": name, "train_s": round(seconds),
+            "fit_views": len(t.split[0]), "config": cfg.to_json()}  # fmt: skip
+    for tta in (1, 9):
+        got = _scores(o, o.test, o.test_labels, net, tta, images)
+        line.update({f"{k}@{tta}": round(v, 4) for k, v in got.items()})
+    print(json.dumps({k: v for k, v in line.items() if k != "config"}), flush=True)
+    with open(args.out / "levers.jsonl", "a") as f:
+        f.write(json.dumps(line) + "\n")
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(prog="python scripts/linemod_levers.py",
+                                description=__doc__.split("\n\n")[0])  # fmt: skip
+    p.add_argument("--data", type=Path, default=Path("data/synth_linemod"))
+    p.add_argument("--images", type=int, default=400, help="the main job's images per object")
+    p.add_argument("--seed", type=int, default=0, help="the main job's split seed")
+    sub = p.add_subparsers(dest="command", required=True)
+    e = sub.add_parser("errors", help="split the errors of a finished main job's networks")
+    e.add_argument("--runs", type=Path, default=Path("results/linemod_position/runs"))
+    e.add_argument("--checkpoint", choices=["best", "last"], default="best")
+    e.add_argument("--tta", type=int, default=9)
+    e.add_argument("--views", choices=["test", "train"], default="test")
+    e.add_argument("--objects", nargs="+")
+    t = sub.add_parser("train", help="one object's network with a variant of the cpu recipe")
+    t.add_argument("name", help="the variant's name (its folder under --out)")
+    t.add_argument("object", help="a synthetic LINEMOD name (ape, cat, driller, duck, iron …)")
+    t.add_argument("--out", type=Path, default=Path("results/levers"))
+    t.add_argument("--epochs", type=int)
+    t.add_argument("--select", choices=["val", "last"])
+    t.add_argument("--rotation-deg", type=float)
+    t.add_argument("--weight-decay", type=float)
+    t.add_argument("--clean-epochs", type=int, help="last epochs without augmentation")
+    t.add_argument("--train-seed", type=int, default=0)
+    args = p.parse_args(argv)
+    from jaxell.runtime import configure_cli
+
+    configure_cli()
+    if args.command == "errors":
+        errors(args)
+    else:
+        args.objects = [args.object]
+        args.out.mkdir(parents=True, exist_ok=True)
+        train_variant(args)
+
+
+if __name__ == "__main__":
+    main()
