@@ -227,6 +227,7 @@ def main(argv=None) -> dict:
 
 
 def _report(r, args) -> str:
+    from jaxell import pipeline as pl
     from jaxell.metrics import interval_scope, verdicts
     from jaxell.metrics import interval_text as cell
 
@@ -248,7 +249,7 @@ def _report(r, args) -> str:
     ]
     cells = lambda e: " | ".join(cell(e[bg][k]) for bg in BACKGROUNDS for k in METRICS)
     for m, e in r["strategies"].items():
-        lines.append(f"| {m} | {np.mean(e['best_val_iou']):.3f} | {cells(e)} |")
+        lines.append(f"| {m} | {pl.validation_text(e['best_val_iou'])} | {cells(e)} |")
     lines += [
         f"| inscribed (no network) | – | {cells(r['inscribed'])} |",
         "",

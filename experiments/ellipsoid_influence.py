@@ -191,7 +191,7 @@ def main(argv=None) -> dict:
 
 def _report(r, args) -> str:
     from jaxell.metrics import interval_scope, interval_text
-    from jaxell.pipeline import verdict_line
+    from jaxell.pipeline import validation_text, verdict_line
 
     def table(method):
         lines = ["| ellipsoid | axes (m) | val IoU | " + " | ".join(POSITION_METRICS)
@@ -200,7 +200,7 @@ def _report(r, args) -> str:
         for v, e in r["variants"].items():
             ax = ", ".join(f"{a:.3f}" for a in e["ellipsoid"]["axes"])
             vals = " | ".join(interval_text(e["metrics"][method][k]) for k in POSITION_METRICS)
-            iou = f"{np.mean(e['best_val_iou']):.3f}" if method == "predicted" else "–"
+            iou = validation_text(e["best_val_iou"]) if method == "predicted" else "–"
             fails = f"{e['p1e_failures'][method]}/{seeds * r['test_images']}"
             lines.append(f"| {v} | {ax} | {iou} | {vals} | {fails} |")
         return lines

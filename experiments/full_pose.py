@@ -61,8 +61,6 @@ import textwrap
 import time
 from pathlib import Path
 
-import numpy as np
-
 from jaxell.io import write_json_atomic, write_text_atomic
 
 DEFAULT_DATA = Path("data/synth_room")
@@ -136,7 +134,7 @@ def main(argv=None) -> dict:
     from jaxell.nn.train import training_config
     from jaxell.pipeline import distributed as dist
     from jaxell.pipeline import evaluation as ev
-    from jaxell.pipeline import settings_key, train_networks
+    from jaxell.pipeline import settings_key, train_networks, validation_text
     from jaxell.pose import LocalizeConfig
     from jaxell.viz import frame_error_plot
 
@@ -231,7 +229,7 @@ def main(argv=None) -> dict:
         "",
         *ev.split_description(ts.info),
         f"Training: {len(records)} networks, {train_s:.0f} s in all "
-        f"(mean best validation IoU {np.mean(iou) if iou else float('nan'):.3f}).",
+        f"(mean best validation IoU {validation_text(iou)}).",
         "",
         *(
             f"Localisation ({m}): {t['batched_frames']} frames in one batched call, "

@@ -187,7 +187,7 @@ def _label(args) -> None:
 def _train(args) -> None:
     from jaxell.data.scene import SceneModel, load_calibrated_images, load_labels
     from jaxell.nn.train import training_config
-    from jaxell.pipeline import distributed, train_scene
+    from jaxell.pipeline import distributed, train_scene, validation_text
 
     distributed.from_arguments(args)  # one process unless asked (objects are shared out)
 
@@ -207,7 +207,8 @@ def _train(args) -> None:
         return
     for oid, r in records.items():
         if r["trained"]:
-            print(f"object {oid}: {r['train_crops']} crops, validation IoU {r['best_val_iou']:.3f}")
+            iou = validation_text([r["best_val_iou"]])
+            print(f"object {oid}: {r['train_crops']} crops, validation IoU {iou}")
         else:
             print(f"object {oid}: not trained ({r['views']} labelled views)")
     print(f"wrote {len(nets)} networks to {args.out}")

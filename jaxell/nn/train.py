@@ -174,8 +174,11 @@ class TrainConfig:
 #: (shared-backbone variant, same data): no conv batch-norm 0.875 / 0.463 at 60 epochs (with it
 #: 0.900 / 0.610); 120 epochs halved 0.917 / 0.629; 180 epochs halved 0.929 / 0.706; batch 32,
 #: 96-pixel crops (2.2× the time), the distance and Bhattacharyya losses, no rotation
-#: augmentation: within ±0.05 ADD-10 of their controls or worse. The commands are in
-#: docs/results.md. ~267 training images/s on one quiet core pair.
+#: augmentation: within ±0.05 ADD-10 of their controls or worse. Then (2026-12-18) the last
+#: epoch's weights with every training view fitting (``select="last"``) instead of the best
+#: epoch on a held-out sixth: the main job 0.757 → 0.795 ADD-10 %, 0.958 → 0.970 proj-5 (with
+#: the area-keeping test-time mean); rotations ±180°, weight decay 1e-4 and 20 clean last
+#: epochs did not gain. The commands are in docs/results/linemod_position.md.
 TRAIN_PRESETS = {
     "paper": TrainConfig(
         model=PRESETS["paper"], epochs=100, batch_size=16, lr=5e-5, lr_halve_at=50, eval_every=1

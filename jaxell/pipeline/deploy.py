@@ -112,9 +112,11 @@ def training_table(records: Mapping) -> list[str]:
     """The lines of a Markdown table of ``train_scene``'s ``records`` (``{object_id: dict}``):
     per object, its crops (fit + validation) and best validation mean IoU, or its labelled
     views where it was not trained."""
+    from jaxell.pipeline.training import validation_text
+
     lines = ["| object | crops (fit + validation) | val IoU |", "|---|---|---|"]
     for oid, n in records.items():
-        iou = f"{n['best_val_iou']:.3f}" if n["trained"] else "not trained"
+        iou = validation_text([n["best_val_iou"]]) if n["trained"] else "not trained"
         crops = f"{n['train_crops']} + {n['val_crops']}" if n["trained"] else n["views"]
         lines.append(f"| {oid} | {crops} | {iou} |")
     return lines

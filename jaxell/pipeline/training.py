@@ -36,6 +36,7 @@ __all__ = [
     "load_networks",
     "predict_views",
     "predict_boxes",
+    "validation_text",
     "crop_ious",
     "RegressorData",
     "regressor_data",
@@ -106,6 +107,14 @@ def write_pending(run: PendingRun) -> None:
 def _iou_or_none(v):
     """A ``TrainResult.best_iou`` as JSON holds it: None without a validation set."""
     return None if v is None or v < 0 else float(v)
+
+
+def validation_text(ious) -> str:
+    """The mean of the validation IoUs of some networks (``best_val_iou`` values, None for a
+    network not validated: ``TrainConfig.select == "last"``) for a report: ``"0.912"``, or
+    ``"–"`` when none was validated."""
+    values = [v for v in np.ravel(np.asarray(ious, object)) if v is not None]
+    return f"{np.mean(values):.3f}" if values else "–"
 
 
 def train_object(

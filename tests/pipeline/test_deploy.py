@@ -104,3 +104,17 @@ def test_frame_detections_are_the_visible_boxes_of_the_scene_s_categories(frames
     np.testing.assert_array_equal(dets["000000.png"].scores, [1.0])
     dets, views = frame_detections(frames, scene)  # every instance with a box
     assert [[v.object_id for v in vs] for vs in views.values()] == [[0, 1], [0, 1], [0]]
+
+
+def test_training_table_says_which_networks_were_validated():
+    from jaxell.pipeline import training_table, validation_text
+
+    records = {
+        3: {"trained": True, "train_crops": 40, "val_crops": 8, "best_val_iou": 0.91234},
+        5: {"trained": True, "train_crops": 48, "val_crops": 0, "best_val_iou": None},
+        7: {"trained": False, "views": 2},
+    }
+    assert training_table(records)[2:] == [
+        "| 3 | 40 + 8 | 0.912 |", "| 5 | 48 + 0 | – |", "| 7 | 2 | not trained |"]  # fmt: skip
+    assert validation_text([0.9, None, 0.8]) == "0.850"  # the validated ones' mean
+    assert validation_text([None, None]) == validation_text([]) == "–"
