@@ -38,7 +38,7 @@ from jaxell.nn.crops import (
 )
 from jaxell.nn.model import EllipseRegressor, ModelConfig, decode
 
-__all__ = ["Network", "load_network", "predict_ellipses", "tta_homographies"]
+__all__ = ["Network", "load_network", "predict_ellipses", "predict_each", "tta_homographies"]
 
 #: In-plane rotations (degrees) and shifts (fractions of the crop side) of the test-time
 #: views after the identity, in order: inside the training augmentation's ±30° and ±20/256.
@@ -83,6 +83,13 @@ def _mean_ellipse(e: Ellipse, axis: int) -> Ellipse:
     return Ellipse(c, axes, angle)
 
 
+#: Bytes of crops per forward call of ``Network.outputs``: 32 crops of 64 px, 2 of 256 px. The
+#: cpu preset's forward of 1782 crops of 64 px (the main job's ~200 test boxes × 9 views) took
+#: 3.2 / 2.9 / 4.3 / 4.5 / 4.5 / 5.6 s in chunks of 16 / 32 / 64 / 128 / 256 / 1024 crops on this
+#: 2-core CPU: the activations of larger chunks leave the caches.
+_CHUNK_BYTES = 32 * 64 * 64 * 3
+
+
 @functools.lru_cache(maxsize=32)
 def _forward(config: ModelConfig):
     """The jitted evaluation-mode forward of one network shape (shared by every ``Network``)."""
@@ -121,13 +128,21 @@ class Network:
         return Network(self.config, self.params, self.stats, head)
 
     def outputs(self, crops: np.ndarray) -> np.ndarray:
-        """Raw outputs ``(N, k)``; batches are padded to a power of two to bound recompiles."""
+        """Raw outputs ``(N, k)``: in chunks of at most ``_CHUNK_BYTES`` of crops (a power of
+        two of them), the last padded to a power of two to bound recompiles."""
         n = len(crops)
-        m = 1 << max(0, (n - 1).bit_length())
-        if m > n:
-            crops = np.concatenate([crops, np.zeros((m - n, *crops.shape[1:]), crops.dtype)])
-        obj = jnp.full((len(crops),), self.head, jnp.int32)
-        return np.asarray(self._fwd(self.params, self.stats, jnp.asarray(crops), obj))[:n]
+        per = max(1, int(np.prod(crops.shape[1:])) * crops.dtype.itemsize)
+        step = 1 << max(0, (_CHUNK_BYTES // per).bit_length() - 1)
+        out = []
+        for i in range(0, n, step) or [0]:
+            c = crops[i : i + step]
+            k = len(c)
+            m = 1 << max(0, (k - 1).bit_length())
+            if m > k:
+                c = np.concatenate([c, np.zeros((m - k, *c.shape[1:]), c.dtype)])
+            obj = jnp.full((len(c),), self.head, jnp.int32)
+            out.append(np.asarray(self._fwd(self.params, self.stats, jnp.asarray(c), obj))[:k])
+        return np.concatenate(out)
 
     def __call__(self, crops: np.ndarray) -> Ellipse:
         """Crop-normalised ellipses ``(N,)`` for uint8 crops ``(N, S, S, 3)``."""
@@ -200,27 +215,57 @@ def predict_ellipses(
     return from_crop(crop_e, boxes[:, None, :])
 
 
+def _tta_views(image, boxes, s: int, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The ``n`` test-time crops of each of the ``B`` boxes of ``image``, ``(B·n, s, s, 3)``
+    uint8, and the maps back from their crop-normalised coordinates to image pixels
+    ``(B, n, 3, 3)``."""
+    A = tta_homographies(s, n)
+    M = crop_homography(square_boxes(boxes), s)  # (B, 3, 3)
+    H = A[None] @ M[:, None]  # (B, n, 3, 3) image → crop pixels
+    crops = np.stack([warp(image, H[b, k], s) for b in range(len(boxes)) for k in range(n)])
+    return crops, np.linalg.inv(normalise_homography(s) @ H)
+
+
+def _tta_mean(e: Ellipse, back: np.ndarray) -> Ellipse:
+    """Crop-normalised predictions ``(B·n,)`` of ``_tta_views``' crops → the mean of each box's
+    ``n`` views in image pixels ``(B,)`` (``back (B, n, 3, 3)``)."""
+    shape = back.shape[:2]
+    e = Ellipse(*(np.asarray(v, np.float64).reshape(shape + v.shape[1:]) for v in _fields(e)))
+    img, _ = transform_ellipse(e, back)
+    return _mean_ellipse(Ellipse(*(np.asarray(v) for v in _fields(img))), axis=1)
+
+
 def _predict_tta(image, boxes, nets: list, n: int) -> Ellipse:
     """``predict_ellipses`` with ``n`` views per box (arguments already checked there)."""
-    B = len(boxes)
-    if B == 0:
+    if len(boxes) == 0:
         return Ellipse(*(np.zeros((0, len(nets)) + t) for t in ((2,), (2,), ())))
     parts = []
     views: dict[int, tuple] = {}
     for net in nets:
         s = net.config.input_size
         if s not in views:
-            A = tta_homographies(s, n)
-            M = crop_homography(square_boxes(boxes), s)  # (B, 3, 3)
-            H = A[None] @ M[:, None]  # (B, n, 3, 3) image → crop pixels
-            crops = np.stack([warp(image, H[b, k], s) for b in range(B) for k in range(n)])
-            back = np.linalg.inv(normalise_homography(s) @ H)  # crop-normalised → image
-            views[s] = (crops, back)
+            views[s] = _tta_views(image, boxes, s, n)
         crops, back = views[s]
-        e = net(crops)  # (B·n,) crop-normalised
-        e = Ellipse(*(np.asarray(v, np.float64).reshape((B, n) + v.shape[1:]) for v in _fields(e)))
-        img, _ = transform_ellipse(e, back)
-        parts.append(_mean_ellipse(Ellipse(*(np.asarray(v) for v in _fields(img))), axis=1))
+        parts.append(_tta_mean(net(crops), back))
     return Ellipse(
         *(np.stack([getattr(p, f) for p in parts], axis=1) for f in ("center", "axes", "angle"))
     )
+
+
+def predict_each(images: Sequence[np.ndarray], boxes, network, tta: int = 1) -> Ellipse:
+    """One box per image: the ellipses ``(N,)`` in image pixels (float64 NumPy fields) that
+    ``network`` predicts from box ``boxes[i]`` (``(N, 4)`` xyxy) of ``images[i]`` (N RGB uint8
+    images), ``tta`` views each — ``predict_ellipses(images[i], boxes[i:i + 1], network,
+    tta)[:, 0]`` for every ``i``, but with every crop through the network in a few large calls
+    (``Network.outputs``' chunks), which changes the last bits of the outputs."""
+    boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
+    if len(images) != len(boxes):
+        raise ValueError(f"images and boxes must pair up, got {len(images)} and {len(boxes)}")
+    s = network.config.input_size
+    if tta == 1 or len(boxes) == 0:
+        tta_homographies(s, tta)  # checks tta
+        e = from_crop(network(crop_images(images, boxes, s)), boxes)
+        return Ellipse(*(np.asarray(v, np.float64) for v in _fields(e)))
+    views = [_tta_views(im, b[None], s, tta) for im, b in zip(images, boxes, strict=True)]
+    crops = np.concatenate([v[0] for v in views])
+    return _tta_mean(network(crops), np.concatenate([v[1] for v in views]))

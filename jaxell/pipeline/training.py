@@ -1,13 +1,15 @@
 """Training the per-instance ellipse regressors, and their predictions on views.
 
 One network per object instance, as in the paper: ``train_object`` trains one from its
-labelled views with the recipe of ``jaxell.nn.train`` (``validation_split``: a seeded sixth
-validates and picks the best checkpoint); ``train_networks`` trains every instance of a scene
-model (resumable: a finished run is reused, with its record); ``load_networks`` reads them
-back. ``ellipse_data`` turns views and labels into the regressor's data (``regressor_data``:
-one object of a BOP dataset as fit / validation / test data); ``predict_views``
-predicts the ellipse of each view's box image by image (as at test time), ``predict_boxes``
-in one network call for many images; ``crop_ious`` scores a network on unaugmented crops.
+labelled views with the recipe of ``jaxell.nn.train`` (``TrainConfig.select``: ``"val"``, a
+seeded sixth validates and picks the best checkpoint, ``validation_split``; ``"last"``, the
+``cpu`` preset's, every view trains and the last epoch is the network); ``train_networks``
+trains every instance of a scene model (resumable: a finished run is reused, with its record);
+``load_networks`` reads them back. ``ellipse_data`` turns views and labels into the regressor's
+data (``regressor_data``: one object of a BOP dataset as fit / validation / test data);
+``predict_views`` predicts the ellipse of each view's box (``predict_boxes``: of other boxes of
+the same images), every crop through the network in a few large calls; ``crop_ious`` scores a
+network on unaugmented crops.
 """
 
 from __future__ import annotations
@@ -324,27 +326,22 @@ def load_networks(folder, scene=None) -> dict:
 def predict_views(views: Sequence[ObjectView], network, images=None, tta: int = 1) -> Ellipse:
     """The ellipse ``network`` predicts from each view's box crop, image pixels ``(N,)``.
     ``images``: the views' RGB images if already in memory (else read from disk); ``tta``:
-    test-time views per box (``jaxell.nn.predict.predict_ellipses``)."""
-    from jaxell.nn.predict import predict_ellipses
+    test-time views per box (``jaxell.nn.predict.predict_each``: every crop through the
+    network in a few large calls)."""
+    from jaxell.nn.predict import predict_each
 
     if images is None:
         images = [read_rgb(v.image_path) for v in views]
-    parts = [
-        predict_ellipses(im, v.box[None], network, tta=tta)
-        for im, v in zip(images, views, strict=True)
-    ]
-    return Ellipse(*(np.concatenate([np.asarray(getattr(p, k))[:, 0] for p in parts])
-                     for k in ("center", "axes", "angle")))  # fmt: skip
+    return predict_each(images, np.stack([v.box for v in views]).reshape(-1, 4), network, tta)
 
 
 def predict_boxes(network, images, boxes) -> Ellipse:
     """Ellipses ``(N,)`` in image pixels that ``network`` predicts from one box per image
-    (``images``: N RGB uint8 images, ``boxes (N, 4)`` xyxy): every crop in one network call
-    (the batch changes the last bits of the outputs against ``predict_views``)."""
-    from jaxell.nn.crops import crop_images, from_crop
+    (``images``: N RGB uint8 images, ``boxes (N, 4)`` xyxy): ``predict_views`` for boxes other
+    than the views' own."""
+    from jaxell.nn.predict import predict_each
 
-    boxes = np.asarray(boxes, np.float64)
-    return from_crop(network(crop_images(images, boxes, network.config.input_size)), boxes)
+    return predict_each(images, boxes, network)
 
 
 def crop_ious(predict, data, input_size: int) -> np.ndarray:

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from jaxell.geometry import Ellipse
-from jaxell.nn.predict import predict_ellipses, tta_homographies
+from jaxell.nn.predict import predict_each, predict_ellipses, tta_homographies
 
 
 @dataclasses.dataclass(frozen=True)
@@ -109,3 +109,42 @@ def test_tta_mean_keeps_the_geometric_mean_area_of_differently_oriented_views():
     # Views of different sizes and one orientation: the geometric mean of the areas.
     sized = Ellipse(np.zeros((2, 2)), np.array([[20.0, 10.0], [80.0, 40.0]]), np.zeros(2))
     np.testing.assert_allclose(_mean_ellipse(sized, axis=0).axes, [40.0, 20.0], rtol=1e-12)
+
+
+@pytest.mark.parametrize("tta", [1, 9])
+def test_predict_each_is_predict_ellipses_image_by_image(tta):
+    scenes = [((150.3, 118.6), (52.0, 27.0), 25.0), ((160.0, 120.0), (40.0, 30.0), -60.0),
+              ((140.5, 110.2), (60.0, 22.0), 80.0)]  # fmt: skip
+    images = [_scene(*s) for s in scenes]
+    boxes = np.array([[80.0, 70.0, 215.0, 170.0], [110.0, 80.0, 210.0, 160.0],
+                      [70.0, 50.0, 215.0, 170.0]])  # fmt: skip
+    net = MomentNetwork(96)
+    got = predict_each(images, boxes, net, tta=tta)
+    assert got.shape == (3,)
+    for i in range(3):
+        one = predict_ellipses(images[i], boxes[i : i + 1], [net], tta=tta)
+        for a, b in zip((got.center, got.axes, got.angle), (one.center, one.axes, one.angle),
+                        strict=True):  # fmt: skip
+            np.testing.assert_allclose(a[i], b[0, 0], rtol=1e-12, atol=1e-9)
+    with pytest.raises(ValueError, match="pair up"):
+        predict_each(images[:2], boxes, net)
+
+
+def test_network_outputs_in_chunks_equal_one_call(monkeypatch):
+    from flax import nnx
+
+    from jaxell.nn import predict as P
+    from jaxell.nn.model import EllipseRegressor
+    from tests.nn._toy import TINY
+
+    model = EllipseRegressor(TINY, seed=3)
+    model.eval()
+    _, params, stats = nnx.split(model, nnx.Param, ...)
+    net = P.Network(TINY, params, stats)
+    crops = np.random.default_rng(0).integers(0, 256, (11, 32, 32, 3), dtype=np.uint8)
+    whole = net.outputs(crops)  # one call of 16 (11 padded)
+    monkeypatch.setattr(P, "_CHUNK_BYTES", 4 * 32 * 32 * 3)  # chunks of 4: 4 + 4 + 3 (padded)
+    chunked = net.outputs(crops)
+    assert chunked.shape == whole.shape == (11, TINY.outputs)
+    np.testing.assert_allclose(chunked, whole, rtol=1e-5, atol=1e-6)
+    assert net.outputs(crops[:0]).shape == (0, TINY.outputs)
