@@ -5,8 +5,9 @@ on the test crops, and table cells.
 The data and the scoring are the library's: ``jaxell.pipeline.regressor_data`` (per object, as
 in ``experiments.linemod_position``: a seeded 50/50 split, the ellipsoid from the boxes of 3
 well-spread training views, labels by projection, a sixth of the training images validating)
-and ``jaxell.pipeline.crop_ious`` (the exact IoU of the best checkpoint's ellipse on the
-unaugmented test crop with the projected ellipsoid).
+and ``jaxell.pipeline.crop_ious`` (the exact IoU of the ``best`` checkpoint's ellipse on the
+unaugmented test crop with the projected ellipsoid; the ``cpu`` preset's ``best`` is its last
+epoch, ``TrainConfig.select``, the validating sixth still scored).
 
 Seeds and intervals: ``--seeds N`` trains every configuration with the training seeds
 ``seed … seed+N−1`` on the same split (the first seed's run and unit keep their names, the
@@ -113,7 +114,7 @@ def object_data(root: Path, split: str, obj_id: int, name: str, seed: int):
 
 
 def run_unit(obj, cfg, run_dir: Path, cache: Path, progress: bool = True, key=None) -> dict:
-    """Train ``cfg`` on ``obj`` (resumable in ``run_dir``), score the best checkpoint on the
+    """Train ``cfg`` on ``obj`` (resumable in ``run_dir``), score its ``best`` checkpoint on the
     test crops; cached in ``cache`` with ``cfg`` and ``key`` (the data it depends on) and
     reused only for the same. Returns the entry (test IoUs, curves, timings)."""
     from jaxell.pipeline import cached_entry

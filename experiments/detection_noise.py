@@ -119,7 +119,7 @@ def run_object(root: Path, split: str, obj_id: int, name: str, args, out: Path) 
         raise SystemExit(str(e)) from None
     configs = pl.seed_configs(args.preset, args.seed, args.seeds, epochs=args.epochs,
                               batch_size=args.batch_size)  # fmt: skip
-    try:  # a sixth of the training images validates (best checkpoint), as linemod_position does
+    try:  # the preset's network (cpu: the last epoch, every view training), as linemod_position
         nets = pl.train_seeds(o.train, o.train_labels, configs, out / "runs", name,
                               seed=args.seed, reuse=args.networks)  # fmt: skip
     except ValueError as e:

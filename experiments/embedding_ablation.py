@@ -191,7 +191,7 @@ def main(argv=None) -> dict:
         f"{reg.describe(reg.train_config(args))}; this invocation {seconds / 60:.1f} min, "
         f"the training runs and their evaluation {unit_s / 60:.1f} min (sum of the cached units).",
         "",
-        "## (a) Test IoU of the best checkpoint per form",
+        "## (a) Test IoU of each form's network",
         "",
         reg.markdown_table(head, rows),
         "",

@@ -9,11 +9,12 @@ loss" and its Table), on the synthetic LINEMOD-like data.
 Per object, two regressors with the same network, data, augmentation, schedule and seed: one
 with the multi-bin head and loss of the conference version (``jaxell.nn.losses.multibin_loss``:
 8 orientation bins, cross-entropy + residual, L1 on centre and axes), one with the sampling
-loss (``sampling_loss``, the paper's diag(α, β) embedding). The best checkpoint of each
-(validation mean IoU) is scored on the test crops: mean IoU and fraction of IoU > 0.8, each
-with a 95 % bootstrap interval over training seeds (``--seeds N``: seeds ``seed … seed+N−1``,
-default 1) × test crops, their mean over objects, and the paired difference sampling −
-multi-bin (same crops) stated in words: a tie when its interval holds 0. The training and
+loss (``sampling_loss``, the paper's diag(α, β) embedding). The network of each (its ``best``
+checkpoint: ``TrainConfig.select``, the last epoch for the ``cpu`` preset) is scored on the
+test crops: mean IoU and fraction of IoU > 0.8, each with a 95 % bootstrap interval over
+training seeds (``--seeds N``: seeds ``seed … seed+N−1``, default 1) × test crops, their mean
+over objects, and the paired difference sampling − multi-bin (same crops) stated in words: a
+tie when its interval holds 0. The training and
 evaluation code is ``experiments._regressor``, shared with ``experiments.embedding_ablation``.
 
 Default (by measurement, see ``docs/results/loss_comparison.md``): driller and cat, 160 synthetic

@@ -7,7 +7,8 @@ Entry points for the experiments:
   ``python -m jaxell.nn.train``; not re-exported here, where ``train`` is the module): one
   network per object, checkpoints in ``out_dir/best`` and ``last``; the recipe every entry
   point runs it with: ``training_config`` (a preset at other epochs, its learning-rate halvings
-  moved in proportion) and ``validation_split`` (a seeded sixth validates).
+  moved in proportion) and ``validation_split`` (a seeded sixth validates, where
+  ``TrainConfig.select == "val"``; the ``cpu`` preset's ``"last"`` trains on every view).
 - ``load_network(out_dir / "best")`` and ``predict_ellipses(image, boxes, networks)``: one
   ellipse per (box, network), image pixels.
 """

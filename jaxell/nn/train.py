@@ -794,6 +794,8 @@ def train(
         dynamic_ncols=True,
     )
     last_iou = float("nan")
+    # The progress bar's validation IoU, once there is one (none without a validation set).
+    shown_iou = lambda: {} if last_iou != last_iou else {"iou": f"{last_iou:.3f}"}
     best_state = best_info = None
     best_unsaved = False
     t_run = time.perf_counter()
@@ -814,7 +816,7 @@ def train(
                     dt = time.perf_counter() - t0
                     bar.set_postfix(
                         loss=f"{epoch_losses[-1]:.4g}",
-                        iou=f"{last_iou:.3f}",
+                        **shown_iou(),
                         img_s=f"{len(epoch_losses) * cfg.batch_size / dt:.1f}",
                     )
                 pending = loss
@@ -859,9 +861,8 @@ def train(
                         trainer.save(out / "best", best_info, best_state)
                         best_unsaved = False
                     trainer.save(out / "last", {"epoch": epoch, "best_iou": best, **m})
-            bar.set_postfix(
-                loss=f"{m['loss']:.4g}", iou=f"{last_iou:.3f}", img_s=f"{m['images_per_s']:.1f}"
-            )
+            rate = f"{m['images_per_s']:.1f}"
+            bar.set_postfix(loss=f"{m['loss']:.4g}", **shown_iou(), img_s=rate)
             if on_epoch_end is not None:
                 on_epoch_end(epoch, m)
     finally:
