@@ -87,6 +87,7 @@ _EXPORTS = {
     "predict_views": "training",
     "train_networks": "training",
     "train_object": "training",
+    "validation_iou": "training",
     "validation_text": "training",
     "candidate_column": "ellipses",
     "predicted_ellipses": "ellipses",

@@ -54,7 +54,7 @@ from jaxell.pipeline.objects import (
     project_labels,
     split_object,
 )
-from jaxell.pipeline.training import PendingRun, _iou_or_none, predict_views, train_object
+from jaxell.pipeline.training import PendingRun, predict_views, train_object, validation_iou
 
 __all__ = [
     "training_seeds",
@@ -262,7 +262,7 @@ def train_seeds(
             out.append(SeedNetwork(load_network(given), None, given))
             continue
         t = train_object(views, labels, cfg, Path(runs) / run, seed=seed, progress=progress)
-        iou = _iou_or_none(t.result.best_iou)
+        iou = validation_iou(t.result.best_iou)
         out.append(SeedNetwork(t.network, iou, Path(runs) / run / "best", t.pending))
     return out
 

@@ -38,6 +38,7 @@ __all__ = [
     "load_networks",
     "predict_views",
     "predict_boxes",
+    "validation_iou",
     "validation_text",
     "crop_ious",
     "RegressorData",
@@ -106,8 +107,9 @@ def write_pending(run: PendingRun) -> None:
     write_text_atomic(out / "metrics.jsonl", text)
 
 
-def _iou_or_none(v):
-    """A ``TrainResult.best_iou`` as JSON holds it: None without a validation set."""
+def validation_iou(v) -> float | None:
+    """A ``TrainResult.best_iou`` as the records hold it (``best_val_iou``): None without a
+    validation set (``TrainConfig.select == "last"``)."""
     return None if v is None or v < 0 else float(v)
 
 
@@ -237,7 +239,7 @@ def train_networks(
             "train_crops": len(t.split[0]),
             "val_crops": len(t.split[1]),
             "epochs": config.epochs,
-            "best_val_iou": _iou_or_none(t.result.best_iou),
+            "best_val_iou": validation_iou(t.result.best_iou),
             "train_seconds": time.perf_counter() - t0,
         }
         if t.pending is None:  # written as it finishes: a later run resumes after it
