@@ -11,9 +11,8 @@ conic) and the ``n`` ellipses are averaged: the mean centre, the orientation and
 mean shape matrix Σ, and the geometric mean of their areas. The mean Σ alone is larger than
 its parts whenever their orientations differ (√det of a mean of positive-definite matrices is
 at least the mean of their √det: Minkowski's determinant inequality), and the area is what
-sets the depth of a P1E position: on the main job's networks the mean Σ's scale was
-+0.97 % / +0.87 % too large on average on the ape and the driller, the geometric mean's
-+0.68 % / +0.61 % (docs/results/linemod_position.md, the levers).
+sets the depth of a P1E position (docs/results/linemod_position.md, the levers: the scale
+error lower on each of the main job's five objects).
 """
 
 from __future__ import annotations
