@@ -107,7 +107,11 @@ def main(argv=None) -> dict:
     todo = [(o, f) for o in objects for f in args.forms]
     for (obj_id, name), form in tqdm(todo, desc="runs", unit="run", disable=args.no_progress):
         units.setdefault(name, {})[form] = reg.run_seeds(
-            lambda o=obj_id, n=name: load(o, n), {"form": form}, f"{name}_{form}", out, args
+            lambda o=obj_id, n=name: load(o, n),
+            {"form": form, "area_weight": 0.0},
+            f"{name}_{form}",
+            out,
+            args,
         )
     pairs = cached_pair_study(out / "pairs.json", args.forms, args.pairs, args.seed)
     first = objects[0][1]

@@ -15,9 +15,10 @@ rescaled to the true area, and with it moved to the true centre: what is left wh
 is exact. ``--views train`` scores the training views instead (the fit, not the test).
 
 ``train``: one object's network with a variant of the ``cpu`` recipe (``--epochs``,
-``--select``, ``--rotation-deg``, ``--weight-decay``, ``--clean-epochs``, ``--train-seed``) on
-the main job's split, into ``--out/NAME/OBJECT``, then the same scores at 1 and 9 test-time
-views: one JSON line, printed and appended to ``--out/levers.jsonl``.
+``--select``, ``--rotation-deg``, ``--zoom``, ``--weight-decay``, ``--clean-epochs``,
+``--area-weight``, ``--train-seed``) on the main job's split, into ``--out/NAME/OBJECT``,
+then the same scores at 1 and 9 test-time views: one JSON line, printed and appended to
+``--out/levers.jsonl``.
 """
 
 from __future__ import annotations
@@ -94,13 +95,14 @@ def train_variant(args) -> None:
     from jaxell.pipeline import position_object, train_object
 
     ((obj_id, name),) = [o for o in _objects(args) if o[1] == args.object]
-    fields = {k: v for k, v in (("select", args.select), ("weight_decay", args.weight_decay),
-                                ("clean_epochs", args.clean_epochs)) if v is not None}  # fmt: skip
+    pairs = (("select", args.select), ("weight_decay", args.weight_decay),
+             ("clean_epochs", args.clean_epochs), ("area_weight", args.area_weight))  # fmt: skip
+    fields = {k: v for k, v in pairs if v is not None}
     cfg = training_config("cpu", epochs=args.epochs, seed=args.train_seed, **fields)
-    if args.rotation_deg is not None:
-        cfg = dataclasses.replace(
-            cfg, augment=dataclasses.replace(cfg.augment, rotation_deg=args.rotation_deg)
-        )
+    aug = {k: v for k, v in (("rotation_deg", args.rotation_deg), ("zoom", args.zoom))
+           if v is not None}  # fmt: skip
+    if aug:
+        cfg = dataclasses.replace(cfg, augment=dataclasses.replace(cfg.augment, **aug))
     o = position_object(args.data, "test", obj_id, args.seed, 2.0)
     run = args.out / args.name / name
     t0 = time.perf_counter()
@@ -138,6 +140,8 @@ def main(argv=None) -> None:
     t.add_argument("--epochs", type=int)
     t.add_argument("--select", choices=["val", "last"])
     t.add_argument("--rotation-deg", type=float)
+    t.add_argument("--area-weight", type=float, help="TrainConfig.area_weight")
+    t.add_argument("--zoom", type=float, help="scale augmentation: factors in [1/(1+z), 1+z]")
     t.add_argument("--weight-decay", type=float)
     t.add_argument("--clean-epochs", type=int, help="last epochs without augmentation")
     t.add_argument("--train-seed", type=int, default=0)

@@ -195,6 +195,8 @@ class AugmentConfig:
     - `perspective_px`: corner jitter of the perspective homography, ± pixels.
     - `rotation_deg`: in-plane rotation about the crop centre, ± degrees.
     - `shift_px`: translation, ± pixels per axis.
+    - `zoom`: scaling about the crop centre by a factor log-uniform in [1/(1 + z), 1 + z]
+      (0: none, the reference; the default draws nothing, so runs without it are unchanged).
     - `blur_sigma`: range of the Gaussian blur's σ, pixels.
     - `jitter`: colour-jitter strengths (brightness, contrast, saturation, hue), torchvision's
       meaning: factors in [1 − s, 1 + s], hue shift in ± s of a turn.
@@ -204,9 +206,15 @@ class AugmentConfig:
     perspective_px: float = 5.0
     rotation_deg: float = 30.0
     shift_px: float = 20.0
+    zoom: float = 0.0
     blur_sigma: tuple[float, float] = (0.5, 1.5)
     jitter: tuple[float, float, float, float] = (0.1, 0.1, 0.1, 0.05)
     reference_size: int = 256
+
+    def __post_init__(self):
+        z = self.zoom
+        if isinstance(z, bool) or not (isinstance(z, int | float) and 0 <= z < 1e300):
+            raise ValueError(f"AugmentConfig.zoom must be a finite number >= 0, got {z!r}")
 
 
 NO_AUGMENT = AugmentConfig(p=0.0)
@@ -227,6 +235,9 @@ def sample_homography(rng: np.random.Generator, size: int, cfg: AugmentConfig) -
         ct, st = math.cos(t), math.sin(t)
         R = np.array([[ct, -st, c - ct * c + st * c], [st, ct, c - st * c - ct * c], [0, 0, 1]])
         A = R @ A
+    if cfg.zoom > 0 and rng.random() < cfg.p:
+        z = math.exp(rng.uniform(-1, 1) * math.log1p(cfg.zoom))
+        A = np.array([[z, 0, c - z * c], [0, z, c - z * c], [0, 0, 1.0]]) @ A
     if rng.random() < cfg.p:
         d = rng.uniform(-1, 1, 2) * cfg.shift_px * scale
         A = np.array([[1, 0, d[0]], [0, 1, d[1]], [0, 0, 1.0]]) @ A

@@ -44,6 +44,7 @@ __all__ = [
     "LOSS_FORMS",
     "multibin_loss",
     "multibin_targets",
+    "log_area_loss",
     "GRID_N",
     "GRID_MARGIN",
     "SAMPLING_FORMS",
@@ -98,6 +99,24 @@ def gaussian_loss(pred: Ellipse, gt: Ellipse) -> Float[Array, "*batch"]:
         )
     g = Ellipse(*(jnp.asarray(v).astype(pred.center.dtype) for v in (gt.center, gt.axes, gt.angle)))
     return bhattacharyya_gaussian(pred.center, shape_matrix(pred), g.center, shape_matrix(g))
+
+
+def log_area_loss(pred: Ellipse, gt: Ellipse) -> Float[Array, "*batch"]:
+    """``(ln(a b) − ln(a* b*))²``, one value per pair: the squared relative error of the area,
+    scale-free (a 1 % error of both semi-axes costs ≈ 4·10⁻⁴ at every size).
+
+    Not in the paper: a term added to the sampling loss by ``TrainConfig.area_weight``. The
+    sampling loss weighs a 1 % scale error of a typical crop's ellipse about 13× less than a
+    1-pixel centre error (0.00084 against 0.011 for semi-axes 0.33 × 0.22 of a 64-px crop),
+    while the depth a P1E position reads from the ellipse follows its area: the main job's
+    remaining error (docs/results/linemod_position.md)."""
+    if pred.shape != gt.shape:
+        raise ValueError(
+            f"pred and gt must have the same batch shape, got {pred.shape} and {gt.shape}"
+        )
+    lp = jnp.log(pred.axes[..., 0] * pred.axes[..., 1])
+    lg = jnp.log(gt.axes[..., 0] * gt.axes[..., 1]).astype(lp.dtype)
+    return (lp - lg) ** 2
 
 
 def ellipse_loss(pred: Ellipse, gt: Ellipse, form: str = "ab") -> Float[Array, "*batch"]:

@@ -55,7 +55,7 @@ from jaxell.nn.augment import (
     batch_labels,
     make_batch,
 )
-from jaxell.nn.losses import LOSS_FORMS, ellipse_loss, multibin_loss
+from jaxell.nn.losses import LOSS_FORMS, ellipse_loss, log_area_loss, multibin_loss
 from jaxell.nn.model import PRESETS, EllipseRegressor, ModelConfig, decode, load_torchvision_vgg
 
 __all__ = [
@@ -102,6 +102,8 @@ class TrainConfig:
     - `weight_decay`: AdamW's decoupled weight decay (0: Adam, the reference).
     - `clean_epochs`: the last this many epochs train on crops without augmentation (the test
       crops' distribution; 0: augmented to the end, the reference).
+    - `area_weight`: ``w`` of a term ``w · log_area_loss`` added to the loss of the sampling
+      head (``jaxell.nn.losses.log_area_loss``; 0: the paper's loss alone).
     """
 
     model: ModelConfig = PRESETS["cpu"]
@@ -119,6 +121,7 @@ class TrainConfig:
     select: str = "val"
     weight_decay: float = 0.0
     clean_epochs: int = 0
+    area_weight: float = 0.0
 
     def __post_init__(self):
         if self.masking not in MASKINGS:
@@ -129,6 +132,12 @@ class TrainConfig:
             raise ValueError(f"select must be one of {SELECTIONS}, got {self.select!r}")
         if self.form not in LOSS_FORMS:
             raise ValueError(f"form must be one of {LOSS_FORMS}, got {self.form!r}")
+        if isinstance(self.area_weight, bool) or not (
+            isinstance(self.area_weight, int | float) and 0 <= self.area_weight < 1e300
+        ):
+            raise ValueError(f"area_weight must be a finite number >= 0, got {self.area_weight!r}")
+        if self.area_weight and self.model.head != "sampling":
+            raise ValueError("area_weight applies to the sampling head only")
         for name in ("epochs", "batch_size", "eval_every", "checkpoint_every"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
@@ -178,7 +187,10 @@ class TrainConfig:
 #: epoch's weights with every training view fitting (``select="last"``) instead of the best
 #: epoch on a held-out sixth: the main job 0.757 → 0.795 ADD-10 %, 0.958 → 0.970 proj-5 (with
 #: the area-keeping test-time mean); rotations ±180°, weight decay 1e-4 and 20 clean last
-#: epochs did not gain. The commands are in docs/results/linemod_position.md.
+#: epochs did not gain. Then a term 10 · ``log_area_loss`` added to the paper's loss
+#: (``area_weight``): ape / cat 0.631 / 0.798 → 0.697 / 0.828 at the same IoU (25: the same
+#: ape, a lower IoU; 100: worse); scale augmentation (``AugmentConfig.zoom`` 0.1) did not gain.
+#: The commands are in docs/results/linemod_position.md.
 TRAIN_PRESETS = {
     "paper": TrainConfig(
         model=PRESETS["paper"], epochs=100, batch_size=16, lr=5e-5, lr_halve_at=50, eval_every=1
@@ -197,6 +209,9 @@ TRAIN_PRESETS = {
         # choice among epochs by the IoU of ~33 views (docs/results/linemod_position.md, the
         # levers: the gain is the steps' more than the views').
         select="last",
+        # The depth of a P1E position is read from the ellipse's area, which the sampling
+        # loss weighs ~13× less than its centre (``jaxell.nn.losses.log_area_loss``).
+        area_weight=10.0,
     ),
 }
 
@@ -232,7 +247,11 @@ def _masked_mean(values, valid):
 
 def _loss_values(out, labels: Ellipse, cfg: TrainConfig):
     if cfg.model.head == "sampling":
-        return ellipse_loss(decode(out, cfg.model), labels, cfg.form)
+        pred = decode(out, cfg.model)
+        loss = ellipse_loss(pred, labels, cfg.form)
+        if cfg.area_weight:
+            loss = loss + cfg.area_weight * log_area_loss(pred, labels)
+        return loss
     return multibin_loss(out, labels, cfg.model.bins)
 
 
@@ -898,6 +917,8 @@ def training_config(
     - `model`: fields of the ``ModelConfig`` to replace (e.g. ``{"head": "multibin"}``).
     - `fields`: other ``TrainConfig`` fields to replace (e.g. ``masking="mask"``).
 
+    The preset's ``area_weight`` is a term of the sampling head's loss: with
+    ``model={"head": "multibin"}`` it is 0 unless `fields` sets it.
     ``ValueError`` naming the argument for an unknown preset or field or a bad value.
     """
     if preset not in TRAIN_PRESETS:
@@ -922,6 +943,8 @@ def training_config(
         fields["batch_size"] = batch_size
     if model:
         fields["model"] = dataclasses.replace(cfg.model, **model)
+        if fields["model"].head != "sampling":
+            fields.setdefault("area_weight", 0.0)
     unknown = set(fields) - {f.name for f in dataclasses.fields(TrainConfig)}
     if unknown:
         raise ValueError(f"unknown TrainConfig fields {sorted(unknown)}")
@@ -970,6 +993,7 @@ def _parser():
     p.add_argument("--form", choices=LOSS_FORMS)
     p.add_argument("--head", choices=("sampling", "multibin"))
     p.add_argument("--masking", choices=MASKINGS)
+    p.add_argument("--area-weight", type=float, help="weight of the log-area term of the loss")
     p.add_argument(
         "--select",
         choices=SELECTIONS,
@@ -1031,6 +1055,7 @@ def main(argv=None) -> TrainResult:
             "masking",
             "seed",
             "select",
+            "area_weight",
         )
         if getattr(args, k) is not None
     }
@@ -1046,6 +1071,8 @@ def main(argv=None) -> TrainResult:
     try:
         if model_over:
             over["model"] = dataclasses.replace(cfg.model, **model_over)
+            if over["model"].head != "sampling":  # the area term is the sampling head's
+                over.setdefault("area_weight", 0.0)
         cfg = dataclasses.replace(cfg, **over)
     except ValueError as e:
         p.error(str(e))

@@ -31,6 +31,9 @@ from tests.nn._toy import toy
 GEOMETRIC = AugmentConfig(p=1.0, jitter=(0.0, 0.0, 0.0, 0.0), blur_sigma=(1e-3, 1e-3))
 #: Stronger than the reference's magnitudes, to exercise the label transform.
 STRONG = AugmentConfig(p=1.0, perspective_px=25, rotation_deg=45, shift_px=40)
+#: Scaling alone (``zoom``), strong.
+ZOOM = AugmentConfig(p=1.0, perspective_px=0, rotation_deg=0, shift_px=0, zoom=0.3,
+                     jitter=(0.0, 0.0, 0.0, 0.0), blur_sigma=(1e-3, 1e-3))  # fmt: skip
 
 
 def test_square_boxes_and_crop_coordinates():
@@ -76,7 +79,7 @@ def _mask_iou(a, b):
     return (a & b).sum() / (a | b).sum()
 
 
-@pytest.mark.parametrize("cfg", [GEOMETRIC, STRONG], ids=["reference", "strong"])
+@pytest.mark.parametrize("cfg", [GEOMETRIC, STRONG, ZOOM], ids=["reference", "strong", "zoom"])
 def test_warped_label_mask_matches_the_transformed_label(cfg, rng):
     """Image and label go through the same homography: IoU of masks ≥ 0.98."""
     # Large frames: the test is of the geometry, not of the staircase of a small raster.
@@ -100,6 +103,24 @@ def test_warped_label_mask_matches_the_transformed_label(cfg, rng):
             px = Ellipse(lab.center[k] * size - 0.5, lab.axes[k] * size, lab.angle[k])
             iou = _mask_iou(warped, ellipse_mask(px, size))
             assert iou >= 0.98, (seed, k, iou)
+
+
+def test_zoom_scales_the_label_about_the_crop_centre():
+    """``zoom`` alone: each label is the unaugmented one scaled about the crop centre by one
+    factor in [1/1.3, 1.3] (both semi-axes and the centre's offset alike), the factors differ."""
+    data = toy(8, seed=5)
+    idx = np.arange(len(data))
+    _, plain, _, _ = make_batch(data, idx, 64, np.random.default_rng(0), NO_AUGMENT)
+    _, zoomed, _, _ = make_batch(data, idx, 64, np.random.default_rng(0), ZOOM)
+    k = np.asarray(zoomed.axes, np.float64) / np.asarray(plain.axes, np.float64)  # float32 labels
+    np.testing.assert_allclose(k[:, 0], k[:, 1], rtol=1e-5)
+    assert np.all((k >= 1 / 1.3 - 1e-5) & (k <= 1.3 + 1e-5)) and np.ptp(k) > 0.05
+    c0 = 0.5  # the crop centre, pixel (S − 1) / 2, crop-normalised ((x + ½) / S)
+    off = np.asarray(zoomed.center, np.float64) - c0
+    np.testing.assert_allclose(off, k * (np.asarray(plain.center, np.float64) - c0), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(zoomed.angle), np.asarray(plain.angle), atol=1e-5)
+    with pytest.raises(ValueError, match="zoom"):
+        AugmentConfig(zoom=-0.1)
 
 
 def test_batches_are_deterministic_for_a_seed():

@@ -233,3 +233,23 @@ def test_gaussian_loss_is_the_bhattacharyya_distance_and_scale_free(dtype, rng):
     assert all(bool(jnp.all(jnp.isfinite(x))) for x in grads)
     assert LOSS_FORMS[-1] == "bhattacharyya"
     np.testing.assert_allclose(np.asarray(ellipse_loss(p, g, "bhattacharyya")), got, rtol=tol)
+
+
+def test_log_area_loss_known_values_and_invariances(rng):
+    """(ln(ab) − ln(a*b*))²: (2 ln 1.01)² for both semi-axes 1 % too long, whatever the centre,
+    angle and size; 0 for the same area with other semi-axes, centre or angle; raises on a
+    shape mismatch."""
+    from jaxell.nn.losses import log_area_loss
+
+    g = random_crop_ellipses(rng, 32, np.float64)
+    f = jax.jit(log_area_loss)
+    longer = Ellipse(g.center + 0.1, g.axes * 1.01, g.angle + 0.3)
+    np.testing.assert_allclose(np.asarray(f(longer, g)), (2 * np.log(1.01)) ** 2, rtol=1e-9)
+    k = 3.0  # one semi-axis ×k, the other ÷k: the same area
+    same = Ellipse(g.center[::-1], g.axes * np.array([[k, 1 / k]]), -g.angle)
+    np.testing.assert_allclose(np.asarray(f(same, g)), 0.0, atol=1e-20)
+    half = Ellipse(g.center * 0.5, g.axes * 0.5, g.angle)
+    np.testing.assert_allclose(np.asarray(f(Ellipse(half.center, half.axes * 1.01, half.angle),
+                                            half)), (2 * np.log(1.01)) ** 2, rtol=1e-9)  # fmt: skip
+    with pytest.raises(ValueError, match="same batch shape"):
+        log_area_loss(g, Ellipse(g.center[:3], g.axes[:3], g.angle[:3]))

@@ -147,6 +147,27 @@ def test_weight_decay_is_adamw_decoupled_from_the_gradient():
         dataclasses.replace(base, weight_decay=-1e-4)
 
 
+def test_area_weight_adds_a_positive_term_linear_in_its_weight():
+    # The first step's loss from the same weights on the same batch is affine in
+    # area_weight: loss(3) − loss(1.5) = loss(1.5) − loss(0) > 0 (log_area_loss ≥ 0, and
+    # the initial network's areas are wrong).
+    from jaxell.nn.augment import make_batch
+    from jaxell.nn.train import Trainer
+
+    data = toy(16, seed=3)
+    base = dataclasses.replace(OVERFIT, epochs=3, batch_size=8, eval_every=3, seed=7,
+                               augment=AugmentConfig(p=0.5), checkpoint_every=1)  # fmt: skip
+    crops, labels, _, valid = make_batch(data, np.arange(8), 32, np.random.default_rng(0))
+    loss = {
+        w: float(Trainer(dataclasses.replace(base, area_weight=w), 2).step(crops, labels, valid))
+        for w in (0.0, 1.5, 3.0)
+    }
+    assert loss[1.5] - loss[0.0] > 1e-4
+    np.testing.assert_allclose(loss[3.0] - loss[1.5], loss[1.5] - loss[0.0], rtol=1e-4)
+    with pytest.raises(ValueError, match="area_weight"):
+        dataclasses.replace(base, area_weight=-1.0)
+
+
 def test_clean_epochs_train_the_last_epochs_without_augmentation():
     # The resume test's run (one compilation): clean_epochs=3 of 3 is the run without
     # augmentation, step for step; clean_epochs=1 is the augmented run until its last epoch.
