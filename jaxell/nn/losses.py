@@ -109,7 +109,8 @@ def log_area_loss(pred: Ellipse, gt: Ellipse) -> Float[Array, "*batch"]:
     sampling loss weighs a 1 % scale error of a typical crop's ellipse about 13× less than a
     1-pixel centre error (0.00084 against 0.011 for semi-axes 0.33 × 0.22 of a 64-px crop),
     while the depth a P1E position reads from the ellipse follows its area: the main job's
-    remaining error (docs/results/linemod_position.md)."""
+    remaining error. Tried with weight 10 (docs/results/linemod_position.md, the levers): a
+    tie on the main job, worse on ``full_pose``'s far test; not in a preset."""
     if pred.shape != gt.shape:
         raise ValueError(
             f"pred and gt must have the same batch shape, got {pred.shape} and {gt.shape}"

@@ -187,9 +187,10 @@ class TrainConfig:
 #: epoch's weights with every training view fitting (``select="last"``) instead of the best
 #: epoch on a held-out sixth: the main job 0.757 → 0.795 ADD-10 %, 0.958 → 0.970 proj-5 (with
 #: the area-keeping test-time mean); rotations ±180°, weight decay 1e-4 and 20 clean last
-#: epochs did not gain. Then a term 10 · ``log_area_loss`` added to the paper's loss
-#: (``area_weight``): ape / cat 0.631 / 0.798 → 0.697 / 0.828 at the same IoU (25: the same
-#: ape, a lower IoU; 100: worse); scale augmentation (``AugmentConfig.zoom`` 0.1) did not gain.
+#: epochs did not gain, nor did a term 10 · ``log_area_loss`` added to the paper's loss
+#: (``area_weight``; the main job 0.795 → 0.818 ADD-10 %, over two seeds +0.014 [−0.004,
+#: +0.031], a tie; ``full_pose``'s far test 0.825 → 0.725 valid, worse beyond noise) or scale
+#: augmentation (``AugmentConfig.zoom`` 0.1).
 #: The commands are in docs/results/linemod_position.md.
 TRAIN_PRESETS = {
     "paper": TrainConfig(
@@ -209,9 +210,6 @@ TRAIN_PRESETS = {
         # choice among epochs by the IoU of ~33 views (docs/results/linemod_position.md, the
         # levers: the gain is the steps' more than the views').
         select="last",
-        # The depth of a P1E position is read from the ellipse's area, which the sampling
-        # loss weighs ~13× less than its centre (``jaxell.nn.losses.log_area_loss``).
-        area_weight=10.0,
     ),
 }
 
@@ -917,8 +915,6 @@ def training_config(
     - `model`: fields of the ``ModelConfig`` to replace (e.g. ``{"head": "multibin"}``).
     - `fields`: other ``TrainConfig`` fields to replace (e.g. ``masking="mask"``).
 
-    The preset's ``area_weight`` is a term of the sampling head's loss: with
-    ``model={"head": "multibin"}`` it is 0 unless `fields` sets it.
     ``ValueError`` naming the argument for an unknown preset or field or a bad value.
     """
     if preset not in TRAIN_PRESETS:
@@ -943,8 +939,6 @@ def training_config(
         fields["batch_size"] = batch_size
     if model:
         fields["model"] = dataclasses.replace(cfg.model, **model)
-        if fields["model"].head != "sampling":
-            fields.setdefault("area_weight", 0.0)
     unknown = set(fields) - {f.name for f in dataclasses.fields(TrainConfig)}
     if unknown:
         raise ValueError(f"unknown TrainConfig fields {sorted(unknown)}")
@@ -1071,8 +1065,6 @@ def main(argv=None) -> TrainResult:
     try:
         if model_over:
             over["model"] = dataclasses.replace(cfg.model, **model_over)
-            if over["model"].head != "sampling":  # the area term is the sampling head's
-                over.setdefault("area_weight", 0.0)
         cfg = dataclasses.replace(cfg, **over)
     except ValueError as e:
         p.error(str(e))

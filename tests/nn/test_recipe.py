@@ -21,10 +21,8 @@ def test_training_config_moves_the_lr_halvings_in_proportion():
     assert c.eval_every == 2 and c.checkpoint_every == 2
     m = training_config("cpu", model={"head": "multibin"}, masking="mask")
     assert m.model.head == "multibin" and m.masking == "mask" and m.model.depth == cpu.model.depth
-    # The log-area term belongs to the sampling head: 0 with the multibin head unless given.
-    assert cpu.area_weight > 0 and m.area_weight == 0.0
-    kept = training_config("cpu", model={"head": "multibin"}, area_weight=0.0)
-    assert kept.area_weight == 0.0
+    # The log-area term (tried, not in a preset) is the sampling head's.
+    assert cpu.area_weight == 0.0 and training_config("cpu", area_weight=5.0).area_weight == 5.0
     with pytest.raises(ValueError, match="area_weight"):
         training_config("cpu", model={"head": "multibin"}, area_weight=1.0)
     for kwargs, name in (({"preset": "gpu"}, "preset"), ({"epochs": 0}, "epochs"),
