@@ -107,11 +107,7 @@ def main(argv=None) -> dict:
     todo = [(o, f) for o in objects for f in args.forms]
     for (obj_id, name), form in tqdm(todo, desc="runs", unit="run", disable=args.no_progress):
         units.setdefault(name, {})[form] = reg.run_seeds(
-            lambda o=obj_id, n=name: load(o, n),
-            {"form": form, "area_weight": 0.0},
-            f"{name}_{form}",
-            out,
-            args,
+            lambda o=obj_id, n=name: load(o, n), {"form": form}, f"{name}_{form}", out, args
         )
     pairs = cached_pair_study(out / "pairs.json", args.forms, args.pairs, args.seed)
     first = objects[0][1]
@@ -195,7 +191,7 @@ def main(argv=None) -> dict:
         f"{reg.describe(reg.train_config(args))}; this invocation {seconds / 60:.1f} min, "
         f"the training runs and their evaluation {unit_s / 60:.1f} min (sum of the cached units).",
         "",
-        "## (a) Test IoU of each form's network",
+        "## (a) Test IoU of the best checkpoint per form",
         "",
         reg.markdown_table(head, rows),
         "",

@@ -73,9 +73,8 @@ def main(argv=None) -> dict:
     root, objects = reg.dataset_root(args)
     from tqdm import tqdm
 
-    # The paper's two losses alone: no log-area term (TrainConfig.area_weight) on either.
-    overrides = {"multibin": {"model": {"head": "multibin", "bins": args.bins}, "area_weight": 0.0},
-                 "sampling": {"form": "ab", "area_weight": 0.0}}  # fmt: skip
+    overrides = {"multibin": {"model": {"head": "multibin", "bins": args.bins}},
+                 "sampling": {"form": "ab"}}  # fmt: skip
     configs = {loss: reg.train_config(args, **over) for loss, over in overrides.items()}
     # units[name][loss]: one unit per training seed.
     units: dict[str, dict[str, list[dict]]] = {}

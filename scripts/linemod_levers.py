@@ -19,6 +19,20 @@ is exact. ``--views train`` scores the training views instead (the fit, not the 
 ``--area-weight``, ``--train-seed``) on the main job's split, into ``--out/NAME/OBJECT``,
 then the same scores at 1 and 9 test-time views: one JSON line, printed and appended to
 ``--out/levers.jsonl``.
+
+``paired NEW OLD``: two finished runs (``results/…`` folders) of the same data and split,
+compared on the same test frames — the main job's (``objects/*.json``: ADD-10 % and proj-5 px
+per seed, frames pooled over the objects) or ``full_pose``'s (``localization_predicted.json``:
+valid fraction and median position error per test group) — NEW − OLD with a 95 % paired
+bootstrap interval (``jaxell.metrics.paired_difference``).
+
+``ensemble``: the networks of two training seeds of a finished main job (``--runs``: ``OBJ`` and
+``OBJ-seed1``) averaged: each predicts the same 9 test-time views of each box and the 18 are
+averaged as the test-time views are; ADD-10 % / proj-5 px / IoU per object for seed 0, seed 1
+and both, then the paired difference both − seed 0.
+
+    python scripts/linemod_levers.py paired NEW/results/full_pose OLD/results/full_pose
+    python scripts/linemod_levers.py ensemble --runs results/linemod_position/runs
 """
 
 from __future__ import annotations
@@ -88,6 +102,87 @@ def errors(args) -> None:
     print(json.dumps({"object": "mean", **{k: round(v, 4) for k, v in mean.items()}}))
 
 
+def _difference(new, old, stat: str = "mean") -> dict:
+    """NEW's and OLD's ``stat`` of per-frame values on the same frames, and NEW − OLD with its
+    paired interval."""
+    from jaxell.metrics import paired_difference, with_interval
+
+    d = paired_difference(with_interval(new, stat), with_interval(old, stat))
+    return {"new": float(getattr(np, stat)(new)), "old": float(getattr(np, stat)(old)),
+            **{k: round(v, 4) for k, v in d.items()}}  # fmt: skip
+
+
+def paired(args) -> None:
+    new, old = args.new, args.old
+    if (new / "localization_predicted.json").is_file():
+        frames = [json.loads((r / "localization_predicted.json").read_text())["frames"]
+                  for r in (new, old)]  # fmt: skip
+        if [f["name"] for f in frames[0]] != [f["name"] for f in frames[1]]:
+            raise SystemExit("the two runs localised different frames")
+        # A frame without a pose is not valid and its error is infinite.
+        pick = lambda fs, k, g, fail: np.array([f[k] if f["ok"] else fail for f in fs
+                                                if f["group"] == g], np.float64)  # fmt: skip
+        for g in sorted({f["group"] for f in frames[0]}):
+            valid = [pick(fs, "valid", g, 0.0) for fs in frames]
+            err = [pick(fs, "position_error_m", g, np.inf) for fs in frames]
+            print(json.dumps({"group": g, "valid": _difference(*valid),
+                              "median_position_error_m": _difference(*err, "median")}))  # fmt: skip
+        return
+    add, proj = {}, {}
+    for path in sorted((new / "objects").glob("*.json")):
+        a, b = (json.loads((r / "objects" / path.name).read_text()) for r in (new, old))
+        d = a["diameter_m"]
+        for s, (fa, fb) in enumerate(zip(a["frames"]["predicted"], b["frames"]["predicted"],
+                                            strict=True)):  # fmt: skip
+            add.setdefault(s, []).append([np.asarray(f["add_m"]) < 0.1 * d for f in (fa, fb)])
+            proj.setdefault(s, []).append([np.asarray(f["proj_2d_px"]) < 5 for f in (fa, fb)])
+    pool = lambda m, k, seeds: np.concatenate([x[k] for s in seeds for x in m[s]]).astype(float)
+    for s in [*add, "all"]:
+        seeds = list(add) if s == "all" else [s]
+        d = {k: _difference(pool(m, 0, seeds), pool(m, 1, seeds))
+             for k, m in (("add_10", add), ("proj_5", proj))}  # fmt: skip
+        print(json.dumps({"seed": s, **d}))
+
+
+def ensemble(args) -> None:
+    from jaxell.data import read_rgb
+    from jaxell.geometry import Ellipse
+    from jaxell.metrics import summarise_positions
+    from jaxell.nn.predict import _tta_mean, _tta_views, load_network
+    from jaxell.pipeline import position_object
+
+    hits = {k: [] for k in ("seed 0", "seed 1", "both")}
+    for obj_id, name in _objects(args):
+        o = position_object(args.data, "test", obj_id, args.seed, 2.0)
+        nets = [load_network(args.runs / run / "best") for run in (name, f"{name}-seed1")]
+        s = nets[0].config.input_size
+        views = [_tta_views(read_rgb(v.image_path), v.box.reshape(1, 4), s, 9) for v in o.test]
+        crops = np.concatenate([v[0] for v in views])
+        back = np.concatenate([v[1] for v in views])  # (B, 9, 3, 3)
+        outs = [net(crops) for net in nets]  # (B·9,) each
+        B = len(o.test)
+        both = Ellipse(*(np.concatenate([np.reshape(getattr(e, f), (B, 9, -1)) for e in outs], 1)
+                         .reshape((B * 18,) + np.shape(getattr(outs[0], f))[1:])
+                         for f in ("center", "axes", "angle")))  # fmt: skip
+        row = {}
+        for label, e, m in (("seed 0", outs[0], back), ("seed 1", outs[1], back),
+                            ("both", both, np.concatenate([back, back], 1))):  # fmt: skip
+            r = o.positions(_tta_mean(e, m))
+            hits[label].append((np.asarray(r.add) < 0.1 * o.diameter, np.asarray(r.proj_2d) < 5))
+            sm = summarise_positions(r, o.diameter)
+            row[label] = [round(sm[k], 4) for k in ("add_10", "proj_5", "mean_iou")]
+        print(json.dumps({"object": name, **row}), flush=True)
+    pool = lambda label, k: np.concatenate([h[k] for h in hits[label]]).astype(np.float64)
+    diff = {
+        "add_10": _difference(pool("both", 0), pool("seed 0", 0)),
+        "proj_5": _difference(pool("both", 1), pool("seed 0", 1)),
+    }
+    from jaxell.metrics import with_interval
+
+    both = {k: with_interval(pool("both", i))[0] for i, k in enumerate(("add_10", "proj_5"))}
+    print(json.dumps({"both": both, "both - seed 0": diff}))
+
+
 def train_variant(args) -> None:
     from jaxell.data import read_rgb
     from jaxell.nn.predict import load_network
@@ -145,12 +240,22 @@ def main(argv=None) -> None:
     t.add_argument("--weight-decay", type=float)
     t.add_argument("--clean-epochs", type=int, help="last epochs without augmentation")
     t.add_argument("--train-seed", type=int, default=0)
+    c = sub.add_parser("paired", help="two finished runs on the same test frames, NEW − OLD")
+    c.add_argument("new", type=Path)
+    c.add_argument("old", type=Path)
+    m = sub.add_parser("ensemble", help="two training seeds' networks averaged")
+    m.add_argument("--runs", type=Path, default=Path("results/linemod_position/runs"))
+    m.add_argument("--objects", nargs="+")
     args = p.parse_args(argv)
+    if args.command == "paired":
+        return paired(args)
     from jaxell.runtime import configure_cli
 
     configure_cli()
     if args.command == "errors":
         errors(args)
+    elif args.command == "ensemble":
+        ensemble(args)
     else:
         args.objects = [args.object]
         args.out.mkdir(parents=True, exist_ok=True)
