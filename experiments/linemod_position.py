@@ -55,6 +55,17 @@ _NAMES = {
 }  # fmt: skip
 #: Bumped when the cached per-object entries change meaning.
 CACHE_VERSION = 3
+#: The paper's predicted ellipses on real LINEMOD (VGG-19, 256-px crops, ≈200 training / ≈200
+#: test images per object, the same P1E with U(−2°, 2°) noise): ADD-10 % and proj-5 px, as
+#: fractions, from its LINEMOD tables ("Camera position estimation"), by object name. Printed
+#: beside ours for the objects both have: real images against synthetic ones, so a guide to the
+#: level, not a paired comparison.
+PAPER = {
+    "ape": (0.7051, 1.0), "camera": (0.9124, 1.0), "can": (0.9309, 1.0), "cat": (0.7604, 1.0),
+    "driller": (0.8571, 0.9631), "duck": (0.6682, 1.0), "eggbox": (0.8848, 1.0),
+    "glue": (0.7051, 1.0), "holepuncher": (0.8664, 1.0), "iron": (0.9171, 0.9816),
+    "lamp": (0.9677, 0.9908), "phone": (0.9263, 0.9954),
+}  # fmt: skip
 
 
 def _parser():
@@ -158,10 +169,39 @@ def save_object(out: Path, entry: dict, grid: np.ndarray, pending) -> dict:
     return entry
 
 
+def paper_comparison(objects: dict) -> dict | None:
+    """The paper's numbers (``PAPER``) for those of ``objects`` (``results.json``'s
+    ``objects``) it reports, and the predicted ellipses' here, each averaged over those
+    objects: ``{"objects": {name: {"add_10", "proj_5"}}, "mean": {…}, "ours": {…}}``; None if
+    the paper reports none of them."""
+    both = [n for n in objects if n in PAPER]
+    if not both:
+        return None
+    paper = {n: dict(zip(("add_10", "proj_5"), PAPER[n], strict=True)) for n in both}
+    mean = lambda get: {k: float(np.mean([get(n, k) for n in both])) for k in ("add_10", "proj_5")}
+    return {"objects": paper, "mean": mean(lambda n, k: paper[n][k]),
+            "ours": mean(lambda n, k: objects[n]["predicted"][k]["mean"])}  # fmt: skip
+
+
 #: The differences the report puts in words (metric, name, higher is better).
 _COMPARED = (("add_10", "ADD-10 %", True), ("proj_5", "proj-5 px", True),
              ("mean_iou", "mean IoU", True),
              ("median_position_error_m", "median error", False))  # fmt: skip
+
+
+def _paper_line(paper: dict, synthetic: bool) -> str:
+    names = ", ".join(f"{n} {v['add_10']:.3f}" for n, v in paper["objects"].items())
+    data = (
+        "synthetic images here, real ones there: a guide to the level, not a paired comparison"
+        if synthetic
+        else "the same dataset, another split and network"
+    )
+    return (
+        f"The paper on real LINEMOD, the same {len(paper['objects'])} object(s) (its "
+        f"camera position tables; VGG-19 at 256 px): ADD-10 % {paper['mean']['add_10']:.3f} "
+        f"({names}), proj-5 px {paper['mean']['proj_5']:.3f}; the predicted ellipses here: "
+        f"{paper['ours']['add_10']:.3f} and {paper['ours']['proj_5']:.3f} ({data})."
+    )
 
 
 def main(argv=None) -> dict:
@@ -219,6 +259,9 @@ def main(argv=None) -> dict:
     results = {**table, "seconds": seconds, "preset": args.preset, "seeds": args.seeds,
                "tta": args.tta, "synthetic": synthetic, "views": views,
                "best_val_iou": {n: e["best_val_iou"] for n, e in per_obj.items()}}  # fmt: skip
+    paper = paper_comparison(metrics)
+    if paper is not None:
+        results["paper"] = paper
     write_json_atomic(out / "results.json", results)
     beats = {n: table["difference"][n]["add_10"] for n in metrics}
     strictly = [n for n, d in beats.items() if d["lo"] > 0]
@@ -242,6 +285,7 @@ def main(argv=None) -> dict:
         *words, "",
         f"Predicted ahead of inscribed in ADD-10 % on {len(ahead)} of {len(beats)} objects, "
         f"beyond noise on {len(strictly)} ({', '.join(strictly) or 'none'}).", "",
+        *([] if paper is None else [_paper_line(paper, synthetic), ""]),
         "![cumulative position error](position_error.png)", "",
         *(f"![{n}](crops_{n}.png)" for n in per_obj), "",
     ]  # fmt: skip

@@ -45,9 +45,28 @@ def test_linemod_position_tiny_run_and_resume(tmp_path):
     assert abs(d["mean"] - want) < 1e-12 and d["lo"] <= d["mean"] <= d["hi"]
     report = (out / "report.md").read_text()
     assert "**duck**" in report and ("tie (within noise)" in report or "better" in report)
+    # The paper's published duck (its LINEMOD tables: ADD-10 % 66.82, proj-5 px 100.0) beside
+    # this run's predicted duck.
+    paper = on_disk["paper"]
+    assert (
+        paper["objects"] == {"duck": {"add_10": 0.6682, "proj_5": 1.0}} == {"duck": paper["mean"]}
+    )
+    ours = on_disk["objects"]["duck"]["predicted"]
+    assert paper["ours"] == {k: ours[k]["mean"] for k in ("add_10", "proj_5")}
+    assert "ADD-10 % 0.668 (duck 0.668), proj-5 px 1.000" in report
     for name in ("report.md", "position_error.png", "crops_duck.png"):
         assert (out / name).stat().st_size > 0
     # Resume: the finished object is reused, the results are the same.
     again = linemod_position.main(argv)
     assert again["objects"] == res["objects"]
     assert np.isfinite(res["seconds"])
+
+
+def test_paper_comparison_keeps_the_objects_the_paper_reports():
+    # cup and bowl are not in the paper's LINEMOD tables; ape is (ADD-10 % 70.51, proj-5 100).
+    row = lambda add, proj: {"predicted": {"add_10": {"mean": add}, "proj_5": {"mean": proj}}}
+    got = linemod_position.paper_comparison({"ape": row(0.5, 0.9), "cup": row(1.0, 1.0)})
+    assert got == {"objects": {"ape": {"add_10": 0.7051, "proj_5": 1.0}},
+                   "mean": {"add_10": 0.7051, "proj_5": 1.0},
+                   "ours": {"add_10": 0.5, "proj_5": 0.9}}  # fmt: skip
+    assert linemod_position.paper_comparison({"bowl": row(0.5, 0.9)}) is None
