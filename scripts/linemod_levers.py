@@ -31,8 +31,15 @@ bootstrap interval (``jaxell.metrics.paired_difference``).
 averaged as the test-time views are; ADD-10 % / proj-5 px / IoU per object for seed 0, seed 1
 and both, then the paired difference both − seed 0.
 
+``snapshots``: snapshot ensembles (Garipov et al.'s fast geometric ensembles) after the main
+job's training: from each object's finished network, ``--cycles`` cycles of ``--cycle`` epochs
+of the cpu recipe's training, the learning rate on a cosine from ``--lr`` to 0 (Adam restarted),
+a snapshot after each; the network, each snapshot, the snapshots averaged and all averaged
+(as ``ensemble`` averages), then the paired difference all − the network.
+
     python scripts/linemod_levers.py paired NEW/results/full_pose OLD/results/full_pose
     python scripts/linemod_levers.py ensemble --runs results/linemod_position/runs
+    python scripts/linemod_levers.py snapshots --lr 1e-4 --cycle 20 --cycles 2
 """
 
 from __future__ import annotations
@@ -144,43 +151,116 @@ def paired(args) -> None:
         print(json.dumps({"seed": s, **d}))
 
 
+class _Views:
+    """One object's test boxes, 9 test-time views each, through several networks: ``score(ids)``
+    averages the views of networks ``ids`` as the test-time views are averaged (the
+    area-keeping mean) and returns per-frame ADD-10 / proj-5 hits and the scores."""
+
+    def __init__(self, o, nets):
+        from jaxell.data import read_rgb
+        from jaxell.nn.predict import _tta_views
+
+        s = nets[0].config.input_size
+        views = [_tta_views(read_rgb(v.image_path), v.box.reshape(1, 4), s, 9) for v in o.test]
+        crops = np.concatenate([v[0] for v in views])
+        self.back = np.concatenate([v[1] for v in views])  # (B, 9, 3, 3)
+        self.outs = [net(crops) for net in nets]  # (B·9,) each
+        self.o = o
+
+    def score(self, ids) -> tuple:
+        from jaxell.geometry import Ellipse
+        from jaxell.metrics import summarise_positions
+        from jaxell.nn.predict import _tta_mean
+
+        B, o = len(self.o.test), self.o
+        field = lambda f: np.concatenate(
+            [np.reshape(getattr(self.outs[i], f), (B, 9, -1)) for i in ids], 1
+        ).reshape((B * 9 * len(ids),) + np.shape(getattr(self.outs[0], f))[1:])
+        e = Ellipse(*(field(f) for f in ("center", "axes", "angle")))
+        r = o.positions(_tta_mean(e, np.concatenate([self.back] * len(ids), 1)))
+        sm = summarise_positions(r, o.diameter)
+        hits = (np.asarray(r.add) < 0.1 * o.diameter, np.asarray(r.proj_2d) < 5)
+        return hits, [round(sm[k], 4) for k in ("add_10", "proj_5", "mean_iou")]
+
+
+def _compare(hits: dict, new: str, old: str) -> dict:
+    """``new`` − ``old`` of pooled per-frame hits (``{label: [(add, proj) per object]}``), and
+    ``new``'s values, with intervals."""
+    from jaxell.metrics import with_interval
+
+    pool = lambda label, k: np.concatenate([h[k] for h in hits[label]]).astype(np.float64)
+    diff = {k: _difference(pool(new, i), pool(old, i)) for i, k in enumerate(("add_10", "proj_5"))}
+    got = {k: with_interval(pool(new, i))[0] for i, k in enumerate(("add_10", "proj_5"))}
+    return {new: got, f"{new} - {old}": diff}
+
+
 def ensemble(args) -> None:
-    from jaxell.data import read_rgb
-    from jaxell.geometry import Ellipse
-    from jaxell.metrics import summarise_positions
-    from jaxell.nn.predict import _tta_mean, _tta_views, load_network
+    from jaxell.nn.predict import load_network
     from jaxell.pipeline import position_object
 
     hits = {k: [] for k in ("seed 0", "seed 1", "both")}
     for obj_id, name in _objects(args):
         o = position_object(args.data, "test", obj_id, args.seed, 2.0)
         nets = [load_network(args.runs / run / "best") for run in (name, f"{name}-seed1")]
-        s = nets[0].config.input_size
-        views = [_tta_views(read_rgb(v.image_path), v.box.reshape(1, 4), s, 9) for v in o.test]
-        crops = np.concatenate([v[0] for v in views])
-        back = np.concatenate([v[1] for v in views])  # (B, 9, 3, 3)
-        outs = [net(crops) for net in nets]  # (B·9,) each
-        B = len(o.test)
-        both = Ellipse(*(np.concatenate([np.reshape(getattr(e, f), (B, 9, -1)) for e in outs], 1)
-                         .reshape((B * 18,) + np.shape(getattr(outs[0], f))[1:])
-                         for f in ("center", "axes", "angle")))  # fmt: skip
-        row = {}
-        for label, e, m in (("seed 0", outs[0], back), ("seed 1", outs[1], back),
-                            ("both", both, np.concatenate([back, back], 1))):  # fmt: skip
-            r = o.positions(_tta_mean(e, m))
-            hits[label].append((np.asarray(r.add) < 0.1 * o.diameter, np.asarray(r.proj_2d) < 5))
-            sm = summarise_positions(r, o.diameter)
-            row[label] = [round(sm[k], 4) for k in ("add_10", "proj_5", "mean_iou")]
+        views, row = _Views(o, nets), {}
+        for label, ids in (("seed 0", [0]), ("seed 1", [1]), ("both", [0, 1])):
+            h, row[label] = views.score(ids)
+            hits[label].append(h)
         print(json.dumps({"object": name, **row}), flush=True)
-    pool = lambda label, k: np.concatenate([h[k] for h in hits[label]]).astype(np.float64)
-    diff = {
-        "add_10": _difference(pool("both", 0), pool("seed 0", 0)),
-        "proj_5": _difference(pool("both", 1), pool("seed 0", 1)),
-    }
-    from jaxell.metrics import with_interval
+    print(json.dumps(_compare(hits, "both", "seed 0")))
 
-    both = {k: with_interval(pool("both", i))[0] for i, k in enumerate(("add_10", "proj_5"))}
-    print(json.dumps({"both": both, "both - seed 0": diff}))
+
+def snapshots(args) -> None:
+    """From each object's finished network, ``--cycles`` cycles of ``--cycle`` epochs of the
+    cpu recipe's training with a cosine from ``--lr`` to 0 (Adam restarted, other batch
+    draws), a snapshot after each; every snapshot and their average with the network."""
+    import dataclasses
+
+    import jax
+
+    from jaxell.nn.augment import make_batch
+    from jaxell.nn.predict import Network, load_network
+    from jaxell.nn.train import Trainer, _batch_rng, _compiled, _epoch_order, training_config
+    from jaxell.pipeline import position_object
+    from jaxell.pipeline.training import ellipse_data
+
+    cfg = dataclasses.replace(training_config("cpu"), epochs=args.cycle, lr=args.lr)
+    hits = {k: [] for k in ("network", "snapshots", "all")}
+    for obj_id, name in _objects(args):
+        o = position_object(args.data, "test", obj_id, args.seed, 2.0)
+        data = ellipse_data(o.train, o.train_labels, masks=False)
+        n, bs, size = len(data), cfg.batch_size, cfg.model.input_size
+        steps = n // bs
+        nets = [load_network(args.runs / name / "best")]
+        trainer = Trainer(cfg, steps)
+        init_opt = _compiled(cfg, steps, trainer.devices)["init_opt"]
+        t0 = time.perf_counter()
+        for k in range(args.cycles):
+            # Host copies: the step donates its state's buffers.
+            host = jax.tree.map(np.array, (nets[-1].params, nets[-1].stats))
+            params, stats = jax.device_put(host, trainer.replicated)
+            trainer.state = {"params": params, "stats": stats, "opt": init_opt(params)}
+            seed = 1000 + k
+            for epoch in range(args.cycle):
+                order = _epoch_order(seed, epoch, n)
+                for b in range(steps):
+                    idx, rng = order[b * bs : (b + 1) * bs], _batch_rng(seed, epoch, b)
+                    crops, lab, _, valid = make_batch(data, idx, size, rng, cfg.augment)
+                    trainer.step(crops, lab, valid)
+            state = jax.device_get((trainer.state["params"], trainer.state["stats"]))
+            nets.append(Network(cfg.model, *state))
+        views, row = _Views(o, nets), {"train_s": round(time.perf_counter() - t0)}
+        K = len(nets)
+        for i in range(K):
+            h, row[f"net {i}"] = views.score([i])
+            if i == 0:
+                hits["network"].append(h)
+        for label, ids in (("snapshots", list(range(1, K))), ("all", list(range(K)))):
+            h, row[label] = views.score(ids)
+            hits[label].append(h)
+        print(json.dumps({"object": name, **row}), flush=True)
+    print(json.dumps({"lr": args.lr, "cycle": args.cycle, "cycles": args.cycles,
+                      **_compare(hits, "all", "network")}))  # fmt: skip
 
 
 def train_variant(args) -> None:
@@ -246,6 +326,12 @@ def main(argv=None) -> None:
     m = sub.add_parser("ensemble", help="two training seeds' networks averaged")
     m.add_argument("--runs", type=Path, default=Path("results/linemod_position/runs"))
     m.add_argument("--objects", nargs="+")
+    n = sub.add_parser("snapshots", help="snapshot ensembles: restarts after the training")
+    n.add_argument("--runs", type=Path, default=Path("results/linemod_position/runs"))
+    n.add_argument("--objects", nargs="+")
+    n.add_argument("--lr", type=float, default=3e-4, help="each cycle's first learning rate")
+    n.add_argument("--cycle", type=int, default=15, help="epochs per cycle")
+    n.add_argument("--cycles", type=int, default=2)
     args = p.parse_args(argv)
     if args.command == "paired":
         return paired(args)
@@ -256,6 +342,8 @@ def main(argv=None) -> None:
         errors(args)
     elif args.command == "ensemble":
         ensemble(args)
+    elif args.command == "snapshots":
+        snapshots(args)
     else:
         args.objects = [args.object]
         args.out.mkdir(parents=True, exist_ok=True)
