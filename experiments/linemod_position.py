@@ -169,18 +169,23 @@ def save_object(out: Path, entry: dict, grid: np.ndarray, pending) -> dict:
     return entry
 
 
-def paper_comparison(objects: dict) -> dict | None:
-    """The paper's numbers (``PAPER``) for those of ``objects`` (``results.json``'s
-    ``objects``) it reports, and the predicted ellipses' here, each averaged over those
-    objects: ``{"objects": {name: {"add_10", "proj_5"}}, "mean": {…}, "ours": {…}}``; None if
-    the paper reports none of them."""
-    both = [n for n in objects if n in PAPER]
+def paper_comparison(got: dict) -> dict | None:
+    """The paper's numbers (``PAPER``) for those of the run's objects it reports, their mean and
+    its mean over all its objects, and the predicted ellipses' mean here over the same objects
+    with its interval (``got``: ``{name: {method: {metric: (interval, replicates)}}}``,
+    ``method_intervals`` per object): ``{"objects": {name: {"add_10", "proj_5"}}, "mean": {…},
+    "all_objects": {…}, "ours": {metric: interval}}``; None if the paper reports none of them."""
+    from jaxell.pipeline import averaged
+
+    both = [n for n in got if n in PAPER]
     if not both:
         return None
-    paper = {n: dict(zip(("add_10", "proj_5"), PAPER[n], strict=True)) for n in both}
-    mean = lambda get: {k: float(np.mean([get(n, k) for n in both])) for k in ("add_10", "proj_5")}
-    return {"objects": paper, "mean": mean(lambda n, k: paper[n][k]),
-            "ours": mean(lambda n, k: objects[n]["predicted"][k]["mean"])}  # fmt: skip
+    metrics = ("add_10", "proj_5")
+    paper = {n: dict(zip(metrics, PAPER[n], strict=True)) for n in both}
+    mean = lambda rows: {k: float(np.mean([r[i] for r in rows])) for i, k in enumerate(metrics)}
+    ours = {k: averaged([got[n]["predicted"][k] for n in both])[0] for k in metrics}
+    return {"objects": paper, "mean": mean([PAPER[n] for n in both]),
+            "all_objects": mean(list(PAPER.values())), "ours": ours}  # fmt: skip
 
 
 #: The differences the report puts in words (metric, name, higher is better).
@@ -190,7 +195,10 @@ _COMPARED = (("add_10", "ADD-10 %", True), ("proj_5", "proj-5 px", True),
 
 
 def _paper_line(paper: dict, synthetic: bool) -> str:
+    from jaxell.metrics import interval_text
+
     names = ", ".join(f"{n} {v['add_10']:.3f}" for n, v in paper["objects"].items())
+    ours = {k: interval_text(v) for k, v in paper["ours"].items()}
     data = (
         "synthetic images here, real ones there: a guide to the level, not a paired comparison"
         if synthetic
@@ -199,8 +207,9 @@ def _paper_line(paper: dict, synthetic: bool) -> str:
     return (
         f"The paper on real LINEMOD, the same {len(paper['objects'])} object(s) (its "
         f"camera position tables; VGG-19 at 256 px): ADD-10 % {paper['mean']['add_10']:.3f} "
-        f"({names}), proj-5 px {paper['mean']['proj_5']:.3f}; the predicted ellipses here: "
-        f"{paper['ours']['add_10']:.3f} and {paper['ours']['proj_5']:.3f} ({data})."
+        f"({names}), proj-5 px {paper['mean']['proj_5']:.3f} (over all its {len(PAPER)} "
+        f"objects: {paper['all_objects']['add_10']:.3f} and {paper['all_objects']['proj_5']:.3f});"
+        f" the predicted ellipses here: {ours['add_10']} and {ours['proj_5']} ({data})."
     )
 
 
@@ -259,7 +268,7 @@ def main(argv=None) -> dict:
     results = {**table, "seconds": seconds, "preset": args.preset, "seeds": args.seeds,
                "tta": args.tta, "synthetic": synthetic, "views": views,
                "best_val_iou": {n: e["best_val_iou"] for n, e in per_obj.items()}}  # fmt: skip
-    paper = paper_comparison(metrics)
+    paper = paper_comparison(got)
     if paper is not None:
         results["paper"] = paper
     write_json_atomic(out / "results.json", results)

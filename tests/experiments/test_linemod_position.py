@@ -51,9 +51,13 @@ def test_linemod_position_tiny_run_and_resume(tmp_path):
     assert (
         paper["objects"] == {"duck": {"add_10": 0.6682, "proj_5": 1.0}} == {"duck": paper["mean"]}
     )
+    # One object: our side is that object's predicted metrics with their intervals.
     ours = on_disk["objects"]["duck"]["predicted"]
-    assert paper["ours"] == {k: ours[k]["mean"] for k in ("add_10", "proj_5")}
-    assert "ADD-10 % 0.668 (duck 0.668), proj-5 px 1.000" in report
+    assert paper["ours"] == {k: ours[k] for k in ("add_10", "proj_5")}
+    # The paper's mean over its twelve objects: 84.18 % ADD-10, 99.42 % proj-5.
+    assert abs(paper["all_objects"]["add_10"] - 0.841792) < 1e-6
+    assert abs(paper["all_objects"]["proj_5"] - 0.994242) < 1e-6
+    assert "ADD-10 % 0.668 (duck 0.668), proj-5 px 1.000 (over all its 12 objects: 0.842" in report
     for name in ("report.md", "position_error.png", "crops_duck.png"):
         assert (out / name).stat().st_size > 0
     # Resume: the finished object is reused, the results are the same.
@@ -63,10 +67,21 @@ def test_linemod_position_tiny_run_and_resume(tmp_path):
 
 
 def test_paper_comparison_keeps_the_objects_the_paper_reports():
-    # cup and bowl are not in the paper's LINEMOD tables; ape is (ADD-10 % 70.51, proj-5 100).
-    row = lambda add, proj: {"predicted": {"add_10": {"mean": add}, "proj_5": {"mean": proj}}}
-    got = linemod_position.paper_comparison({"ape": row(0.5, 0.9), "cup": row(1.0, 1.0)})
-    assert got == {"objects": {"ape": {"add_10": 0.7051, "proj_5": 1.0}},
-                   "mean": {"add_10": 0.7051, "proj_5": 1.0},
-                   "ours": {"add_10": 0.5, "proj_5": 0.9}}  # fmt: skip
+    # cup and bowl are not in the paper's LINEMOD tables; ape (ADD-10 % 70.51, proj-5 100) and
+    # cat (76.04, 100) are. Our side: the two objects' estimates and replicates averaged.
+    from jaxell.metrics import with_interval
+
+    def row(add, proj):
+        hits = lambda p: with_interval(np.arange(100) < 100 * p)
+        return {"predicted": {"add_10": hits(add), "proj_5": hits(proj)}}
+
+    got = linemod_position.paper_comparison(
+        {"ape": row(0.5, 0.9), "cup": row(1.0, 1.0), "cat": row(0.7, 1.0)}
+    )
+    assert got["objects"] == {"ape": {"add_10": 0.7051, "proj_5": 1.0},
+                              "cat": {"add_10": 0.7604, "proj_5": 1.0}}  # fmt: skip
+    assert got["mean"] == {"add_10": (0.7051 + 0.7604) / 2, "proj_5": 1.0}
+    ours = got["ours"]
+    assert abs(ours["add_10"]["mean"] - 0.6) < 1e-12 and abs(ours["proj_5"]["mean"] - 0.95) < 1e-12
+    assert ours["add_10"]["lo"] < 0.6 < ours["add_10"]["hi"]
     assert linemod_position.paper_comparison({"bowl": row(0.5, 0.9)}) is None
