@@ -31,6 +31,7 @@ the median rotation and position errors.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
 
@@ -337,6 +338,9 @@ def main(argv=None) -> dict:
     args = p.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
     config = LocalizeConfig(budget=args.budget, dtype=args.dtype, seed=args.seed)
+    # The same RANSAC with every kernel in XLA (the JAX functions), timed in the same loop.
+    config_xla = dataclasses.replace(config, kernels="xla")
+    native = config.use_native()
     K = CAMERA_K
     rows = []
     for n_obj in args.sizes:
@@ -349,22 +353,30 @@ def main(argv=None) -> dict:
         t0 = time.perf_counter()
         localize(dets[0], scene, K, config=config)
         compile_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        localize(dets[0], scene, K, config=config_xla)
+        compile_xla_s = time.perf_counter() - t0
         res = [localize(d, scene, K, config=config) for d in dets]
+        res_xla = [localize(d, scene, K, config=config_xla) for d in dets]
         peer_in = [_peer_inputs(d, scene, config) for d in dets]
         fair = lambda peer_in=peer_in, scene_np=scene_np: [
             fair_localize(*x[:4], scene_np, K, x[4], config.top_k, np.dtype(args.dtype))
             for x in peer_in
         ]
         fair_out = fair()  # warm-up (shapely, NumPy)
-        jax_s, fair_s = np.inf, np.inf
+        jax_s, xla_s, fair_s = np.inf, np.inf, np.inf
         for _ in range(args.repeats):
             t0 = time.perf_counter()
             res = [localize(d, scene, K, config=config) for d in dets]
             jax_s = min(jax_s, time.perf_counter() - t0)
             t0 = time.perf_counter()
+            res_xla = [localize(d, scene, K, config=config_xla) for d in dets]
+            xla_s = min(xla_s, time.perf_counter() - t0)
+            t0 = time.perf_counter()
             fair_out = fair()
             fair_s = min(fair_s, time.perf_counter() - t0)
         jax_ms, fair_ms = jax_s / len(dets) * 1e3, fair_s / len(dets) * 1e3
+        xla_ms = xla_s / len(dets) * 1e3
         localize_batch(dets, scene, K, config=config)  # compile
         t0 = time.perf_counter()
         res_b = localize_batch(dets, scene, K, config=config)
@@ -403,6 +415,17 @@ def main(argv=None) -> dict:
                 "jaxell_batch_ms_per_frame": batch_ms,
                 "fair_peer_ms_per_frame": fair_ms,
                 "speedup_vs_fair_peer": fair_ms / jax_ms,
+                "jaxell_xla_ms_per_frame": xla_ms,
+                "speedup_xla_vs_fair_peer": fair_ms / xla_ms,
+                "same_association_xla": float(
+                    np.mean(
+                        [
+                            np.array_equal(a.inliers, b.inliers)
+                            for a, b in zip(res, res_xla, strict=True)
+                        ]
+                    )
+                ),
+                "compile_xla_s": compile_xla_s,
                 "same_association_fair": float(np.mean(same_fair)),
                 "loop_ms_per_frame": loop,
                 "speedup": loop / jax_ms if loop else None,
@@ -422,7 +445,8 @@ def main(argv=None) -> dict:
         )
     print(
         f"localisation, {args.frames} frames per scene ({args.dtype}, budget {args.budget}, "
-        f"top_k {config.top_k}); fair peer on every frame, loop on {args.loop_frames}; "
+        f"top_k {config.top_k}); jaxell kernels: {'native (C++ via XLA FFI)' if native else 'XLA'}"
+        f", and XLA-only beside; fair peer on every frame, loop on {args.loop_frames}; "
         f"{machine()['processor']}, {len(os.sched_getaffinity(0))} cores, jax {jax.__version__}, "
         f"poselib {poselib.__version__}, shapely {shapely.__version__}"
     )
@@ -437,11 +461,14 @@ def main(argv=None) -> dict:
                 ("jaxell_batch_ms_per_frame", "jaxell batched ms/frame", ".1f"),
                 ("fair_peer_ms_per_frame", "fair peer ms/frame", ".1f"),
                 ("speedup_vs_fair_peer", "× fair peer", ".1f"),
+                ("jaxell_xla_ms_per_frame", "jaxell XLA-only ms/frame", ".1f"),
+                ("speedup_xla_vs_fair_peer", "XLA-only × fair peer", ".1f"),
                 ("same_association_fair", "same assoc. (fair)", ".3f"),
                 ("loop_ms_per_frame", "reference-design loop ms/frame", ".0f"),
                 ("speedup", "× loop", ".0f"),
                 ("same_association", "same assoc. (loop)", ".2f"),
                 ("compile_s", "compile s", ".1f"),
+                ("compile_xla_s", "XLA-only compile s", ".1f"),
                 ("load1", "load avg (1 min)", ".1f"),
             ],
         )
@@ -461,7 +488,10 @@ def main(argv=None) -> dict:
             ],
         )
     )
-    out = {"scenes": rows, "machine": machine(), "dtype": args.dtype, "budget": args.budget}
+    out = {
+        "scenes": rows, "machine": machine(), "dtype": args.dtype, "budget": args.budget,
+        "kernels": "native" if native else "xla",
+    }  # fmt: skip
     write_json(args.json, out)
     return out
 

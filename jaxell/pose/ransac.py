@@ -48,6 +48,7 @@ from jaxell.geometry import (
 )
 from jaxell.geometry import validation as _checks
 from jaxell.geometry.overlap import bhattacharyya_coefficient_components
+from jaxell.pose import native as _native
 from jaxell.pose.p1e import position_from_ellipse
 from jaxell.pose.p2e import p2e
 from jaxell.pose.p3p import p3p
@@ -76,6 +77,11 @@ class LocalizeConfig:
       ``prescore=False`` every pose is scored with the exact IoU (slow, for checking).
     - `refine`: refine the best pose on its inliers (matches with IoU ≥ `inlier_iou`, at least 3).
     - `dtype`: ``"float32"`` (fast) or ``"float64"``.
+    - `kernels`: how the P3P RANSAC's P3P, pre-score, exact IoU and matching run: ``"native"``
+      (``jaxell.pose.native``: the same algorithms in C++, called through XLA's FFI from the
+      same jitted program, built on first use; an error if they cannot be), ``"xla"`` (the
+      JAX functions: ``p3p``, ``ellipse_iou`` …) or ``"auto"`` (native where they build and
+      the backend is the CPU, else XLA). The answers agree to rounding.
     """
 
     budget: int = 1024
@@ -85,6 +91,7 @@ class LocalizeConfig:
     inlier_iou: float = 0.5
     seed: int = 0
     dtype: str = "float32"
+    kernels: str = "auto"
 
     def __post_init__(self):
         for name in ("budget", "top_k"):
@@ -104,6 +111,24 @@ class LocalizeConfig:
         if self.dtype not in ("float32", "float64"):
             raise ValueError(f"LocalizeConfig.dtype must be 'float32' or 'float64', got "
                              f"{self.dtype!r}")  # fmt: skip
+        if self.kernels not in ("auto", "native", "xla"):
+            raise ValueError(
+                f"LocalizeConfig.kernels must be 'auto', 'native' or 'xla', got {self.kernels!r}"
+            )
+
+    def use_native(self) -> bool:
+        """Whether the P3P RANSAC runs the native kernels (``NativeBuildError`` if
+        ``kernels="native"`` and they cannot be built)."""
+        if self.kernels == "xla":
+            return False
+        if self.kernels == "native":
+            if not _native.available():
+                raise _native.NativeBuildError(
+                    f"LocalizeConfig.kernels='native', but the native kernels are unavailable: "
+                    f"{_native.unavailable_reason()}"
+                )
+            return True
+        return _native.available()
 
 
 @dataclasses.dataclass
@@ -393,7 +418,7 @@ def _prescore_valid(poses: _Poses, frame: Frame, q: Ellipsoid, K):
     return jax.lax.while_loop(lambda st: st[0] * chunk < n_valid, body, init)[1]
 
 
-def _similarity_iou(R, t, frame: Frame, q: Ellipsoid, K):
+def _similarity_iou(R, t, frame: Frame, q: Ellipsoid, K, native: bool = False):
     """Exact IoU ``(P, D, M)`` of each candidate's projection with its ellipse, and the
     projections' validity ``(P, O)``.
 
@@ -401,13 +426,17 @@ def _similarity_iou(R, t, frame: Frame, q: Ellipsoid, K):
     two candidates per detection); they are gathered to the front (``nonzero``) and their IoU
     computed ``P · D`` pairs at a time in a loop that stops after the last one, the others
     being exactly 0. On the RANSAC's top 16 poses this computes a quarter to a third of the
-    ``P · D · M`` IoUs the full grid did.
+    ``P · D · M`` IoUs the full grid did. With ``native``, one call of the same IoU in C++
+    (``native.pair_iou_native``), which skips the same pairs.
     """
     P = R.shape[0]
     Pm = K @ jnp.concatenate([R, t[..., None]], -1)
     n_obj = q.center.shape[0]
     qb = jax.tree.map(lambda x: jnp.broadcast_to(x, (P,) + x.shape), q)
     proj, ok = project_ellipsoid.kernel(qb, jnp.broadcast_to(Pm[:, None], (P, n_obj, 3, 4)))
+    if native:
+        pair_ok = frame.det_ok[:, None] & frame.cand_ok
+        return _native.pair_iou_native(proj, ok, frame.E, frame.cand, pair_ok), ok
     D, M = frame.cand.shape
     valid = jnp.take(ok, frame.cand, axis=1) & (frame.det_ok[:, None] & frame.cand_ok)[None]
     box_p = jnp.take(ellipse_bbox.kernel(proj), frame.cand, axis=1)  # (P, D, M, 4)
@@ -439,20 +468,32 @@ def _similarity_iou(R, t, frame: Frame, q: Ellipsoid, K):
     return iou.reshape(P, D, M), ok
 
 
-def _score(poses: _Poses, frame: Frame, q: Ellipsoid, K, *, top_k: int, prescore: bool):
+def _score(
+    poses: _Poses, frame: Frame, q: Ellipsoid, K, *, top_k: int, prescore: bool, native=False
+):
     """The best of ``poses``: ``(R, t, cost, assignment (D,), IoU (D,))``.
 
     With ``prescore``, the ``top_k`` poses of the Bhattacharyya pre-score are re-scored with
-    the exact IoU and the greedy one-to-one matching, which decide; without, every pose is."""
+    the exact IoU and the greedy one-to-one matching, which decide; without, every pose is.
+    With ``native``, the exact IoU and the matching are the native kernels (``native``)."""
     if prescore:
-        cost = _prescore_valid(poses, frame, q, K)
+        if native:
+            cost = _native.prescore_native(
+                *poses, q, K, frame.E, frame.det_ok, frame.cand, frame.cand_ok
+            )
+        else:
+            cost = _prescore_valid(poses, frame, q, K)
         k = min(top_k, cost.shape[0])
         _, idx = jax.lax.top_k(-cost.astype(jnp.float32), k)
         poses = jax.tree.map(lambda x: x[idx], poses)
         poses = poses._replace(ok=poses.ok & jnp.isfinite(cost[idx]))
-    iou, vis = _similarity_iou(poses.R, poses.t, frame, q, K)
-    valid = frame.det_ok[None, :, None] & frame.cand_ok[None]
-    assign, matched = _greedy(iou, frame.cand, valid)
+    iou, vis = _similarity_iou(poses.R, poses.t, frame, q, K, native)
+    if native:
+        valid = frame.det_ok[:, None] & frame.cand_ok
+        assign, matched = _native.greedy_native(iou, frame.cand, valid)
+    else:
+        valid = frame.det_ok[None, :, None] & frame.cand_ok[None]
+        assign, matched = _greedy(iou, frame.cand, valid)
     n_det = jnp.sum(frame.det_ok).astype(matched.dtype)
     cost = n_det - jnp.sum(matched, axis=-1)
     front = jnp.all(jnp.take_along_axis(vis, poses.minimal, axis=1), axis=1)
@@ -468,16 +509,17 @@ def _bearings(centers, K):
     return v / jnp.linalg.norm(v, axis=-1, keepdims=True)
 
 
-def _kernel_p3p(frame: Frame, hyp: Hypotheses, q, K, *, top_k, prescore):
+def _kernel_p3p(frame: Frame, hyp: Hypotheses, q, K, *, top_k, prescore, native=False):
     centers = frame.E.center[hyp.dets, hyp.choices]  # (B, 3, 2)
-    Rs, ts, v = p3p(_bearings(centers, K), q.center[hyp.objects])
+    solve = _native.p3p_native if native else p3p
+    Rs, ts, v = solve(_bearings(centers, K), q.center[hyp.objects])
     poses = _Poses(
         Rs.reshape(-1, 3, 3),
         ts.reshape(-1, 3),
         (v & hyp.ok[:, None]).reshape(-1),
         jnp.repeat(hyp.objects, 4, axis=0),
     )
-    return _score(poses, frame, q, K, top_k=top_k, prescore=prescore)
+    return _score(poses, frame, q, K, top_k=top_k, prescore=prescore, native=native)
 
 
 def _kernel_p2e(frame: Frame, q, K, up, *, top_k, prescore):
@@ -517,9 +559,13 @@ def _kernel_p1e(frame: Frame, q, K, R_known, *, top_k, prescore):
 
 
 @functools.lru_cache(maxsize=64)
-def _compiled(solver: str, top_k: int, prescore: bool, batched: bool, sharding=None):
+def _compiled(
+    solver: str, top_k: int, prescore: bool, batched: bool, sharding=None, native: bool = False
+):
     kernel = {"p3p": _kernel_p3p, "p2e": _kernel_p2e, "p1e": _kernel_p1e}[solver]
     f = functools.partial(kernel, top_k=top_k, prescore=prescore)
+    if solver == "p3p":
+        f = functools.partial(f, native=native)
     if batched:
         # Frames and their minimal sets are batched; the scene model and K are shared. A loop
         # over frames (``lax.map``), not ``vmap``: batched gathers and the pre-score's and
@@ -676,7 +722,9 @@ def _check_K(K) -> np.ndarray:
             + (f": {a.tolist()}" if a.size <= 16 else "")
         )
     a = a.astype(np.float64)
-    if not (a[0, 0] > 0 and a[1, 1] > 0 and np.allclose(a[2], [0, 0, 1]) and a[1, 0] == 0):
+    # np.allclose(a[2], [0, 0, 1]) written out (it cost more than the rest of the check).
+    last_ok = abs(a[2, 0]) <= 1e-8 and abs(a[2, 1]) <= 1e-8 and abs(a[2, 2] - 1) <= 1e-8 + 1e-5
+    if not (a[0, 0] > 0 and a[1, 1] > 0 and last_ok and a[1, 0] == 0):
         raise ValueError(
             f"K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0, got {a.tolist()}"
         )
@@ -726,15 +774,14 @@ def _check_detections(detections, scene, name: str = "detections") -> None:
 
 
 def _recentre(scene, dtype):
-    """The scene moved so that its objects' mean centre is the origin, and that origin.
+    """The scene's ellipsoids moved so that their mean centre is the origin, as ``dtype``
+    NumPy arrays (the kernels' ``q``), and that origin.
 
     The kernels run in ``dtype`` (float32 by default): a geo-referenced scene (UTM coordinates,
     1e5–1e6 m) would lose its centimetres there. Poses are computed in the centred frame and
     moved back in float64 (``t = t' − R o``). A scene whose extent, once centred, float32 (or
     float64) still cannot hold to 1 % of its smallest object is refused.
     """
-    import dataclasses as dc
-
     q = scene.ellipsoids
     center = np.asarray(q.center, np.float64)
     origin = center.mean(axis=0)
@@ -748,7 +795,7 @@ def _recentre(scene, dtype):
             f"{smallest:.3g} m: {np.dtype(dtype).name} cannot hold that to 1 % of an object"
             + (" (use LocalizeConfig(dtype='float64'))" if dtype == np.float32 else "")
         )
-    moved = dc.replace(scene, ellipsoids=Ellipsoid(centred, q.axes, q.rotation))
+    moved = Ellipsoid(centred.astype(dtype), *(np.asarray(x, dtype) for x in (q.axes, q.rotation)))
     return moved, origin
 
 
@@ -799,20 +846,23 @@ def localize(
         orientation = _checks.rotation("orientation", orientation)
         if orientation.shape != (3, 3):
             raise ValueError(f"orientation must be one 3x3 rotation, got {orientation.shape}")
-    scene, origin = _recentre(scene, dtype)
-    return _to_world(_localize(detections, scene, K, orientation, config, dtype), origin)
+    q, origin = _recentre(scene, dtype)
+    return _to_world(_localize(detections, scene, K, orientation, config, dtype, q), origin)
 
 
-def _localize(detections, scene, K, orientation, config, dtype) -> Localization:
+def _localize(detections, scene, K, orientation, config, dtype, q=None) -> Localization:
+    """``localize`` on validated input; ``q``: the ellipsoids the kernels use (default the
+    scene's, not re-centred)."""
     if len(detections) == 0:
         return _failure(detections, None, "no detections")
     frame = prepare_frame(detections, scene, dtype, padded_count(len(detections), 3))
     solver, reason = _solver_for(int(frame.det_ok.sum()), orientation, scene)
     if solver is None:
         return _failure(detections, None, reason)
-    q = _scene_arrays(scene, dtype)
+    q = _scene_arrays(scene, dtype) if q is None else q
     Kj = K.astype(dtype)
-    f = _compiled(solver, config.top_k, config.prescore, False)
+    native = solver == "p3p" and config.use_native()
+    f = _compiled(solver, config.top_k, config.prescore, False, native=native)
     if solver == "p3p":
         hyp, n_hyp = select_hypotheses(
             frame.det_ok, frame.cand, frame.cand_ok, config.budget, config.seed
@@ -859,7 +909,7 @@ def localize_batch(
         _check_detections(d, scene, f"frames[{i}]")
     dtype = np.dtype(config.dtype)
     K = _check_K(K)
-    scene, origin = _recentre(scene, dtype)
+    q, origin = _recentre(scene, dtype)
     Dp = padded_count(max(len(d) for d in frames), 3)
     prepared = [prepare_frame(d, scene, dtype, Dp) for d in frames]
     few = [i for i, p in enumerate(prepared) if p.det_ok.sum() < 3]
@@ -880,8 +930,7 @@ def localize_batch(
     args = (stack(prepared), stack(hyps))
     if sharding is not None:
         args = jax.device_put(args, sharding)
-    q = _scene_arrays(scene, dtype)
-    f = _compiled("p3p", config.top_k, config.prescore, True, sharding)
+    f = _compiled("p3p", config.top_k, config.prescore, True, sharding, config.use_native())
     outs = [np.asarray(o) for o in f(*args, q, K.astype(dtype))]
     return [
         _to_world(

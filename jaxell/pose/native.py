@@ -1,0 +1,260 @@
+"""Native XLA:CPU kernels of the P3P RANSAC, called through XLA's FFI (``jax.ffi``).
+
+Four of ``jaxell.pose``'s functions written again in C++ (``csrc/``), the same algorithms with
+the same validity rules, each called from inside the jitted RANSAC program as one custom call:
+
+- ``p3p_native``: ``jaxell.pose.p3p`` (``csrc/p3p.cc``);
+- ``prescore_native``: the Bhattacharyya pre-score of every pose (``ransac._prescore``);
+- ``pair_iou_native``: the exact IoU (``geometry.ellipse_iou``) of each candidate pair of the
+  best poses (``ransac._similarity_iou``);
+- ``greedy_native``: the one-to-one matching (``ransac._greedy``).
+
+Why: at the RANSAC's sizes (≤ 1024 minimal sets, 16 poses re-scored, ≤ 20 detections)
+XLA:CPU spends its time launching and synchronising small fused loops (262 for the P3P solver
+alone), not computing; each native kernel is one loop (the pre-score's vectorised over blocks
+of poses). ``python -m benchmarks.ransac`` times both paths in one run; the answers agree to
+rounding (``tests/pose/test_native.py``). The JAX functions stay the reference, the path on
+GPUs and what gradients go through.
+
+The library is compiled on first use with the system's C++ compiler (``$CXX``, else ``c++``;
+a few seconds, once) against the FFI headers jaxlib ships (``jax.ffi.include_dir()``), for
+this CPU (``-march=native``), keyed by the sources, jaxlib's version, the compiler and the
+CPU's flags, and written atomically: next to the persistent compilation cache when
+``jaxell.cache`` turned it on (``~/.cache/jaxell/native`` for the CLIs and experiments), else
+in a private folder of the temporary directory (``/tmp/jaxell-native-<uid>``). Where there is
+no compiler, the build fails or the backend is not the CPU, ``available()`` is False and
+``localize`` uses the JAX functions (``LocalizeConfig(kernels="auto")``); ``JAXELL_NATIVE=off``
+forces that.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = [
+    "available",
+    "unavailable_reason",
+    "p3p_native",
+    "pair_iou_native",
+    "greedy_native",
+    "prescore_native",
+    "build",
+    "NativeBuildError",
+]
+
+_SOURCES = (Path(__file__).parent / "csrc" / "p3p.cc", Path(__file__).parent / "csrc" / "score.cc")
+#: FFI target name → the library's symbol, per kernel and dtype.
+_SYMBOLS = {
+    f"jaxell_{kernel}_{suffix.lower()}": f"Jaxell{symbol}{suffix}"
+    for kernel, symbol in (
+        ("p3p", "P3P"),
+        ("pair_iou", "PairIou"),
+        ("greedy", "Greedy"),
+        ("prescore", "Prescore"),
+    )
+    for suffix in ("F32", "F64")
+}
+_FLAGS = ["-O3", "-march=native", "-fno-math-errno", "-std=c++17", "-shared", "-fPIC"]
+
+
+class NativeBuildError(RuntimeError):
+    """The native kernels could not be compiled or loaded (the message says why)."""
+
+
+def _compiler() -> str | None:
+    cxx = os.environ.get("CXX") or "c++"
+    return shutil.which(cxx) or shutil.which("g++") or shutil.which("clang++")
+
+
+def _cpu_flags() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(("flags", "Features")):
+                return line
+    except OSError:
+        pass
+    return platform.processor()
+
+
+def _build_dir() -> Path:
+    """Next to JAX's persistent compilation cache when it is on (``jaxell.cache``: the CLIs
+    and experiments), else a folder of this user's in the temporary directory (the library
+    does not write to a user's home unasked)."""
+    cache = jax.config.jax_compilation_cache_dir
+    if cache:
+        return Path(cache).parent / "native"
+    return Path(tempfile.gettempdir()) / f"jaxell-native-{os.getuid()}"
+
+
+def _private(folder: Path) -> None:
+    """``folder`` exists and only its owner, this user, can write to it: the library loads and
+    runs what it finds there."""
+    try:
+        folder.mkdir(parents=True, exist_ok=True, mode=0o700)
+        st = folder.stat()
+    except OSError as e:
+        raise NativeBuildError(f"cannot create {folder}: {e}") from e
+    if st.st_uid != os.getuid() or st.st_mode & 0o022:
+        raise NativeBuildError(
+            f"{folder} is not private to this user (owner uid {st.st_uid}, mode "
+            f"{oct(st.st_mode & 0o777)}): refusing to load a library from it"
+        )
+
+
+def build(folder: str | os.PathLike | None = None) -> Path:
+    """Compile ``csrc/*.cc`` into one library (unless already built for these sources,
+    jaxlib, compiler and CPU) and return its path. ``NativeBuildError`` if it cannot."""
+    import jaxlib
+
+    cxx = _compiler()
+    if cxx is None:
+        raise NativeBuildError("no C++ compiler found ($CXX, c++, g++, clang++)")
+    try:
+        version = subprocess.run(
+            [cxx, "--version"], capture_output=True, text=True, timeout=30
+        ).stdout
+    except (OSError, subprocess.SubprocessError) as e:
+        raise NativeBuildError(f"{cxx} --version failed: {e}") from e
+    key = hashlib.sha256()
+    parts = [p.read_bytes() for p in _SOURCES]
+    parts += [jaxlib.__version__.encode(), version.encode(), _cpu_flags().encode()]
+    for part in parts + [" ".join(_FLAGS).encode()]:
+        key.update(part)
+        key.update(b"\0")
+    out_dir = Path(folder) if folder is not None else _build_dir()
+    _private(out_dir)
+    lib = out_dir / f"jaxell_pose_{key.hexdigest()[:16]}.so"
+    if lib.exists():
+        return lib
+    fd, tmp = tempfile.mkstemp(suffix=".so", dir=out_dir)
+    os.close(fd)
+    cmd = [cxx, *_FLAGS, f"-I{jax.ffi.include_dir()}", *map(str, _SOURCES), "-o", tmp]
+    try:
+        done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+        if done.returncode != 0:
+            raise NativeBuildError(f"{' '.join(cmd)} failed:\n{done.stderr[-2000:]}")
+        os.replace(tmp, lib)  # atomic: a concurrent build or reader sees all or nothing
+    except subprocess.TimeoutExpired as e:
+        raise NativeBuildError(f"{' '.join(cmd)} took over 300 s") from e
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return lib
+
+
+@functools.cache
+def _load() -> str:
+    """Build, load and register the kernels once per process; '' if that worked, else why."""
+    if os.environ.get("JAXELL_NATIVE", "").strip().lower() in {"0", "off", "false", "no"}:
+        return "JAXELL_NATIVE is off"
+    if jax.default_backend() != "cpu":
+        return f"the native kernels are for the CPU; the default backend is {jax.default_backend()}"
+    try:
+        lib = ctypes.cdll.LoadLibrary(str(build()))
+    except (NativeBuildError, OSError) as e:
+        return str(e)
+    for target, symbol in _SYMBOLS.items():
+        jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(getattr(lib, symbol)), "cpu")
+    return ""
+
+
+def unavailable_reason() -> str:
+    """Why the native kernels cannot be used ('' when they can; builds them on first call)."""
+    return _load()
+
+
+def available() -> bool:
+    """Whether the native kernels are built and registered (building them on first call)."""
+    return not _load()
+
+
+def _target(kernel: str, dtype) -> str:
+    why = _load()
+    if why:
+        raise NativeBuildError(why)
+    if np.dtype(dtype) not in (np.float32, np.float64):
+        raise ValueError(f"the native {kernel} kernel takes float32 or float64, got {dtype}")
+    return f"jaxell_{kernel}_f{np.dtype(dtype).itemsize * 8}"
+
+
+def p3p_native(bearings, points, *, n_cubic: int | None = None, n_refine: int | None = None):
+    """``jaxell.pose.p3p`` as one native call: the same ``(R (..., 4, 3, 3), t (..., 4, 3),
+    valid (..., 4))`` from ``bearings (..., 3, 3)``, ``points (..., 3, 3)`` (float32 or float64;
+    batch shapes must be equal). Works inside ``jit`` and ``vmap``; not differentiable. Raises
+    ``NativeBuildError`` if the kernel is not available (``available()``). Inputs are not
+    validated (``p3p`` does that for concrete arrays)."""
+    bearings, points = jnp.asarray(bearings), jnp.asarray(points)
+    dtype = jnp.result_type(bearings, points)
+    if bearings.shape != points.shape or bearings.shape[-2:] != (3, 3):
+        raise ValueError(
+            f"bearings {bearings.shape} and points {points.shape} must both be (..., 3, 3)"
+        )
+    if n_cubic is None:
+        n_cubic = 5 if dtype == jnp.float64 else 4
+    batch = bearings.shape[:-2]
+    out = (
+        jax.ShapeDtypeStruct(batch + (4, 3, 3), dtype),
+        jax.ShapeDtypeStruct(batch + (4, 3), dtype),
+        jax.ShapeDtypeStruct(batch + (4,), jnp.bool_),
+    )
+    call = jax.ffi.ffi_call(_target("p3p", dtype), out, vmap_method="broadcast_all")
+    return call(
+        bearings.astype(dtype),
+        points.astype(dtype),
+        n_cubic=np.int64(n_cubic),
+        n_refine=np.int64(2 if n_refine is None else n_refine),
+    )
+
+
+def pair_iou_native(proj, vis, E, cand, pair_ok):
+    """Exact IoU ``(P, D, M)`` of each pose's projection of each candidate with its ellipse:
+    ``iou[p, d, m] = ellipse_iou(proj[p, cand[d, m]], E[d, m])`` where ``pair_ok[d, m]`` and
+    ``vis[p, cand[d, m]]``, else 0. ``proj``: an ``Ellipse`` of ``(P, O)``; ``vis (P, O)``;
+    ``E``: an ``Ellipse`` of ``(D, M)``; ``cand (D, M)`` int32 object indices; ``pair_ok
+    (D, M)``. The pairs whose tight boxes are disjoint are skipped (their IoU is 0). One native
+    call (``csrc/score.cc``), inside ``jit``; no ``vmap``, no gradient."""
+    dtype = proj.center.dtype
+    P, D, M = vis.shape[0], cand.shape[0], cand.shape[1]
+    call = jax.ffi.ffi_call(_target("pair_iou", dtype), jax.ShapeDtypeStruct((P, D, M), dtype))
+    return call(
+        proj.center, proj.axes, proj.angle, vis, E.center.astype(dtype), E.axes.astype(dtype),
+        E.angle.astype(dtype), cand.astype(jnp.int32), pair_ok,
+    )  # fmt: skip
+
+
+def greedy_native(sim, cand, valid):
+    """``ransac._greedy`` as one native call: the one-to-one matching of ``sim (P, D, M)``
+    (the globally best remaining pair first, each detection and object at most once) over
+    ``cand (D, M)`` objects where ``valid (D, M)``; returns ``assign (P, D)`` int32 (−1: none)
+    and ``matched (P, D)``."""
+    P, D, M = sim.shape
+    out = (jax.ShapeDtypeStruct((P, D), jnp.int32), jax.ShapeDtypeStruct((P, D), sim.dtype))
+    call = jax.ffi.ffi_call(_target("greedy", sim.dtype), out)
+    return call(sim, cand.astype(jnp.int32), valid)
+
+
+def prescore_native(R, t, ok, minimal, q, K, E, det_ok, cand, cand_ok):
+    """``ransac._prescore`` as one native call: the Bhattacharyya pre-score cost ``(N,)`` of
+    poses ``R (N, 3, 3)``, ``t (N, 3)``, ``ok (N,)`` whose ``minimal (N, k)`` objects must
+    project in front, against the frame's ellipses ``E`` ``(D, M)`` of candidates ``cand
+    (D, M)`` (``det_ok (D,)``, ``cand_ok (D, M)``), the scene's ellipsoids ``q`` ``(O,)`` and
+    ``K (3, 3)``: ``Σ_d (1 − max_m BC)`` over usable detections, ``inf`` for invalid poses."""
+    dtype = R.dtype
+    call = jax.ffi.ffi_call(_target("prescore", dtype), jax.ShapeDtypeStruct(ok.shape, dtype))
+    c = lambda x: jnp.asarray(x).astype(dtype)
+    return call(
+        R, t, ok, minimal.astype(jnp.int32), c(q.center), c(q.axes), c(q.rotation), c(K),
+        c(E.center), c(E.axes), c(E.angle), det_ok, cand.astype(jnp.int32), cand_ok,
+    )  # fmt: skip
