@@ -6,7 +6,9 @@ For each public call and dtype, two new Python processes run the call once on sm
 and report the wall time of that first call (tracing, compiling or loading every program it
 runs, and running them; not the imports):
 
-- **cold**: with an empty persistent compilation cache (``jaxell.cache``) in a new folder;
+- **cold**: with an empty persistent compilation cache (``jaxell.cache``) in a new folder, and
+  no build of the native kernels (``jaxell.pose.native``, built next to the cache: the cold
+  first ``localize`` includes compiling their C++);
 - **warm**: a second new process on the folder the cold one filled, as a second run of a
   command is (``jaxell.cache.enable_compilation_cache`` is on by default for the CLIs).
 
@@ -132,8 +134,9 @@ def main(argv=None) -> dict:
     for name in args.calls:
         for dtype in args.dtypes:
             with tempfile.TemporaryDirectory(prefix="jaxell_cache_") as cache:
-                cold = _run_child(name, dtype, cache)
-                warm = _run_child(name, dtype, cache)
+                # The native kernels' library is built next to it, in .../jax-native.
+                cold = _run_child(name, dtype, os.path.join(cache, "jax"))
+                warm = _run_child(name, dtype, os.path.join(cache, "jax"))
                 size = sum(
                     os.path.getsize(os.path.join(d, f))
                     for d, _, files in os.walk(cache)

@@ -6,8 +6,10 @@ Reported, in one run on the same ``--problems`` problems (``jaxell.testing.p3p_p
 jaxell's jitted ``p3p`` in float64 and float32 at batch sizes 1024 (the most minimal sets
 ``jaxell.pose.localize`` solves per frame, its default budget: the batch that matters to the
 RANSAC) and 10⁴–10⁶ (µs per problem, compile time separate; 10⁶ reuses the problems ten
-times), the best batch and batch 1024 side by side, ``poselib.p3p`` and ``cv2.solveP3P`` called per
-problem from Python, and PoseLib's native cost per RANSAC iteration: ``estimate_absolute_pose``
+times), the best batch and batch 1024 side by side; the same for ``jaxell.pose.native``'s
+``p3p_native`` (the same algorithm in C++ through XLA's FFI, what ``localize`` runs on a CPU,
+threaded over XLA's intra-op pool) where it builds; ``poselib.p3p`` and ``cv2.solveP3P``
+called per problem from Python, and PoseLib's native cost per RANSAC iteration: ``estimate_absolute_pose``
 on 3 points with ``min_iterations = max_iterations`` (P3P plus a 3-point score, all in C++: the
 native floor). Also the fraction of problems whose true pose is among the valid solutions
 (rotation error < 1e-6, relative translation error < 1e-6; float32 at 1e-3).
@@ -20,6 +22,7 @@ fusions of each program.
 from __future__ import annotations
 
 import importlib
+import itertools
 import os
 import re
 import time
@@ -29,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks._common import best_time, load, machine, parser, table, write_json
-from jaxell.pose import p3p
+from jaxell.pose import native, p3p
 from jaxell.testing import p3p_problems
 
 #: The most minimal sets one frame's RANSAC solves (``LocalizeConfig.budget``'s default).
@@ -99,7 +102,11 @@ def main(argv=None) -> dict:
 
     rows = []
     best, at_ransac = {}, {}
-    for dtype in (jnp.float64, jnp.float32):
+    solvers = [("jaxell p3p", p3p, "")]
+    if native.available():
+        # The same algorithm in C++ through XLA's FFI, threaded over the intra-op pool.
+        solvers.append(("jaxell p3p_native", native.p3p_native, "native "))
+    for (label, solve, key), dtype in itertools.product(solvers, (jnp.float64, jnp.float32)):
         name = jnp.dtype(dtype).name
         acc = None
         for batch in (RANSAC_BATCH, 10_000, 100_000, 1_000_000):
@@ -107,7 +114,7 @@ def main(argv=None) -> dict:
             yb = jnp.asarray(np.tile(y, (reps, 1, 1))[:batch], dtype)
             Xb = jnp.asarray(np.tile(X, (reps, 1, 1))[:batch], dtype)
             t0 = time.perf_counter()
-            compiled = jax.jit(p3p).lower(yb, Xb).compile()
+            compiled = jax.jit(solve).lower(yb, Xb).compile()
             compile_s = time.perf_counter() - t0
             sec = best_time(lambda c=compiled, a=yb, b=Xb: c(a, b), args.repeats)
             us = sec / batch * 1e6
@@ -116,16 +123,16 @@ def main(argv=None) -> dict:
                 acc = recovered(*compiled(yb, Xb), R_true, t_true, tol)
             rows.append(
                 {
-                    "method": f"jaxell p3p {name}",
+                    "method": f"{label} {name}",
                     "batch": batch,
                     "us_per_problem": us,
                     "compile_s": compile_s,
                     "recovered": acc if batch == args.problems else None,
                 }
             )
-            best[name] = min(best.get(name, np.inf), us)
+            best[key + name] = min(best.get(key + name, np.inf), us)
             if batch == RANSAC_BATCH:
-                at_ransac[name] = us
+                at_ransac[key + name] = us
 
     import cv2
     import poselib
@@ -175,13 +182,17 @@ def main(argv=None) -> dict:
         t0 = time.perf_counter()
         _, info = poselib.estimate_absolute_pose(x2d, X[i], cam, opts, {"max_iterations": 0})
         times.append((time.perf_counter() - t0) / info["iterations"] * 1e6)
-    native = float(np.min(times))
+    native_us = float(np.min(times))
     rows.append(
-        {"method": "PoseLib native RANSAC iteration (C++)", "batch": it, "us_per_problem": native}
+        {
+            "method": "PoseLib native RANSAC iteration (C++)",
+            "batch": it,
+            "us_per_problem": native_us,
+        }
     )
 
     for r in rows:
-        r["ratio_native_over_this"] = native / r["us_per_problem"]
+        r["ratio_native_over_this"] = native_us / r["us_per_problem"]
     print(
         f"P3P on {args.problems} problems; {machine()['processor']}, jax {jax.__version__}; "
         f"{load()}"
@@ -204,25 +215,38 @@ def main(argv=None) -> dict:
         "jaxell_f32_us": best["float32"],
         "jaxell_f64_us_at_1024": at_ransac["float64"],
         "jaxell_f32_us_at_1024": at_ransac["float32"],
-        "ratio_native_over_jaxell_f64_at_1024": native / at_ransac["float64"],
-        "poselib_native_us": native,
+        "ratio_native_over_jaxell_f64_at_1024": native_us / at_ransac["float64"],
+        "poselib_native_us": native_us,
         "poselib_python_us": poselib_py,
         "opencv_python_us": opencv_py,
-        "ratio_native_over_jaxell_f64": native / best["float64"],
+        "ratio_native_over_jaxell_f64": native_us / best["float64"],
         "rows": rows,
         "machine": machine(),
     }
+    for dt in ("float64", "float32"):
+        if f"native {dt}" in best:
+            out[f"jaxell_native_{dt[0]}{dt[5:]}_us"] = best[f"native {dt}"]
+            out[f"jaxell_native_{dt[0]}{dt[5:]}_us_at_1024"] = at_ransac[f"native {dt}"]
     ratio = out["ratio_native_over_jaxell_f64"]
     print(
         f"jaxell float64 best: {best['float64']:.3f} µs/problem; PoseLib native "
-        f"{native:.3f} µs/iteration; ratio native/jaxell = {ratio:.2f}"
+        f"{native_us:.3f} µs/iteration; ratio native/jaxell = {ratio:.2f}"
     )
     print(
         f"at batch {RANSAC_BATCH} (a frame's RANSAC): jaxell float64 "
         f"{at_ransac['float64']:.3f} µs/problem, float32 {at_ransac['float32']:.3f}; "
-        f"ratio native/jaxell float64 = {native / at_ransac['float64']:.2f}, float32 "
-        f"{native / at_ransac['float32']:.2f}"
+        f"ratio native/jaxell float64 = {native_us / at_ransac['float64']:.2f}, float32 "
+        f"{native_us / at_ransac['float32']:.2f}"
     )
+    if "native float64" in at_ransac:
+        print(
+            f"jaxell p3p_native at batch {RANSAC_BATCH}: float64 "
+            f"{at_ransac['native float64']:.3f} µs/problem, float32 "
+            f"{at_ransac['native float32']:.3f}; ratio PoseLib native/this float64 = "
+            f"{native_us / at_ransac['native float64']:.2f}, float32 "
+            f"{native_us / at_ransac['native float32']:.2f} ({len(os.sched_getaffinity(0))} "
+            f"cores: the native kernel uses XLA's intra-op pool, PoseLib one thread)"
+        )
     if args.stages:
         stages = stage_costs(y[:10_000], X[:10_000], args.repeats)
         print("where the time goes (float64, batch 10,000; cumulative stages):")

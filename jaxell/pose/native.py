@@ -20,7 +20,7 @@ The library is compiled on first use with the system's C++ compiler (``$CXX``, e
 a few seconds, once) against the FFI headers jaxlib ships (``jax.ffi.include_dir()``), for
 this CPU (``-march=native``), keyed by the sources, jaxlib's version, the compiler and the
 CPU's flags, and written atomically: next to the persistent compilation cache when
-``jaxell.cache`` turned it on (``~/.cache/jaxell/native`` for the CLIs and experiments), else
+``jaxell.cache`` turned it on (``~/.cache/jaxell/jax-native`` for the CLIs and experiments), else
 in a private folder of the temporary directory (``/tmp/jaxell-native-<uid>``). Where there is
 no compiler, the build fails or the backend is not the CPU, ``available()`` is False and
 ``localize`` uses the JAX functions (``LocalizeConfig(kernels="auto")``); ``JAXELL_NATIVE=off``
@@ -50,11 +50,14 @@ __all__ = [
     "pair_iou_native",
     "greedy_native",
     "prescore_native",
+    "minimal_sets",
     "build",
     "NativeBuildError",
 ]
 
-_SOURCES = (Path(__file__).parent / "csrc" / "p3p.cc", Path(__file__).parent / "csrc" / "score.cc")
+_CSRC = Path(__file__).parent / "csrc"
+_SOURCES = tuple(_CSRC / f for f in ("p3p.cc", "score.cc", "sets.cc"))
+_HEADERS = (_CSRC / "parallel.h",)
 #: FFI target name → the library's symbol, per kernel and dtype.
 _SYMBOLS = {
     f"jaxell_{kernel}_{suffix.lower()}": f"Jaxell{symbol}{suffix}"
@@ -94,7 +97,7 @@ def _build_dir() -> Path:
     does not write to a user's home unasked)."""
     cache = jax.config.jax_compilation_cache_dir
     if cache:
-        return Path(cache).parent / "native"
+        return Path(cache).with_name(Path(cache).name + "-native")
     return Path(tempfile.gettempdir()) / f"jaxell-native-{os.getuid()}"
 
 
@@ -128,7 +131,7 @@ def build(folder: str | os.PathLike | None = None) -> Path:
     except (OSError, subprocess.SubprocessError) as e:
         raise NativeBuildError(f"{cxx} --version failed: {e}") from e
     key = hashlib.sha256()
-    parts = [p.read_bytes() for p in _SOURCES]
+    parts = [p.read_bytes() for p in _SOURCES + _HEADERS]
     parts += [jaxlib.__version__.encode(), version.encode(), _cpu_flags().encode()]
     for part in parts + [" ".join(_FLAGS).encode()]:
         key.update(part)
@@ -140,17 +143,37 @@ def build(folder: str | os.PathLike | None = None) -> Path:
         return lib
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=out_dir)
     os.close(fd)
-    cmd = [cxx, *_FLAGS, f"-I{jax.ffi.include_dir()}", *map(str, _SOURCES), "-o", tmp]
+    include = f"-I{jax.ffi.include_dir()}"
+    objects = [f"{tmp[:-3]}.{src.stem}.o" for src in _SOURCES]
+    # One compiler per source, concurrently (the FFI headers dominate: ~4 s each), then link.
+    compiles = [
+        [cxx, *_FLAGS, "-c", include, str(src), "-o", obj]
+        for src, obj in zip(_SOURCES, objects, strict=True)
+    ]
+    link = [cxx, "-shared", *objects, "-o", tmp]
+    procs = []
     try:
-        done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
-        if done.returncode != 0:
-            raise NativeBuildError(f"{' '.join(cmd)} failed:\n{done.stderr[-2000:]}")
+        procs += [subprocess.Popen(c, stderr=subprocess.PIPE, text=True) for c in compiles]
+        results = [
+            (c, p.communicate(timeout=300)[1], p.returncode)
+            for c, p in zip(compiles, procs, strict=True)
+        ]
+        done = subprocess.run(link, capture_output=True, text=True, timeout=300)
+        results.append((link, done.stderr, done.returncode))
+        for cmd, stderr, code in results:
+            if code != 0:
+                errors = [ln for ln in stderr.splitlines() if "error" in ln] or [stderr]
+                raise NativeBuildError(f"{' '.join(cmd)} failed:\n" + "\n".join(errors)[:2000])
         os.replace(tmp, lib)  # atomic: a concurrent build or reader sees all or nothing
     except subprocess.TimeoutExpired as e:
-        raise NativeBuildError(f"{' '.join(cmd)} took over 300 s") from e
+        raise NativeBuildError(f"{' '.join(e.cmd)} took over 300 s") from e
     finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+        for path in [tmp, *objects]:
+            if os.path.exists(path):
+                os.unlink(path)
     return lib
 
 
@@ -167,7 +190,16 @@ def _load() -> str:
         return str(e)
     for target, symbol in _SYMBOLS.items():
         jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(getattr(lib, symbol)), "cpu")
+    ptr, i64 = ctypes.c_void_p, ctypes.c_int64
+    lib.jaxell_sets_total.argtypes = [ptr, i64]
+    lib.jaxell_sets_total.restype = i64
+    lib.jaxell_sets_decode.argtypes = [ptr, i64, ptr, i64, ptr, i64, i64, ptr, ptr]
+    lib.jaxell_sets_decode.restype = i64
+    _LIB.append(lib)
     return ""
+
+
+_LIB: list = []  # the loaded library, once _load() succeeded
 
 
 def unavailable_reason() -> str:
@@ -258,3 +290,39 @@ def prescore_native(R, t, ok, minimal, q, K, E, det_ok, cand, cand_ok):
         R, t, ok, minimal.astype(jnp.int32), c(q.center), c(q.axes), c(q.rotation), c(K),
         c(E.center), c(E.axes), c(E.angle), det_ok, cand.astype(jnp.int32), cand_ok,
     )  # fmt: skip
+
+
+def minimal_sets(n_cand, cand, index=None, capacity: int | None = None):
+    """The P3P minimal sets of a frame (host-side, C; ``ransac._set_index`` and ``_decode``'s
+    sets in their order): for candidate counts ``n_cand (D,)`` (0: an unusable detection) and
+    candidates ``cand (D, M)``, the sets of indices ``index (n,)`` (any order; default every
+    index, ascending) with three distinct objects, as ``(dets, choices, objs)`` ``(k, 3)``
+    int32, and the number of set indices ``total``: ``(dets, choices, objs, total)``. Without
+    ``index``, more than ``capacity`` indices are not decoded: ``(None, None, None, total)``.
+    ``NativeBuildError`` if the library is not available."""
+    why = _load()
+    if why:
+        raise NativeBuildError(why)
+    lib = _LIB[0]
+    n = np.ascontiguousarray(n_cand, np.int64)
+    c = np.ascontiguousarray(cand, np.int32)
+    D, M = c.shape
+    if n.shape != (D,):
+        raise ValueError(f"n_cand must be ({D},) for cand {c.shape}, got {n.shape}")
+    if index is None:
+        rows = int(lib.jaxell_sets_total(n.ctypes.data, D))
+        rows, idx_ptr, n_idx = (rows if capacity is None else min(rows, capacity)), None, 0
+    else:
+        index = np.ascontiguousarray(index, np.int64)
+        rows, idx_ptr, n_idx = len(index), index.ctypes.data, len(index)
+    out = np.empty((3, rows, 3), np.int32)
+    total = ctypes.c_int64()
+    k = lib.jaxell_sets_decode(
+        n.ctypes.data, D, c.ctypes.data, M, idx_ptr, n_idx, rows, out.ctypes.data,
+        ctypes.byref(total),
+    )  # fmt: skip
+    if k < 0:
+        raise ValueError(f"index holds a set index outside [0, {total.value})")
+    if index is None and total.value > rows:
+        return None, None, None, total.value
+    return out[0, :k], out[1, :k], out[2, :k], total.value

@@ -239,8 +239,10 @@ def _bucket(n: int, budget: int) -> int:
     return max(1, min(budget, b))
 
 
-def select_hypotheses(det_ok, cand, cand_ok, budget: int, seed: int = 0, size: int | None = None):
-    """The P3P minimal sets of a frame (host-side NumPy) and how many valid ones exist.
+def select_hypotheses(
+    det_ok, cand, cand_ok, budget: int, seed: int = 0, size: int | None = None, native=None
+):
+    """The P3P minimal sets of a frame (host-side) and how many valid ones exist.
 
     A set is a detection triplet and one candidate object per detection, three distinct
     objects. All of them when at most ``budget`` exist, else a uniform random subset of
@@ -249,26 +251,44 @@ def select_hypotheses(det_ok, cand, cand_ok, budget: int, seed: int = 0, size: i
     ``ok = False``. Returns ``(Hypotheses, n_valid)``; ``n_valid`` is exact up to twice the
     budget and ``≥ budget`` above (the subset is then drawn among the sets' indices and only
     those are built: enumerating 14,000 sets took longer than solving 1,024). The benchmarks'
-    peers solve the same sets.
+    peers solve the same sets. ``native``: enumerate them in C (``native.minimal_sets``, the
+    same sets in the same order, 10–50× faster than NumPy here); default where available.
     """
-    index = _set_index(det_ok, cand_ok)
+    if native is None:
+        native = _native.available()
+    if native:
+        n_c = np.where(np.asarray(det_ok), np.asarray(cand_ok).sum(1), 0)
+        # One C call enumerates every set when there are at most twice the budget.
+        *every, total = _native.minimal_sets(n_c, cand, capacity=2 * budget)
+        decode = lambda j: _native.minimal_sets(n_c, cand, j)[:3]
+        everything = lambda: every if every[0] is not None else _native.minimal_sets(n_c, cand)[:3]
+    else:
+        index = _set_index(det_ok, cand_ok)
+        total = index.total
+        decode = lambda j: _decode(index, j, cand)
+        everything = lambda: _decode(index, np.arange(index.total), cand)
     rng = np.random.default_rng(seed)
     sample = None
-    if index.total > 2 * budget:
+    if total > 2 * budget:
         # Rejection sampling: a uniform sample of all indices, repeats of an object dropped.
-        draw = rng.choice(index.total, min(index.total, budget + budget // 4 + 16), replace=False)
-        sample = _decode(index, draw, cand)
+        draw = rng.choice(total, min(total, budget + budget // 4 + 16), replace=False)
+        sample = decode(draw)
         if len(sample[0]) >= budget:
             dets, choices, objs = (x[:budget] for x in sample)
-            n_valid = max(budget, int(len(sample[0]) / len(draw) * index.total))
+            n_valid = max(budget, int(len(sample[0]) / len(draw) * total))
     if sample is None or len(sample[0]) < budget:
-        dets, choices, objs = _decode(index, np.arange(index.total), cand)
+        dets, choices, objs = everything()
         n_valid = len(dets)
         if n_valid > budget:
             pick = np.sort(rng.choice(n_valid, budget, replace=False))
             dets, choices, objs = dets[pick], choices[pick], objs[pick]
     size = _bucket(len(dets), budget) if size is None else size
-    pad = lambda x: np.concatenate([x, np.zeros((size - len(x), 3), np.int32)])
+
+    def pad(x):
+        out = np.zeros((size, 3), np.int32)
+        out[: len(x)] = x
+        return out
+
     ok = np.arange(size) < len(dets)
     return Hypotheses(pad(dets), pad(choices), pad(objs), ok), n_valid
 
@@ -865,7 +885,7 @@ def _localize(detections, scene, K, orientation, config, dtype, q=None) -> Local
     f = _compiled(solver, config.top_k, config.prescore, False, native=native)
     if solver == "p3p":
         hyp, n_hyp = select_hypotheses(
-            frame.det_ok, frame.cand, frame.cand_ok, config.budget, config.seed
+            frame.det_ok, frame.cand, frame.cand_ok, config.budget, config.seed, native=native
         )
         out = f(frame, hyp, q, Kj)
         return _finish(
@@ -921,8 +941,9 @@ def localize_batch(
     # An upper bound on each frame's sets sizes the batch (the padding is cheap: P3P only).
     totals = [_set_index(p.det_ok, p.cand_ok).total for p in prepared]
     size = _bucket(max(totals), config.budget)
+    native = config.use_native()
     picked = [
-        select_hypotheses(p.det_ok, p.cand, p.cand_ok, config.budget, config.seed, size)
+        select_hypotheses(p.det_ok, p.cand, p.cand_ok, config.budget, config.seed, size, native)
         for p in prepared
     ]
     hyps, counts = [h for h, _ in picked], [n for _, n in picked]
@@ -930,7 +951,7 @@ def localize_batch(
     args = (stack(prepared), stack(hyps))
     if sharding is not None:
         args = jax.device_put(args, sharding)
-    f = _compiled("p3p", config.top_k, config.prescore, True, sharding, config.use_native())
+    f = _compiled("p3p", config.top_k, config.prescore, True, sharding, native)
     outs = [np.asarray(o) for o in f(*args, q, K.astype(dtype))]
     return [
         _to_world(

@@ -21,6 +21,7 @@
 #include <cstdint>
 #include <limits>
 
+#include "parallel.h"
 #include "xla/ffi/api/ffi.h"
 
 namespace ffi = xla::ffi;
@@ -295,7 +296,7 @@ void solve_one(const T* yin, const T* xin, T* R_out, T* t_out, bool* ok_out, int
 }
 
 template <ffi::DataType DT>
-ffi::Error P3PImpl(ffi::Buffer<DT> bearings, ffi::Buffer<DT> points, ffi::ResultBuffer<DT> R,
+ffi::Error P3PImpl(ffi::ThreadPool pool, ffi::Buffer<DT> bearings, ffi::Buffer<DT> points, ffi::ResultBuffer<DT> R,
                    ffi::ResultBuffer<DT> t, ffi::ResultBuffer<ffi::PRED> valid,
                    int64_t n_cubic, int64_t n_refine) {
   using T = ffi::NativeType<DT>;
@@ -309,10 +310,11 @@ ffi::Error P3PImpl(ffi::Buffer<DT> bearings, ffi::Buffer<DT> points, ffi::Result
   T* Ro = R->typed_data();
   T* to = t->typed_data();
   bool* vo = valid->typed_data();
-  for (size_t i = 0; i < n; ++i) {
-    solve_one<T>(y + 9 * i, x + 9 * i, Ro + 36 * i, to + 12 * i, vo + 4 * i,
-                 static_cast<int>(n_cubic), static_cast<int>(n_refine));
-  }
+  const int nc = static_cast<int>(n_cubic), nr = static_cast<int>(n_refine);
+  jaxell::parallel_for(pool, static_cast<int64_t>(n), 256, [&](int64_t begin, int64_t end) {
+    for (int64_t i = begin; i < end; ++i)
+      solve_one<T>(y + 9 * i, x + 9 * i, Ro + 36 * i, to + 12 * i, vo + 4 * i, nc, nr);
+  });
   return ffi::Error::Success();
 }
 
@@ -321,6 +323,7 @@ ffi::Error P3PImpl(ffi::Buffer<DT> bearings, ffi::Buffer<DT> points, ffi::Result
 #define JAXELL_P3P_HANDLER(name, DT)                          \
   XLA_FFI_DEFINE_HANDLER_SYMBOL(name, P3PImpl<DT>,            \
                                 ffi::Ffi::Bind()              \
+                                    .Ctx<ffi::ThreadPool>()   \
                                     .Arg<ffi::Buffer<DT>>()   \
                                     .Arg<ffi::Buffer<DT>>()   \
                                     .Ret<ffi::Buffer<DT>>()   \

@@ -26,6 +26,7 @@
 #include <limits>
 #include <vector>
 
+#include "parallel.h"
 #include "xla/ffi/api/ffi.h"
 
 namespace ffi = xla::ffi;
@@ -417,7 +418,7 @@ inline T exp_neg(T x) {
 // usable detections (bhattacharyya_coefficient_components), +inf for invalid poses and poses
 // whose minimal objects do not project in front.
 template <ffi::DataType DT>
-ffi::Error PrescoreImpl(ffi::Buffer<DT> R, ffi::Buffer<DT> t, ffi::Buffer<ffi::PRED> pose_ok,
+ffi::Error PrescoreImpl(ffi::ThreadPool pool, ffi::Buffer<DT> R, ffi::Buffer<DT> t, ffi::Buffer<ffi::PRED> pose_ok,
                         ffi::Buffer<ffi::S32> minimal, ffi::Buffer<DT> q_center,
                         ffi::Buffer<DT> q_axes, ffi::Buffer<DT> q_rotation, ffi::Buffer<DT> K,
                         ffi::Buffer<DT> e_center, ffi::Buffer<DT> e_axes, ffi::Buffer<DT> e_angle,
@@ -469,10 +470,13 @@ ffi::Error PrescoreImpl(ffi::Buffer<DT> R, ffi::Buffer<DT> t, ffi::Buffer<ffi::P
   // Blocks of B poses, laid out pose-minor so that every inner loop is branch-free over the
   // block and vectorises (AVX2: 8 float32 lanes); the exponential is exp_neg's polynomial.
   constexpr int B = 64;
+  const int64_t n_blocks = (N + B - 1) / B;
+  // Blocks spread over the intra-op pool, 4 at a time; each worker has its own scratch.
+  jaxell::parallel_for(pool, n_blocks, 4, [&](int64_t block_begin, int64_t block_end) {
   std::vector<T> gx(O * B), gy(O * B), gxx(O * B), gxy(O * B), gyy(O * B), gdet(O * B);
   std::vector<T> vis(O * B);  // 1 or 0
   alignas(64) T m[9][B], Kt[3][B], sgn[B], total[B], best[B], front[B];
-  for (int64_t n0 = 0; n0 < N; n0 += B) {
+  for (int64_t n0 = block_begin * B; n0 < std::min(N, block_end * B); n0 += B) {
     const int nb = static_cast<int>(std::min<int64_t>(B, N - n0));
     for (int l = 0; l < B; ++l) {
       const int64_t n = n0 + std::min(l, nb - 1);
@@ -581,6 +585,7 @@ ffi::Error PrescoreImpl(ffi::Buffer<DT> R, ffi::Buffer<DT> t, ffi::Buffer<ffi::P
       out[n0 + l] = front[l] > T(0) ? n_det - total[l] : std::numeric_limits<T>::infinity();
     }
   }
+  });
   return ffi::Error::Success();
 }
 
@@ -589,6 +594,7 @@ ffi::Error PrescoreImpl(ffi::Buffer<DT> R, ffi::Buffer<DT> t, ffi::Buffer<ffi::P
 #define JAXELL_PRESCORE(name, DT)                                 \
   XLA_FFI_DEFINE_HANDLER_SYMBOL(name, PrescoreImpl<DT>,           \
                                 ffi::Ffi::Bind()                  \
+                                    .Ctx<ffi::ThreadPool>()       \
                                     .Arg<ffi::Buffer<DT>>()       \
                                     .Arg<ffi::Buffer<DT>>()       \
                                     .Arg<ffi::Buffer<ffi::PRED>>() \
