@@ -9,10 +9,11 @@ RANSAC) and 10⁴–10⁶ (µs per problem, compile time separate; 10⁶ reuses 
 times), the best batch and batch 1024 side by side; the same for ``jaxell.pose.native``'s
 ``p3p_native`` (the same algorithm in C++ through XLA's FFI, what ``localize`` runs on a CPU,
 threaded over XLA's intra-op pool) where it builds; ``poselib.p3p`` and ``cv2.solveP3P``
-called per problem from Python, and PoseLib's native cost per RANSAC iteration: ``estimate_absolute_pose``
-on 3 points with ``min_iterations = max_iterations`` (P3P plus a 3-point score, all in C++: the
-native floor). Also the fraction of problems whose true pose is among the valid solutions
-(rotation error < 1e-6, relative translation error < 1e-6; float32 at 1e-3).
+called per problem from Python, and PoseLib's native cost per RANSAC iteration:
+``estimate_absolute_pose`` on 3 points with ``min_iterations = max_iterations`` (P3P plus a
+3-point score, all in C++: the native floor). Also the fraction of problems whose true pose
+is among the valid solutions (rotation error < 1e-6, relative translation error < 1e-6;
+float32 at 1e-3).
 
 ``--stages`` adds where the time goes (float64, batch 10⁴): the solver's three stages timed
 cumulatively, on every core of the process and pinned to one, with the number of XLA loop
