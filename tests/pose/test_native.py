@@ -253,3 +253,29 @@ def test_bad_source_gives_the_compiler_message(tmp_path, monkeypatch):
     monkeypatch.setattr(native, "_SOURCES", (bad,))
     with pytest.raises(native.NativeBuildError, match="failed"):
         native.build(tmp_path / "out")
+
+
+def test_minimal_sets_in_c_are_numpys():
+    """The C enumeration gives ``select_hypotheses`` the NumPy path's sets, in its order, on
+    frames below, between and above the budget's thresholds (exhaustive, subset of all,
+    rejection-sampled indices)."""
+    seen = set()
+    for n_obj in (5, 10, 20):
+        from tests.pose.test_ransac import scene_model
+
+        arrays, fs = localization_frames(np.random.default_rng(n_obj), n_obj, 6)
+        scene = scene_model(arrays)
+        for f in fs:
+            frame = ransac.prepare_frame(f["detections"], scene, np.float32)
+            total = ransac._set_index(frame.det_ok, frame.cand_ok).total
+            for budget in (16, 256, 1024):
+                seen.add(0 if total <= budget else 1 if total <= 2 * budget else 2)
+                args = (frame.det_ok, frame.cand, frame.cand_ok, budget, 3)
+                a, na = ransac.select_hypotheses(*args, native=False)
+                b, nb = ransac.select_hypotheses(*args, native=True)
+                assert na == nb
+                for x, y in zip(a, b, strict=True):
+                    np.testing.assert_array_equal(x, y)
+    assert seen == {0, 1, 2}
+    with pytest.raises(ValueError, match="outside"):
+        native.minimal_sets(np.array([2, 2, 2]), np.zeros((3, 2), np.int32), np.array([8]))

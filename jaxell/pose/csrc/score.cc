@@ -285,7 +285,7 @@ inline void bbox(const T* c, const T* ax, T angle, T* box) {
 }
 
 template <ffi::DataType DT>
-ffi::Error PairIouImpl(ffi::Buffer<DT> p_center, ffi::Buffer<DT> p_axes, ffi::Buffer<DT> p_angle,
+ffi::Error PairIouImpl(ffi::ThreadPool pool, ffi::Buffer<DT> p_center, ffi::Buffer<DT> p_axes, ffi::Buffer<DT> p_angle,
                        ffi::Buffer<ffi::PRED> p_ok, ffi::Buffer<DT> e_center,
                        ffi::Buffer<DT> e_axes, ffi::Buffer<DT> e_angle,
                        ffi::Buffer<ffi::S32> cand, ffi::Buffer<ffi::PRED> pair_ok,
@@ -307,24 +307,28 @@ ffi::Error PairIouImpl(ffi::Buffer<DT> p_center, ffi::Buffer<DT> p_axes, ffi::Bu
   const int32_t* cd = cand.typed_data();
   const bool* ok = pair_ok.typed_data();
   T* out = iou->typed_data();
-  T ebox[4], pbox[4];
-  for (int64_t dm = 0; dm < D * M; ++dm) {
-    bbox(ec + 2 * dm, ea + 2 * dm, en[dm], ebox);
-    const int64_t o = cd[dm];
-    for (int64_t p = 0; p < P; ++p) {
-      T value = T(0);
-      const int64_t po = p * O + o;
-      if (ok[dm] && o >= 0 && o < O && pk[po]) {
-        bbox(pc + 2 * po, pa + 2 * po, pn[po], pbox);
-        const bool overlap = pbox[0] < ebox[2] && ebox[0] < pbox[2] && pbox[1] < ebox[3] &&
-                             ebox[1] < pbox[3];
-        if (overlap) {
-          value = ellipse_iou(pc + 2 * po, pa + 2 * po, pn[po], ec + 2 * dm, ea + 2 * dm, en[dm]);
+  // Poses spread over the intra-op pool, 4 at a time.
+  jaxell::parallel_for(pool, P, 4, [&](int64_t p_begin, int64_t p_end) {
+    T ebox[4], pbox[4];
+    for (int64_t dm = 0; dm < D * M; ++dm) {
+      bbox(ec + 2 * dm, ea + 2 * dm, en[dm], ebox);
+      const int64_t o = cd[dm];
+      for (int64_t p = p_begin; p < p_end; ++p) {
+        T value = T(0);
+        const int64_t po = p * O + o;
+        if (ok[dm] && o >= 0 && o < O && pk[po]) {
+          bbox(pc + 2 * po, pa + 2 * po, pn[po], pbox);
+          const bool overlap = pbox[0] < ebox[2] && ebox[0] < pbox[2] && pbox[1] < ebox[3] &&
+                               ebox[1] < pbox[3];
+          if (overlap) {
+            value =
+                ellipse_iou(pc + 2 * po, pa + 2 * po, pn[po], ec + 2 * dm, ea + 2 * dm, en[dm]);
+          }
         }
+        out[p * D * M + dm] = value;
       }
-      out[p * D * M + dm] = value;
     }
-  }
+  });
   return ffi::Error::Success();
 }
 
@@ -617,6 +621,7 @@ JAXELL_PRESCORE(JaxellPrescoreF64, ffi::F64)
 #define JAXELL_PAIR_IOU(name, DT)                                 \
   XLA_FFI_DEFINE_HANDLER_SYMBOL(name, PairIouImpl<DT>,            \
                                 ffi::Ffi::Bind()                  \
+                                    .Ctx<ffi::ThreadPool>()       \
                                     .Arg<ffi::Buffer<DT>>()       \
                                     .Arg<ffi::Buffer<DT>>()       \
                                     .Arg<ffi::Buffer<DT>>()       \
