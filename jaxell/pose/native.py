@@ -30,13 +30,14 @@ forces that.
 from __future__ import annotations
 
 import ctypes
-import functools
 import hashlib
 import os
 import platform
 import shutil
+import stat
 import subprocess
 import tempfile
+import threading
 from pathlib import Path
 
 import jax
@@ -69,7 +70,9 @@ _SYMBOLS = {
     )
     for suffix in ("F32", "F64")
 }
-_FLAGS = ["-O3", "-march=native", "-fno-math-errno", "-std=c++17", "-shared", "-fPIC"]
+# -fno-fast-math: the kernels test for NaN and inf; a compiler whose default is a fast model
+# (e.g. icpx) must not assume them away.
+_FLAGS = ["-O3", "-march=native", "-fno-fast-math", "-fno-math-errno", "-std=c++17", "-fPIC"]
 
 
 class NativeBuildError(RuntimeError):
@@ -101,19 +104,21 @@ def _build_dir() -> Path:
     return Path(tempfile.gettempdir()) / f"jaxell-native-{os.getuid()}"
 
 
-def _private(folder: Path) -> None:
-    """``folder`` exists and only its owner, this user, can write to it: the library loads and
-    runs what it finds there."""
+def _private(folder: Path) -> Path:
+    """``folder`` exists, is a real directory (not a symbolic link) and only its owner, this
+    user, can write to it: the library loads and runs what it finds there. Returns it."""
     try:
         folder.mkdir(parents=True, exist_ok=True, mode=0o700)
-        st = folder.stat()
+        st = folder.lstat()
     except OSError as e:
         raise NativeBuildError(f"cannot create {folder}: {e}") from e
-    if st.st_uid != os.getuid() or st.st_mode & 0o022:
+    if not stat.S_ISDIR(st.st_mode) or st.st_uid != os.getuid() or st.st_mode & 0o022:
         raise NativeBuildError(
-            f"{folder} is not private to this user (owner uid {st.st_uid}, mode "
-            f"{oct(st.st_mode & 0o777)}): refusing to load a library from it"
+            f"{folder} is not private to this user (a directory owned by uid {os.getuid()}, "
+            f"writable by it only; found owner uid {st.st_uid}, mode {stat.filemode(st.st_mode)})"
+            f": refusing to load a library from it"
         )
+    return folder
 
 
 def build(folder: str | os.PathLike | None = None) -> Path:
@@ -150,7 +155,7 @@ def build(folder: str | os.PathLike | None = None) -> Path:
         [cxx, *_FLAGS, "-c", include, str(src), "-o", obj]
         for src, obj in zip(_SOURCES, objects, strict=True)
     ]
-    link = [cxx, "-shared", *objects, "-o", tmp]
+    link = [cxx, "-shared", "-fPIC", *objects, "-o", tmp]
     procs = []
     try:
         procs += [subprocess.Popen(c, stderr=subprocess.PIPE, text=True) for c in compiles]
@@ -177,19 +182,33 @@ def build(folder: str | os.PathLike | None = None) -> Path:
     return lib
 
 
-@functools.cache
+_LOCK = threading.Lock()
+
+
 def _load() -> str:
     """Build, load and register the kernels once per process; '' if that worked, else why."""
+    with _LOCK:
+        if _STATE:
+            return _STATE[0]
+        why = _load_once()
+        _STATE.append(why)
+        return why
+
+
+_STATE: list = []  # the outcome of _load_once, once
+
+
+def _load_once() -> str:
     if os.environ.get("JAXELL_NATIVE", "").strip().lower() in {"0", "off", "false", "no"}:
         return "JAXELL_NATIVE is off"
     if jax.default_backend() != "cpu":
         return f"the native kernels are for the CPU; the default backend is {jax.default_backend()}"
     try:
         lib = ctypes.cdll.LoadLibrary(str(build()))
-    except (NativeBuildError, OSError) as e:
-        return str(e)
-    for target, symbol in _SYMBOLS.items():
-        jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(getattr(lib, symbol)), "cpu")
+        for target, symbol in _SYMBOLS.items():
+            jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(getattr(lib, symbol)), "cpu")
+    except (NativeBuildError, OSError, AttributeError, ValueError, RuntimeError) as e:
+        return f"{type(e).__name__}: {e}"
     ptr, i64 = ctypes.c_void_p, ctypes.c_int64
     lib.jaxell_sets_total.argtypes = [ptr, i64]
     lib.jaxell_sets_total.restype = i64
@@ -257,6 +276,7 @@ def pair_iou_native(proj, vis, E, cand, pair_ok):
     ``E``: an ``Ellipse`` of ``(D, M)``; ``cand (D, M)`` int32 object indices; ``pair_ok
     (D, M)``. The pairs whose tight boxes are disjoint are skipped (their IoU is 0). One native
     call (``csrc/score.cc``), inside ``jit``; no ``vmap``, no gradient."""
+    proj = jax.tree.map(jnp.asarray, proj)
     dtype = proj.center.dtype
     P, D, M = vis.shape[0], cand.shape[0], cand.shape[1]
     call = jax.ffi.ffi_call(_target("pair_iou", dtype), jax.ShapeDtypeStruct((P, D, M), dtype))
@@ -271,6 +291,7 @@ def greedy_native(sim, cand, valid):
     (the globally best remaining pair first, each detection and object at most once) over
     ``cand (D, M)`` objects where ``valid (D, M)``; returns ``assign (P, D)`` int32 (−1: none)
     and ``matched (P, D)``."""
+    sim = jnp.asarray(sim)
     P, D, M = sim.shape
     out = (jax.ShapeDtypeStruct((P, D), jnp.int32), jax.ShapeDtypeStruct((P, D), sim.dtype))
     call = jax.ffi.ffi_call(_target("greedy", sim.dtype), out)
@@ -283,11 +304,12 @@ def prescore_native(R, t, ok, minimal, q, K, E, det_ok, cand, cand_ok):
     project in front, against the frame's ellipses ``E`` ``(D, M)`` of candidates ``cand
     (D, M)`` (``det_ok (D,)``, ``cand_ok (D, M)``), the scene's ellipsoids ``q`` ``(O,)`` and
     ``K (3, 3)``: ``Σ_d (1 − max_m BC)`` over usable detections, ``inf`` for invalid poses."""
+    R = jnp.asarray(R)
     dtype = R.dtype
     call = jax.ffi.ffi_call(_target("prescore", dtype), jax.ShapeDtypeStruct(ok.shape, dtype))
     c = lambda x: jnp.asarray(x).astype(dtype)
     return call(
-        R, t, ok, minimal.astype(jnp.int32), c(q.center), c(q.axes), c(q.rotation), c(K),
+        R, c(t), ok, minimal.astype(jnp.int32), c(q.center), c(q.axes), c(q.rotation), c(K),
         c(E.center), c(E.axes), c(E.angle), det_ok, cand.astype(jnp.int32), cand_ok,
     )  # fmt: skip
 
@@ -309,6 +331,8 @@ def minimal_sets(n_cand, cand, index=None, capacity: int | None = None):
     D, M = c.shape
     if n.shape != (D,):
         raise ValueError(f"n_cand must be ({D},) for cand {c.shape}, got {n.shape}")
+    if D and not (n.min() >= 0 and n.max() <= M):
+        raise ValueError(f"n_cand must be in [0, {M}] (cand has {M} columns), got {n.tolist()}")
     if index is None:
         rows = int(lib.jaxell_sets_total(n.ctypes.data, D))
         rows, idx_ptr, n_idx = (rows if capacity is None else min(rows, capacity)), None, 0

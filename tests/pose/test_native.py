@@ -63,11 +63,13 @@ def test_p3p_native_rejects_what_p3p_rejects():
     behind = y.copy()
     behind[:, :, 2] *= -1  # rays with z < 0
     for yy, xx in ((y, collinear), (behind, X)):
-        _, _, v = native.p3p_native(yy, xx)
-        assert not np.asarray(v).any()
+        assert not np.asarray(native.p3p_native(yy, xx)[2]).any()
+        assert not np.asarray(p3p(yy, xx)[2]).any()
+    assert np.asarray(native.p3p_native(y, X)[2]).any(1).all()  # the untouched ones solve
 
 
 def test_p3p_native_batches_and_vmaps():
+    """Batch shapes and ``vmap`` only reshape the problems (the kernel sees a flat batch)."""
     y, X, _, _ = p3p_problems(12, 7, np.float64)
     flat = [np.asarray(a) for a in native.p3p_native(y, X)]
     shaped = native.p3p_native(y.reshape(3, 4, 3, 3), X.reshape(3, 4, 3, 3))
@@ -104,7 +106,7 @@ def random_pairs(rng, P, O, D, M):
 @pytest.mark.parametrize("dtype", [np.float64, np.float32])
 def test_pair_iou_native_against_shapely_and_ellipse_iou(dtype):
     rng = np.random.default_rng(1)
-    P, O, D, M = 3, 5, 4, 3
+    P, O, D, M = 6, 5, 4, 3  # 6 poses: two chunks of the thread pool's grain (4)
     proj, cand, E = random_pairs(rng, P, O, D, M)
     vis = rng.random((P, O)) > 0.2
     pair_ok = rng.random((D, M)) > 0.2
@@ -169,6 +171,12 @@ def test_greedy_native_against_plain_python_and_jax():
     np.testing.assert_allclose(m, rm)
     ja, jm = ransac._greedy(jnp.asarray(sim), jnp.asarray(cand), valid[None])
     np.testing.assert_array_equal(a, np.asarray(ja))
+    np.testing.assert_array_equal(m, np.asarray(jm))
+    # No candidates at all: nothing matched.
+    a0, m0 = native.greedy_native(
+        np.zeros((2, 3, 0)), np.zeros((3, 0), np.int32), np.zeros((3, 0), bool)
+    )
+    np.testing.assert_array_equal(np.asarray(a0), -1)
 
 
 @pytest.fixture(scope="module")
@@ -179,33 +187,34 @@ def frames():
     return scene_model(arrays), frames
 
 
-def test_prescore_native_is_zero_at_the_truth_and_agrees_with_jax(frames):
+@pytest.mark.parametrize("dt,tol", [(np.float64, 1e-9), (np.float32, 2e-4)])
+def test_prescore_native_is_zero_at_the_truth_and_agrees_with_jax(frames, dt, tol):
     scene, fs = frames
-    dt = np.float64
     q = ransac._scene_arrays(scene, dt)
     for f in fs:
         det = f["detections"]
         frame = ransac.prepare_frame(det, scene, dt, ransac.padded_count(len(det), 3))
         hyp, _ = ransac.select_hypotheses(frame.det_ok, frame.cand, frame.cand_ok, 256)
         centers = frame.E.center[hyp.dets, hyp.choices]
-        Rs, ts, v = p3p(ransac._bearings(jnp.asarray(centers), CAMERA_K), q.center[hyp.objects])
+        Kd = np.asarray(CAMERA_K, dt)
+        Rs, ts, v = p3p(ransac._bearings(jnp.asarray(centers), Kd), q.center[hyp.objects])
         poses = ransac._Poses(
-            jnp.concatenate([Rs.reshape(-1, 3, 3), jnp.asarray(f["R"])[None]]),
-            jnp.concatenate([ts.reshape(-1, 3), jnp.asarray(f["t"])[None]]),
+            jnp.concatenate([Rs.reshape(-1, 3, 3), jnp.asarray(f["R"], dt)[None]]),
+            jnp.concatenate([ts.reshape(-1, 3), jnp.asarray(f["t"], dt)[None]]),
             jnp.concatenate([(v & hyp.ok[:, None]).reshape(-1), jnp.ones(1, bool)]),
             jnp.concatenate([jnp.repeat(hyp.objects, 4, axis=0), hyp.objects[:1]]),
         )
         got = np.asarray(native.prescore_native(
-            *poses, q, CAMERA_K, frame.E, frame.det_ok, frame.cand, frame.cand_ok
+            *poses, q, Kd, frame.E, frame.det_ok, frame.cand, frame.cand_ok
         ))  # fmt: skip
-        twin = np.asarray(ransac._prescore(poses, frame, q, jnp.asarray(CAMERA_K)))
+        twin = np.asarray(ransac._prescore(poses, frame, q, jnp.asarray(Kd)))
         np.testing.assert_array_equal(np.isfinite(got), np.isfinite(twin))
         fin = np.isfinite(got)
         assert fin.sum() > 10
-        np.testing.assert_allclose(got[fin], twin[fin], atol=1e-9)
+        np.testing.assert_allclose(got[fin], twin[fin], atol=tol)
         # Exact ellipses, true pose: every detection's best BC is 1 (but for false positives).
         n_fp = int((f["truth"] < 0).sum()) if "truth" in f else 0
-        assert got[-1] <= n_fp + 1e-6
+        assert got[-1] <= n_fp + 1e3 * tol
 
 
 def test_localize_native_and_xla_agree(frames):
@@ -240,6 +249,11 @@ def test_config_and_build_errors(tmp_path, monkeypatch):
     os.chmod(shared, 0o777)
     with pytest.raises(native.NativeBuildError, match="not private to this user"):
         native.build(shared)
+    private = tmp_path / "private"
+    private.mkdir(mode=0o700)
+    (tmp_path / "link").symlink_to(private)
+    with pytest.raises(native.NativeBuildError, match="not private to this user"):
+        native.build(tmp_path / "link")  # a symbolic link could be swapped after the check
     # A fresh folder builds (the compiler runs) and a second call reuses the library.
     lib = native.build(tmp_path / "fresh")
     assert lib.exists() and native.build(tmp_path / "fresh") == lib
@@ -279,3 +293,5 @@ def test_minimal_sets_in_c_are_numpys():
     assert seen == {0, 1, 2}
     with pytest.raises(ValueError, match="outside"):
         native.minimal_sets(np.array([2, 2, 2]), np.zeros((3, 2), np.int32), np.array([8]))
+    with pytest.raises(ValueError, match=r"n_cand must be in \[0, 2\]"):
+        native.minimal_sets(np.array([2, 3, 2]), np.zeros((3, 2), np.int32))

@@ -10,9 +10,13 @@
 // and the tight boxes overlap, else 0 (exactly what the Python path computes, which skips the
 // pairs whose boxes are disjoint, their IoU being 0).
 //
-// jaxell_greedy: _greedy's one-to-one matching, the globally best remaining pair first.
+// jaxell_greedy: _greedy's one-to-one matching, the globally best remaining pair first. A NaN
+// similarity is never chosen (jnp.argmax would choose it and match nothing that round); the
+// IoUs it receives are never NaN.
 //
-// jaxell_prescore: _prescore's Bhattacharyya pre-score of every pose (see PrescoreImpl).
+// jaxell_prescore: _prescore's Bhattacharyya pre-score of every pose (see PrescoreImpl). A NaN
+// coefficient counts as 0 here (jnp.maximum would make the pose's cost NaN, dropped as not
+// finite); the visibility masks keep NaN out of both.
 //
 // At the RANSAC's sizes (16 poses, ≤ 20 detections) XLA:CPU spends its time launching and
 // synchronising small fused loops (the IoU's chunks, the greedy's D argmax rounds); here each
@@ -340,6 +344,13 @@ ffi::Error GreedyImpl(ffi::Buffer<DT> sim, ffi::Buffer<ffi::S32> cand,
   const auto sd = sim.dimensions();  // (P, D, M)
   if (sd.size() != 3) return ffi::Error::InvalidArgument("jaxell greedy: sim must be (P, D, M)");
   const int64_t P = sd[0], D = sd[1], M = sd[2];
+  if (D * M == 0) {
+    for (int64_t i = 0; i < P * D; ++i) {
+      assign->typed_data()[i] = -1;
+      matched->typed_data()[i] = T(0);
+    }
+    return ffi::Error::Success();
+  }
   const T* s_in = sim.typed_data();
   const int32_t* cd = cand.typed_data();
   const bool* va = valid.typed_data();
@@ -369,21 +380,23 @@ ffi::Error GreedyImpl(ffi::Buffer<DT> sim, ffi::Buffer<ffi::S32> cand,
   return ffi::Error::Success();
 }
 
-// exp(x) for x ≤ 0 (x = −⅛ Mahalanobis², NaN-free), branch-free so that loops over it
-// vectorise: x = k ln2 + r with |r| ≤ ½ ln2 (Cody–Waite, two-part ln2), e^r by its Taylor
-// polynomial (degree 7 in float32: relative error < 2e-7; degree 12 in float64: < 3e-16),
-// 2^k by the exponent bits. Below ln(smallest normal) it returns 0.
+// exp(x) for x ≤ 0 (x = −⅛ Mahalanobis²), branch-free so that loops over it vectorise:
+// x = k ln2 + r with |r| ≤ ½ ln2 (Cody–Waite, two-part ln2; k rounded by an integer
+// conversion, so that k and r stay consistent under any floating-point flags), e^r by its
+// Taylor polynomial (degree 7 in float32: relative error < 1e-7; degree 12 in float64:
+// < 4e-16), 2^k by the exponent bits. x is clamped to [ln(smallest normal), 0] first (NaN
+// to the lower end), where the result is 0: the pre-score's masked lanes hold any value.
 template <typename T>
 inline T exp_neg(T x) {
   using I = std::conditional_t<sizeof(T) == 4, int32_t, int64_t>;
+  using U = std::conditional_t<sizeof(T) == 4, uint32_t, uint64_t>;
   constexpr int kMant = sizeof(T) == 4 ? 23 : 52;
   constexpr int kBias = sizeof(T) == 4 ? 127 : 1023;
   const T lo = sizeof(T) == 4 ? T(-87.0) : T(-708.0);
-  const bool under = x < lo;
-  x = x < lo ? lo : x;
-  // Round to nearest by the 1.5·2^mant shift (vectorises, unlike nearbyint without fast-math).
-  const T shift = sizeof(T) == 4 ? T(12582912.0) : T(6755399441055744.0);
-  const T kf = (x * T(1.4426950408889634074) + shift) - shift;
+  const bool under = !(x >= lo);  // NaN too
+  x = std::fmin(std::fmax(x, lo), T(0));  // fmax(NaN, lo) = lo
+  const I k = static_cast<I>(x * T(1.4426950408889634074) - T(0.5));  // round half down
+  const T kf = static_cast<T>(k);
   const T r = (x - kf * T(0.693145751953125)) - kf * T(1.42860682030941723212e-6);
   T p;
   if constexpr (sizeof(T) == 4) {
@@ -410,7 +423,7 @@ inline T exp_neg(T x) {
     p = p * r + T(1);
     p = p * r + T(1);
   }
-  const I bits = (static_cast<I>(kf) + kBias) << kMant;
+  const U bits = static_cast<U>(k + kBias) << kMant;  // k + bias ≥ 1: a normal number
   T scale;
   std::memcpy(&scale, &bits, sizeof(T));
   return under ? T(0) : p * scale;
