@@ -380,12 +380,13 @@ ffi::Error GreedyImpl(ffi::Buffer<DT> sim, ffi::Buffer<ffi::S32> cand,
   return ffi::Error::Success();
 }
 
-// exp(x) for x ≤ 0 (x = −⅛ Mahalanobis²), branch-free so that loops over it vectorise:
-// x = k ln2 + r with |r| ≤ ½ ln2 (Cody–Waite, two-part ln2; k rounded by an integer
-// conversion, so that k and r stay consistent under any floating-point flags), e^r by its
-// Taylor polynomial (degree 7 in float32: relative error < 1e-7; degree 12 in float64:
-// < 4e-16), 2^k by the exponent bits. x is clamped to [ln(smallest normal), 0] first (NaN
-// to the lower end), where the result is 0: the pre-score's masked lanes hold any value.
+// exp(x) for x ≤ 0 (x = −⅛ Mahalanobis², clamped to ≤ 0 by the caller), branch-free so that
+// loops over it vectorise: x = k ln2 + r with |r| ≤ ½ ln2 (Cody–Waite, two-part ln2; k rounded
+// by the 1.5·2^mant shift, which needs IEEE arithmetic: the library is built with
+// -fno-fast-math), e^r by its Taylor polynomial (degree 7 in float32: relative error < 1e-7;
+// degree 12 in float64: < 4e-16), 2^k by the exponent bits. x below ln(smallest normal), or
+// NaN, gives 0: the pre-score's masked lanes hold any value. (An integer conversion to round
+// k, or std::fmax/fmin for the clamps, keep GCC from vectorising the pre-score's loop.)
 template <typename T>
 inline T exp_neg(T x) {
   using I = std::conditional_t<sizeof(T) == 4, int32_t, int64_t>;
@@ -394,9 +395,9 @@ inline T exp_neg(T x) {
   constexpr int kBias = sizeof(T) == 4 ? 127 : 1023;
   const T lo = sizeof(T) == 4 ? T(-87.0) : T(-708.0);
   const bool under = !(x >= lo);  // NaN too
-  x = std::fmin(std::fmax(x, lo), T(0));  // fmax(NaN, lo) = lo
-  const I k = static_cast<I>(x * T(1.4426950408889634074) - T(0.5));  // round half down
-  const T kf = static_cast<T>(k);
+  x = x >= lo ? x : lo;
+  const T shift = sizeof(T) == 4 ? T(12582912.0) : T(6755399441055744.0);
+  const T kf = (x * T(1.4426950408889634074) + shift) - shift;
   const T r = (x - kf * T(0.693145751953125)) - kf * T(1.42860682030941723212e-6);
   T p;
   if constexpr (sizeof(T) == 4) {
@@ -423,7 +424,8 @@ inline T exp_neg(T x) {
     p = p * r + T(1);
     p = p * r + T(1);
   }
-  const U bits = static_cast<U>(k + kBias) << kMant;  // k + bias ≥ 1: a normal number
+  // kf is an integer in [−126, 0] (float32) or [−1021, 0] (float64): k + bias ≥ 1, normal.
+  const U bits = static_cast<U>(static_cast<I>(kf) + kBias) << kMant;
   T scale;
   std::memcpy(&scale, &bits, sizeof(T));
   return under ? T(0) : p * scale;
@@ -590,7 +592,8 @@ ffi::Error PrescoreImpl(ffi::ThreadPool pool, ffi::Buffer<DT> R, ffi::Buffer<DT>
                   syy = T(0.5) * (ogyy[l] + cyy);
           const T det_s = std::max(sxx * syy - sxy * sxy, tiny);
           const T maha = (syy * dx * dx - T(2) * sxy * dx * dy + sxx * dy * dy) / det_s;
-          const T bc = exp_neg(T(-0.125) * maha) *
+          // x ≤ 0 for exp_neg (clamping here, not inside it, keeps the loop vectorised).
+          const T bc = exp_neg(std::min(T(-0.125) * maha, T(0))) *
                        std::sqrt(std::sqrt(std::max(ogdet[l] * cdet, T(0))) / det_s);
           const T v = ovis[l] > T(0) ? bc : T(0);
           best[l] = std::max(best[l], v);
