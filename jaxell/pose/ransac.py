@@ -252,7 +252,8 @@ def select_hypotheses(
     budget and ``≥ budget`` above (the subset is then drawn among the sets' indices and only
     those are built: enumerating 14,000 sets took longer than solving 1,024). The benchmarks'
     peers solve the same sets. ``native``: enumerate them in C (``native.minimal_sets``, the
-    same sets in the same order, 10–50× faster than NumPy here); default where available.
+    same sets in the same order: 60–250 µs per frame here against NumPy's 180–600); default
+    where available.
     """
     if native is None:
         native = _native.available()
@@ -495,7 +496,8 @@ def _score(
 
     With ``prescore``, the ``top_k`` poses of the Bhattacharyya pre-score are re-scored with
     the exact IoU and the greedy one-to-one matching, which decide; without, every pose is.
-    With ``native``, the exact IoU and the matching are the native kernels (``native``)."""
+    With ``native``, the pre-score, the exact IoU and the matching are the native kernels
+    (``jaxell.pose.native``)."""
     if prescore:
         if native:
             cost = _native.prescore_native(
