@@ -76,7 +76,10 @@ def torch_regressor(cfg: ModelConfig):
                 if c == "M":
                     layers.append(nn.MaxPool2d(2))
                 else:
-                    layers += [nn.Conv2d(cin, c, 3, padding=1), nn.ReLU(inplace=True)]
+                    layers.append(nn.Conv2d(cin, c, 3, padding=1))
+                    if cfg.conv_norm == "batch":  # torchvision's vgg*_bn: conv, BN, ReLU
+                        layers.append(nn.BatchNorm2d(c))
+                    layers.append(nn.ReLU(inplace=True))
                     cin = c
             self.features = nn.Sequential(*layers)
             self.pool = nn.AdaptiveAvgPool2d(2)
@@ -109,6 +112,12 @@ def copy_weights(model: EllipseRegressor, net) -> None:
         for c, tc in zip(model.convs, convs, strict=True):
             tc.weight.copy_(t(np.transpose(np.asarray(c.kernel[...]), (3, 2, 0, 1))))
             tc.bias.copy_(t(c.bias[...]))
+        bns = [m for m in net.features if isinstance(m, torch.nn.BatchNorm2d)]
+        for n, tn in zip(model.conv_norms, bns, strict=True):
+            tn.weight.copy_(t(n.scale[...]))
+            tn.bias.copy_(t(n.bias[...]))
+            tn.running_mean.copy_(t(n.mean[...]))
+            tn.running_var.copy_(t(n.var[...]))
         lin = lambda src, dst: (
             dst.weight.copy_(t(src.kernel[...]).T),
             dst.bias.copy_(t(src.bias[...])),

@@ -487,10 +487,14 @@ def load_torchvision_vgg(model: EllipseRegressor, path: str | Path) -> int:
     """Copy the convolution weights of a local torchvision VGG ``state_dict`` into ``model``.
 
     ``path`` is a ``.pth``/``.pt`` file saved by ``torch.save(vgg.state_dict())`` (read with
-    torch, from the ``bench`` extra) or an ``.npz`` with the same keys. Keys ``features.{i}.
-    weight`` (O, I, 3, 3) and ``features.{i}.bias`` are taken in order of ``i``; their number
-    and shapes must match the model's convolutions. Returns the number of layers copied.
-    Nothing is downloaded.
+    torch, from the ``bench`` extra) or an ``.npz`` with the same keys. The convolutions are the
+    four-dimensional ``features.{i}.weight`` (O, I, 3, 3) with their ``features.{i}.bias``, in
+    order of ``i``; their number and shapes must match the model's convolutions. A ``vgg*_bn``
+    file (a ``BatchNorm2d`` at ``features.{i+1}``: ``weight``, ``bias``, ``running_mean``,
+    ``running_var``) loads into a model with ``conv_norm="batch"``, its batch-norms too; into a
+    model without them it is refused (its features would differ). A plain VGG file into a
+    ``conv_norm="batch"`` model sets the convolutions and leaves the batch-norms at their
+    initial values. Returns the number of convolutions copied. Nothing is downloaded.
     """
     path = Path(path)
     if not path.is_file():
@@ -505,15 +509,28 @@ def load_torchvision_vgg(model: EllipseRegressor, path: str | Path) -> int:
             k: v.detach().cpu().numpy()
             for k, v in torch.load(path, map_location="cpu", weights_only=True).items()
         }
-    idx = sorted(
-        {int(k.split(".")[1]) for k in sd if k.startswith("features.") and k.endswith(".weight")}
-    )
+    weights = {
+        int(k.split(".")[1]): np.asarray(v)
+        for k, v in sd.items()
+        if k.startswith("features.") and k.endswith(".weight") and k.count(".") == 2
+    }
+    idx = sorted(i for i, w in weights.items() if w.ndim == 4)
+    bn = [i + 1 for i in idx if f"features.{i + 1}.running_mean" in sd]
     if len(idx) != len(model.convs):
         raise ValueError(
             f"init weights: {path} has {len(idx)} convolutions, the model has {len(model.convs)}"
         )
+    if bn and not len(model.conv_norms):
+        raise ValueError(
+            f"init weights: {path} has a batch-norm after its convolutions (features.{bn[0]}, "
+            "a vgg*_bn); the model has none: build it with conv_norm='batch'"
+        )
+    if bn and len(bn) != len(idx):
+        raise ValueError(
+            f"init weights: {path} has batch-norms after {len(bn)} of its {len(idx)} convolutions"
+        )
     for conv, i in zip(model.convs, idx, strict=True):
-        w = sd[f"features.{i}.weight"]
+        w = weights[i]
         b = sd[f"features.{i}.bias"]
         want = conv.kernel.shape
         if w.shape != (want[3], want[2], 3, 3):
@@ -523,4 +540,14 @@ def load_torchvision_vgg(model: EllipseRegressor, path: str | Path) -> int:
             )
         conv.kernel[...] = jnp.asarray(np.transpose(w, (2, 3, 1, 0)), jnp.float32)
         conv.bias[...] = jnp.asarray(b, jnp.float32)
+    for norm, j in zip(model.conv_norms if bn else (), bn, strict=True):
+        for ours, theirs in (("scale", "weight"), ("bias", "bias"), ("mean", "running_mean"),
+                             ("var", "running_var")):  # fmt: skip
+            v = np.asarray(sd[f"features.{j}.{theirs}"], np.float32)
+            if v.shape != getattr(norm, ours).shape:
+                raise ValueError(
+                    f"init weights: features.{j}.{theirs} has shape {v.shape}, "
+                    f"expected {getattr(norm, ours).shape}"
+                )
+            getattr(norm, ours)[...] = jnp.asarray(v)
     return len(idx)

@@ -62,14 +62,24 @@ def test_adaptive_pool_matches_torch(h, rng):
     np.testing.assert_allclose(ours, ref.permute(0, 2, 3, 1).numpy(), rtol=1e-5, atol=1e-6)
 
 
-@pytest.mark.parametrize("norm", ["batch", "layer"])
-def test_same_network_as_the_torch_twin(norm, rng):
-    """The benchmark's PyTorch network computes what jaxell's does, in both modes."""
+@pytest.mark.parametrize(
+    "norm,conv_norm", [("batch", "none"), ("layer", "none"), ("batch", "batch")]
+)
+def test_same_network_as_the_torch_twin(norm, conv_norm, rng):
+    """The benchmark's PyTorch network computes what jaxell's does, in both modes (with the
+    batch-norm after every convolution of the ``cpu`` preset too: torchvision's ``vgg*_bn``)."""
     torch = pytest.importorskip("torch")
     from benchmarks.train_step import copy_weights, torch_regressor
 
-    cfg = ModelConfig(depth=11, width=0.125, input_size=48, norm=norm)
+    cfg = ModelConfig(depth=11, width=0.125, input_size=48, norm=norm, conv_norm=conv_norm)
     model = EllipseRegressor(cfg, seed=1)
+    if conv_norm == "batch":  # statistics and affine parameters away from 0 and 1
+        for n in model.conv_norms:
+            c = n.scale.shape[0]
+            n.scale[...] = jnp.asarray(rng.uniform(0.5, 1.5, c), jnp.float32)
+            n.bias[...] = jnp.asarray(rng.normal(0, 0.1, c), jnp.float32)
+            n.mean[...] = jnp.asarray(rng.normal(0, 0.1, c), jnp.float32)
+            n.var[...] = jnp.asarray(rng.uniform(0.5, 2.0, c), jnp.float32)
     net = torch_regressor(cfg)
     copy_weights(model, net)
     x = rng.uniform(0, 1, (4, 48, 48, 3)).astype(np.float32)
@@ -110,6 +120,39 @@ def test_init_weights_from_a_torchvision_state_dict(tmp_path, rng):
         )
     with pytest.raises(ValueError, match="no file"):
         load_torchvision_vgg(model, tmp_path / "missing.pth")
+
+
+def test_init_weights_from_a_torchvision_vgg_bn_state_dict(tmp_path, rng):
+    """A ``vgg*_bn`` file (conv, BatchNorm2d, ReLU: 1-D ``features.{i}.weight`` between the
+    convolutions) loads its convolutions and batch-norms; the features match torch's in eval
+    mode. Into a model without batch-norms it is refused, naming the layer."""
+    torch = pytest.importorskip("torch")
+    from benchmarks.train_step import torch_regressor
+
+    cfg = ModelConfig(depth=11, width=0.125, input_size=32, conv_norm="batch")
+    net = torch_regressor(cfg).eval()
+    with torch.no_grad():  # running statistics and affine parameters away from 0 and 1
+        for m in net.features:
+            if isinstance(m, torch.nn.BatchNorm2d):
+                c = m.num_features
+                m.weight.copy_(torch.from_numpy(rng.uniform(0.5, 1.5, c).astype(np.float32)))
+                m.bias.copy_(torch.from_numpy(rng.normal(0, 0.1, c).astype(np.float32)))
+                m.running_mean.copy_(torch.from_numpy(rng.normal(0, 0.1, c).astype(np.float32)))
+                m.running_var.copy_(torch.from_numpy(rng.uniform(0.5, 2, c).astype(np.float32)))
+    sd = {k: v for k, v in net.state_dict().items() if k.startswith("features.")}
+    assert sum(v.ndim == 1 and k.endswith(".weight") for k, v in sd.items()) == 8  # the BNs
+    torch.save(sd, tmp_path / "vgg_bn.pth")
+    x = rng.uniform(0, 1, (2, 32, 32, 3)).astype(np.float32)
+    with torch.no_grad():
+        ref = net.features(torch.from_numpy(x.transpose(0, 3, 1, 2).copy())).numpy()
+    model = EllipseRegressor(cfg, seed=5)
+    model.eval()
+    assert load_torchvision_vgg(model, tmp_path / "vgg_bn.pth") == 8
+    got = np.asarray(features(model, jnp.asarray(x)))
+    np.testing.assert_allclose(got, ref.transpose(0, 2, 3, 1), atol=2e-5)
+    with pytest.raises(ValueError, match=r"batch-norm .*features\.1"):
+        load_torchvision_vgg(EllipseRegressor(ModelConfig(**{**cfg.__dict__, "conv_norm": "none"})),
+                             tmp_path / "vgg_bn.pth")  # fmt: skip
 
 
 def _numpy_vgg_features(sd, channels, x_nchw):
