@@ -283,7 +283,8 @@ def measure(
         box = {"state": jax.device_put(state, replicated)}
 
         def jstep(step=step, box=box):
-            box["state"], loss = step(box["state"], jx, gt)
+            with jax.set_mesh(mesh):  # as Trainer runs its step (conv="native" per device)
+                box["state"], loss = step(box["state"], jx, gt)
             return jax.block_until_ready(loss)
 
         for layout in ("nchw", "channels_last"):
@@ -337,7 +338,7 @@ def main(argv=None) -> dict:
     p.add_argument("--width", type=float, default=1.0)
     p.add_argument("--precisions", nargs="+", choices=("float32", "bfloat16"),
                    default=["float32", "bfloat16"])  # fmt: skip
-    p.add_argument("--conv", choices=("auto", "im2col", "xla"), default="auto")
+    p.add_argument("--conv", choices=nn_model.CONV_IMPLS, default="auto")
     p.add_argument("--chunk-bytes", type=int,
                    help="bytes of one im2col chunk (jaxell.nn.model._CHUNK_BYTES)")  # fmt: skip
     p.add_argument("--conv-norm", choices=("none", "batch"), default="none",

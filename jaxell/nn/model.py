@@ -50,6 +50,7 @@ VGG_CONFIGS = {
 }
 
 HEADS = ("sampling", "multibin")
+CONV_IMPLS = ("auto", "im2col", "xla", "native")
 NORMS = ("batch", "layer", "none")
 
 
@@ -113,8 +114,8 @@ class ModelConfig:
             raise ValueError(f"objects must be an integer >= 1, got {self.objects!r}")
         if self.dtype not in ("float32", "bfloat16"):
             raise ValueError(f"dtype must be 'float32' or 'bfloat16', got {self.dtype!r}")
-        if self.conv not in ("auto", "im2col", "xla"):
-            raise ValueError(f"conv must be 'auto', 'im2col' or 'xla', got {self.conv!r}")
+        if self.conv not in CONV_IMPLS:
+            raise ValueError(f"conv must be one of {CONV_IMPLS}, got {self.conv!r}")
 
     @property
     def channels(self) -> tuple:
@@ -280,23 +281,125 @@ def _conv_im2col_bwd(res, g):
 _conv_im2col.defvjp(_conv_im2col_fwd, _conv_im2col_bwd)
 
 
-def conv3x3(x, kernel, impl: str = "auto"):
-    """3×3 convolution, stride 1, zero padding 1: ``x (B, H, W, C)``, ``kernel (3, 3, C, O)``.
+def _native_conv_ok(x, kernel) -> bool:
+    """Whether ``conv3x3(..., "native")`` can run: float32 on a CPU, the kernels built, output
+    channels a multiple of the kernels' vector width."""
+    from jaxell.pose import native
+
+    return (
+        x.dtype == jnp.float32
+        and jax.default_backend() == "cpu"
+        and native.available()
+        and kernel.shape[3] % native.conv3x3_lanes() == 0
+    )
+
+
+def _pad1(x):
+    return jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)))
+
+
+def _data_mesh(batch: int):
+    """The mesh of the data-parallel step being traced (``jax.set_mesh``, as
+    ``jaxell.nn.train.Trainer`` traces its step) when it has a ``"data"`` axis that divides
+    ``batch``, else None. A native kernel is one opaque call that XLA cannot split over the
+    batch; under such a mesh it runs per device in ``shard_map`` instead of on the gathered
+    batch."""
+    mesh = jax.sharding.get_abstract_mesh()
+    if mesh.empty or "data" not in mesh.axis_names:
+        return None
+    n = mesh.shape["data"]
+    return mesh if n > 1 and batch % n == 0 else None
+
+
+def _per_device(fn, batch: int, reduce: bool = False):
+    """``fn(a, b)`` with both arguments' leading axis the batch (``b`` replicated when not
+    ``reduce``), run per device under the data mesh; ``reduce``: ``fn``'s result is summed over
+    the devices (the kernel gradient), else it is batch-sharded."""
+    mesh = _data_mesh(batch)
+    if mesh is None:
+        return fn
+    from jax.sharding import PartitionSpec as P
+
+    if reduce:
+        return jax.shard_map(
+            lambda a, b: jax.lax.psum(fn(a, b), "data"), mesh=mesh,
+            in_specs=(P("data"), P("data")), out_specs=P(), axis_names={"data"},
+        )  # fmt: skip
+    return jax.shard_map(
+        fn, mesh=mesh, in_specs=(P("data"), P()), out_specs=P("data"), axis_names={"data"}
+    )
+
+
+@jax.custom_vjp
+def _conv_native(x, kernel, bias):
+    return _conv_native_fwd(x, kernel, bias)[0]
+
+
+def _conv_native_fwd(x, kernel, bias):
+    from jaxell.pose import native
+
+    xp = _pad1(x)
+    conv = lambda a, k: native.conv3x3_fwd_native(a, k, bias)
+    return _per_device(conv, x.shape[0])(xp, kernel), (xp, kernel)
+
+
+def _conv_native_bwd(res, g):
+    from jaxell.pose import native
+
+    xp, kernel = res
+    B = xp.shape[0]
+    dk = _per_device(native.conv3x3_wgrad_native, B, reduce=True)(xp, g)
+    # Input gradient: the convolution of g with the flipped kernel, inputs and outputs swapped
+    # (unused, and removed by XLA, for the first layer: its input is the data).
+    kf = jnp.transpose(kernel[::-1, ::-1], (0, 1, 3, 2))
+    if kf.shape[3] % native.conv3x3_lanes() == 0:
+        dx = _per_device(native.conv3x3_fwd_native, B)(_pad1(g), kf)
+    else:
+        dx = jax.lax.conv_general_dilated(
+            g, kf, (1, 1), ((1, 1), (1, 1)), dimension_numbers=("NHWC", "HWIO", "NHWC")
+        )
+    return dx, dk, g.sum(axis=(0, 1, 2))
+
+
+_conv_native.defvjp(_conv_native_fwd, _conv_native_bwd)
+
+
+def conv3x3(x, kernel, impl: str = "auto", bias=None):
+    """3×3 convolution, stride 1, zero padding 1: ``x (B, H, W, C)``, ``kernel (3, 3, C, O)``,
+    plus ``bias (O,)`` if given.
 
     Computed in ``x.dtype`` with float32 accumulation; returns float32 ``(B, H, W, O)``.
     """
     if impl == "auto":
-        # im2col on a CPU in bfloat16, except for a thin input (the RGB layer): with 9·C = 27
-        # columns its product is a poor matrix shape, and XLA's convolution was faster there
-        # (forward + kernel gradient, 3 → 64 channels: 15.0 vs 27.3 ms at 64 px, batch 16).
+        # float32 on a CPU: the native kernels where they apply. bfloat16: im2col on a CPU,
+        # except for a thin input (the RGB layer): with 9·C = 27 columns its product is a poor
+        # matrix shape, and XLA's convolution was faster there (forward + kernel gradient,
+        # 3 → 64 channels: 15.0 vs 27.3 ms at 64 px, batch 16).
         cpu_bf16 = jax.default_backend() == "cpu" and x.dtype == jnp.bfloat16
-        impl = "im2col" if cpu_bf16 and x.shape[-1] >= 16 else "xla"
+        if _native_conv_ok(x, kernel):
+            impl = "native"
+        else:
+            impl = "im2col" if cpu_bf16 and x.shape[-1] >= 16 else "xla"
+    if impl == "native":
+        if not _native_conv_ok(x, kernel):
+            from jaxell.pose import native
+
+            raise ValueError(
+                f"conv='native' needs float32 on a CPU with the native kernels built and "
+                f"output channels a multiple of their vector width; got {x.dtype}, "
+                f"{jax.default_backend()}, {kernel.shape[3]} channels "
+                f"({native.unavailable_reason() or 'kernels available'})"
+            )
+        b = jnp.zeros(kernel.shape[3], jnp.float32) if bias is None else bias
+        return _conv_native(x, kernel.astype(jnp.float32), b.astype(jnp.float32))
     if impl == "xla":
-        return jax.lax.conv_general_dilated(
+        y = jax.lax.conv_general_dilated(
             x, kernel.astype(x.dtype), (1, 1), ((1, 1), (1, 1)),
             dimension_numbers=("NHWC", "HWIO", "NHWC"), preferred_element_type=jnp.float32,
         )  # fmt: skip
-    return _conv_im2col(x, kernel)
+    else:
+        y = _conv_im2col(x, kernel)
+    return y if bias is None else y + bias.reshape(1, 1, 1, -1)
 
 
 class Conv3x3(nnx.Module):
@@ -310,7 +413,7 @@ class Conv3x3(nnx.Module):
         self.impl = impl
 
     def __call__(self, x):
-        y = conv3x3(x, self.kernel[...], self.impl) + self.bias[...].reshape(1, 1, 1, -1)
+        y = conv3x3(x, self.kernel[...], self.impl, self.bias[...])
         return y.astype(x.dtype)
 
 

@@ -324,7 +324,7 @@ def _programs(cfg: TrainConfig, steps_per_epoch: int, devices: tuple):
         model = nnx.merge(graph_eval, state["params"], state["stats"], copy=True)
         return model(images.astype(jnp.float32) / 255.0, obj)
 
-    step = jax.jit(train_step, donate_argnums=0, out_shardings=replicated)
+    step = _under_mesh(mesh, jax.jit(train_step, donate_argnums=0, out_shardings=replicated))
 
     def init_opt(params):
         with jax.numpy_dtype_promotion("standard"):
@@ -339,8 +339,21 @@ def _programs(cfg: TrainConfig, steps_per_epoch: int, devices: tuple):
         tx=tx,
         step=step,
         init_opt=init_opt,
-        predict=jax.jit(predict, out_shardings=replicated),
+        predict=_under_mesh(mesh, jax.jit(predict, out_shardings=replicated)),
     )
+
+
+def _under_mesh(mesh, fn):
+    """``fn`` traced and run with ``mesh`` as the context mesh (``jax.set_mesh``): the native
+    convolution (``jaxell.nn.model``, ``conv="native"``) then runs per device on its shard of
+    the batch (``shard_map``) rather than on the whole batch gathered to every device."""
+
+    @functools.wraps(fn)
+    def run(*args, **kwargs):
+        with jax.set_mesh(mesh):
+            return fn(*args, **kwargs)
+
+    return run
 
 
 def abstract_state(cfg: TrainConfig, sharding=None) -> dict:

@@ -57,7 +57,7 @@ __all__ = [
 ]
 
 _CSRC = Path(__file__).parent / "csrc"
-_SOURCES = tuple(_CSRC / f for f in ("p3p.cc", "score.cc", "sets.cc"))
+_SOURCES = tuple(_CSRC / f for f in ("p3p.cc", "score.cc", "sets.cc", "conv.cc"))
 _HEADERS = (_CSRC / "parallel.h",)
 #: FFI target name → the library's symbol, per kernel and dtype.
 _SYMBOLS = {
@@ -69,6 +69,9 @@ _SYMBOLS = {
         ("prescore", "Prescore"),
     )
     for suffix in ("F32", "F64")
+} | {  # the regressor's convolution (jaxell.nn.model, conv="native"): float32 only
+    "jaxell_conv3x3_fwd_f32": "JaxellConv3x3FwdF32",
+    "jaxell_conv3x3_wgrad_f32": "JaxellConv3x3WgradF32",
 }
 # -fno-fast-math: the kernels test for NaN and inf; a compiler whose default is a fast model
 # (e.g. icpx) must not assume them away.
@@ -214,6 +217,7 @@ def _load_once() -> str:
     lib.jaxell_sets_total.restype = i64
     lib.jaxell_sets_decode.argtypes = [ptr, i64, ptr, i64, ptr, i64, i64, ptr, ptr]
     lib.jaxell_sets_decode.restype = i64
+    lib.jaxell_conv3x3_lanes.restype = i64
     _LIB.append(lib)
     return ""
 
@@ -350,3 +354,34 @@ def minimal_sets(n_cand, cand, index=None, capacity: int | None = None):
     if index is None and total.value > rows:
         return None, None, None, total.value
     return out[0, :k], out[1, :k], out[2, :k], total.value
+
+
+def conv3x3_lanes() -> int:
+    """The vector width (float32 lanes: 16 with AVX-512, 8 otherwise) that the output
+    channels of ``conv3x3_fwd_native`` and ``conv3x3_wgrad_native`` must be a multiple of.
+    Raises ``NativeBuildError`` if the kernels are not available."""
+    why = _load()
+    if why:
+        raise NativeBuildError(why)
+    return int(_LIB[0].jaxell_conv3x3_lanes())
+
+
+def conv3x3_fwd_native(xp, k, bias=None):
+    """3×3 convolution of an already padded input, one native call (``csrc/conv.cc``):
+    ``xp (B, H + 2, W + 2, C)``, ``k (3, 3, C, O)``, ``bias (O,)`` (default 0) float32 →
+    ``y (B, H, W, O)``, ``y[b, h, w, o] = bias[o] + Σ xp[b, h + i, w + j, c] k[i, j, c, o]``.
+    ``O`` a multiple of ``conv3x3_lanes()``. Inside ``jit``; no ``vmap``, no gradient
+    (``jaxell.nn.model`` gives it one)."""
+    B, Hp, Wp, _ = xp.shape
+    O = k.shape[3]
+    bias = jnp.zeros((O,), jnp.float32) if bias is None else bias
+    out = jax.ShapeDtypeStruct((B, Hp - 2, Wp - 2, O), jnp.float32)
+    return jax.ffi.ffi_call(_target("conv3x3_fwd", jnp.float32), out)(xp, k, bias)
+
+
+def conv3x3_wgrad_native(xp, g):
+    """The kernel gradient of ``conv3x3_fwd_native``: ``dk (3, 3, C, O) = Σ_{b, h, w}
+    xp[b, h + i, w + j, c] g[b, h, w, o]`` from ``xp (B, H + 2, W + 2, C)`` and ``g (B, H, W,
+    O)`` float32, one native call."""
+    out = jax.ShapeDtypeStruct((3, 3, xp.shape[3], g.shape[3]), jnp.float32)
+    return jax.ffi.ffi_call(_target("conv3x3_wgrad", jnp.float32), out)(xp, g)
