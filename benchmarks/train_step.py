@@ -226,19 +226,23 @@ def _torch_step(net, opt, x, gt, bf16: bool, channels_last: bool):
     return step
 
 
-def _best(fns: dict, repeats: int, steps: int = 1) -> dict:
+def _best(fns: dict, repeats: int, steps: int = 1, sync: dict | None = None) -> dict:
     """Best wall time per step of each step function over ``repeats`` rounds of ``steps``
     consecutive steps, alternated within each round (a load change on the shared machine hits
     them all), after one warm-up each. More than one step per round measures the sustained
-    rate a training run sees, where the best single step can be a lucky one."""
-    for f in fns.values():
+    rate a training run sees, where the best single step can be a lucky one. ``sync[k]()``,
+    if given, ends each of ``k``'s rounds inside the timing (waits for work still queued)."""
+    sync = sync or {}
+    for k, f in fns.items():
         f()
+        sync.get(k, lambda: None)()
     best = dict.fromkeys(fns, float("inf"))
     for _ in range(repeats):
         for k, f in fns.items():
             t0 = time.perf_counter()
             for _ in range(steps):
                 f()
+            sync.get(k, lambda: None)()
             best[k] = min(best[k], (time.perf_counter() - t0) / steps)
     return best
 
@@ -275,7 +279,7 @@ def measure(
     gt = jax.device_put(Ellipse.create(c, a, t, dtype=jnp.float32), sharded)
     tx_ = torch.from_numpy(np.ascontiguousarray(x.transpose(0, 3, 1, 2)))
     tgt = tuple(torch.from_numpy(np.asarray(v, np.float32)) for v in (c, a, t))
-    fns, compile_s = {}, {}
+    fns, syncs, compile_s = {}, {}, {}
     for prec in precisions:
         cfg = ModelConfig(depth=depth, width=width, input_size=px, norm="batch", dtype=prec,
                           conv=conv, conv_norm=conv_norm)  # fmt: skip
@@ -283,9 +287,18 @@ def measure(
         box = {"state": jax.device_put(state, replicated)}
 
         def jstep(step=step, box=box):
-            with jax.set_mesh(mesh):  # as Trainer runs its step (conv="native" per device)
+            # As jaxell.nn.train runs its steps: each dispatched before the previous step's
+            # loss is read (the host's work overlaps the device's), under the data mesh (the
+            # native convolution per device).
+            with jax.set_mesh(mesh):
                 box["state"], loss = step(box["state"], jx, gt)
-            return jax.block_until_ready(loss)
+            previous, box["pending"] = box.get("pending"), loss
+            if previous is not None:
+                jax.block_until_ready(previous)
+
+        def jsync(box=box):
+            if box.get("pending") is not None:
+                jax.block_until_ready(box.pop("pending"))
 
         for layout in ("nchw", "channels_last"):
             net = torch_regressor(cfg)
@@ -296,9 +309,11 @@ def measure(
             fns[f"torch {prec} {layout}"] = _torch_step(net, opt, tx_, tgt, bf16, cl)
         t0 = time.perf_counter()
         jstep()
+        jsync()
         compile_s[prec] = time.perf_counter() - t0
         fns[f"jaxell {prec}"] = jstep
-    best = _best(fns, repeats, steps)
+        syncs[f"jaxell {prec}"] = jsync
+    best = _best(fns, repeats, steps, syncs)
     row = {"load1": os.getloadavg()[0], "px": px, "batch": batch}
     for prec in precisions:
         short = {"float32": "f32", "bfloat16": "bf16"}[prec]

@@ -20,6 +20,7 @@ measurements behind that and the other speed choices.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from pathlib import Path
 
@@ -75,8 +76,12 @@ class ModelConfig:
     - `conv`: how a 3×3 convolution is computed: ``"xla"`` (``lax.conv_general_dilated``;
       cuDNN on a GPU), ``"im2col"`` (nine shifted copies side by side and a matrix product,
       built one cache-sized chunk of rows at a time, with a hand-written backward pass, see
-      ``_conv_chunks``) or ``"auto"``: ``im2col`` for bfloat16 on a CPU (but ``xla`` for an input
-      of fewer than 16 channels), else ``xla``.
+      ``_conv_chunks``), ``"native"`` (float32 on a CPU: jaxell's C++ kernels through XLA's
+      FFI, ``jaxell/pose/csrc/conv.cc``; output channels a multiple of the vector width; per
+      device under a data mesh) or ``"auto"``: ``native`` for float32 on a CPU where it applies
+      and the layer has at most 128 output channels (the ``cpu`` preset's step: 1.08–1.17× the
+      step with ``xla``, two runs, docs/benchmarks.md), ``im2col`` for bfloat16 on a CPU (but
+      ``xla`` for an input of fewer than 16 channels), else ``xla``.
       Measured with ``benchmarks/train_step.py`` (VGG-19, batch 8 at 128 px, two cores): in
       bfloat16, im2col runs its products on AMX and is the fast CPU path (6–7 img/s, where
       XLA's own bfloat16 convolution is no faster than its float32 one); in float32 neither wins
@@ -281,6 +286,12 @@ def _conv_im2col_bwd(res, g):
 _conv_im2col.defvjp(_conv_im2col_fwd, _conv_im2col_bwd)
 
 
+#: ``conv="auto"`` uses the native convolution up to this many output channels: the ``cpu``
+#: preset's (16–128) train faster with it (``benchmarks/train_step.py``, docs/benchmarks.md);
+#: VGG-19's wider layers were not faster than XLA's convolution (2026-12-21, AVX-512 EPYC).
+_NATIVE_AUTO_MAX_CHANNELS = 128
+
+
 def _native_conv_ok(x, kernel) -> bool:
     """Whether ``conv3x3(..., "native")`` can run: float32 on a CPU, the kernels built, output
     channels a multiple of the kernels' vector width."""
@@ -312,13 +323,16 @@ def _data_mesh(batch: int):
 
 
 def _per_device(fn, batch: int, reduce: bool = False):
-    """``fn(a, b)`` with both arguments' leading axis the batch (``b`` replicated when not
-    ``reduce``), run per device under the data mesh; ``reduce``: ``fn``'s result is summed over
-    the devices (the kernel gradient), else it is batch-sharded."""
+    """``fn(a, b, serial=...)`` with both arguments' leading axis the batch (``b`` replicated
+    when not ``reduce``), run per device under the data mesh, each device's call on its own
+    thread (``serial``: the other cores run the other devices); ``reduce``: ``fn``'s result is
+    summed over the devices (the kernel gradient), else it is batch-sharded."""
     mesh = _data_mesh(batch)
     if mesh is None:
-        return fn
+        return functools.partial(fn, serial=False)
     from jax.sharding import PartitionSpec as P
+
+    fn = functools.partial(fn, serial=True)
 
     if reduce:
         return jax.shard_map(
@@ -339,7 +353,7 @@ def _conv_native_fwd(x, kernel, bias):
     from jaxell.pose import native
 
     xp = _pad1(x)
-    conv = lambda a, k: native.conv3x3_fwd_native(a, k, bias)
+    conv = lambda a, k, serial: native.conv3x3_fwd_native(a, k, bias, serial=serial)
     return _per_device(conv, x.shape[0])(xp, kernel), (xp, kernel)
 
 
@@ -376,7 +390,7 @@ def conv3x3(x, kernel, impl: str = "auto", bias=None):
         # matrix shape, and XLA's convolution was faster there (forward + kernel gradient,
         # 3 → 64 channels: 15.0 vs 27.3 ms at 64 px, batch 16).
         cpu_bf16 = jax.default_backend() == "cpu" and x.dtype == jnp.bfloat16
-        if _native_conv_ok(x, kernel):
+        if kernel.shape[3] <= _NATIVE_AUTO_MAX_CHANNELS and _native_conv_ok(x, kernel):
             impl = "native"
         else:
             impl = "im2col" if cpu_bf16 and x.shape[-1] >= 16 else "xla"

@@ -366,22 +366,23 @@ def conv3x3_lanes() -> int:
     return int(_LIB[0].jaxell_conv3x3_lanes())
 
 
-def conv3x3_fwd_native(xp, k, bias=None):
+def conv3x3_fwd_native(xp, k, bias=None, *, serial: bool = False):
     """3×3 convolution of an already padded input, one native call (``csrc/conv.cc``):
     ``xp (B, H + 2, W + 2, C)``, ``k (3, 3, C, O)``, ``bias (O,)`` (default 0) float32 →
     ``y (B, H, W, O)``, ``y[b, h, w, o] = bias[o] + Σ xp[b, h + i, w + j, c] k[i, j, c, o]``.
-    ``O`` a multiple of ``conv3x3_lanes()``. Inside ``jit``; no ``vmap``, no gradient
+    ``O`` a multiple of ``conv3x3_lanes()``. ``serial``: on the calling thread only (else
+    spread over XLA's intra-op pool). Inside ``jit``; no ``vmap``, no gradient
     (``jaxell.nn.model`` gives it one)."""
     B, Hp, Wp, _ = xp.shape
     O = k.shape[3]
     bias = jnp.zeros((O,), jnp.float32) if bias is None else bias
     out = jax.ShapeDtypeStruct((B, Hp - 2, Wp - 2, O), jnp.float32)
-    return jax.ffi.ffi_call(_target("conv3x3_fwd", jnp.float32), out)(xp, k, bias)
+    return jax.ffi.ffi_call(_target("conv3x3_fwd", jnp.float32), out)(xp, k, bias, serial=serial)
 
 
-def conv3x3_wgrad_native(xp, g):
+def conv3x3_wgrad_native(xp, g, *, serial: bool = False):
     """The kernel gradient of ``conv3x3_fwd_native``: ``dk (3, 3, C, O) = Σ_{b, h, w}
     xp[b, h + i, w + j, c] g[b, h, w, o]`` from ``xp (B, H + 2, W + 2, C)`` and ``g (B, H, W,
-    O)`` float32, one native call."""
+    O)`` float32, one native call (``serial`` as ``conv3x3_fwd_native``)."""
     out = jax.ShapeDtypeStruct((3, 3, xp.shape[3], g.shape[3]), jnp.float32)
-    return jax.ffi.ffi_call(_target("conv3x3_wgrad", jnp.float32), out)(xp, g)
+    return jax.ffi.ffi_call(_target("conv3x3_wgrad", jnp.float32), out)(xp, g, serial=serial)

@@ -15,7 +15,8 @@
 // QB values of q × NV vectors of o in registers over a chunk of rows that stays in cache, added
 // to dk chunk after chunk.
 //
-// Both spread over XLA's intra-op pool (parallel.h). Output channels must be a multiple of the
+// Both spread over XLA's intra-op pool (parallel.h), unless `serial` (one device of several:
+// each device's kernels stay on its own thread, the others' cores being busy with theirs). Output channels must be a multiple of the
 // vector width (16 with AVX-512, 8 otherwise: conv3x3_lanes()); jaxell.nn.model checks.
 
 #include <algorithm>
@@ -117,19 +118,23 @@ void fwd_rows(const float* xp, const float* k, const float* bias, float* y, cons
 }
 
 template <int NV, int PW>
-void fwd(ffi::ThreadPool& pool, const float* xp, const float* k, const float* bias, float* y,
-         const Dims& d) {
+void fwd(ffi::ThreadPool& pool, bool serial, const float* xp, const float* k, const float* bias,
+         float* y, const Dims& d) {
   const int64_t rows = d.W >= PW ? d.B * d.H : d.H * d.W;
   const int64_t nob = d.O / (NV * VL);
   // Chunks of rows: enough tasks to balance the pool, each still a few hundred blocks.
   const int64_t per = std::max<int64_t>(1, std::min<int64_t>(rows, (rows * nob + 15) / 16));
   const int64_t chunks = (rows + per - 1) / per;
-  jaxell::parallel_for(pool, nob * chunks, 1, [&](int64_t t0, int64_t t1) {
+  auto body = [&](int64_t t0, int64_t t1) {
     for (int64_t t = t0; t < t1; ++t) {
       const int64_t ob = (t / chunks) * NV * VL, c = t % chunks;
       fwd_rows<NV, PW>(xp, k, bias, y, d, ob, c * per, std::min(rows, (c + 1) * per));
     }
-  });
+  };
+  if (serial)
+    body(0, nob * chunks);
+  else
+    jaxell::parallel_for(pool, nob * chunks, 1, body);
 }
 
 // dk[q0 .. q0 + QB) × [ob, ob + NV·VL) of kernel row i, over image rows [r0, r1); added to dk
@@ -164,17 +169,18 @@ inline void wgt_tail(int n, const float* xp, const float* g, float* dk, const Di
 }
 
 template <int NV, int QB>
-void wgt(ffi::ThreadPool& pool, const float* xp, const float* g, float* dk, const Dims& d) {
+void wgt(ffi::ThreadPool& pool, bool serial, const float* xp, const float* g, float* dk,
+         const Dims& d) {
   const int64_t Q = 3 * d.C, nq = (Q + QB - 1) / QB, nob = d.O / (NV * VL);
   const int64_t tasks = 3 * nob * nq, rows = d.B * d.H, rs = d.rs();
   // Rows per chunk: its input rows and gradient rows fit in ~256 KiB (a core's L2 holds them
   // while every block of this thread's tasks passes over them).
   const int64_t row_bytes = (3 * rs + d.W * d.O) * int64_t(sizeof(float));
   const int64_t per = std::max<int64_t>(1, std::min<int64_t>(rows, (256 << 10) / row_bytes));
-  const int64_t threads = std::max<int64_t>(1, pool.num_threads());
+  const int64_t threads = serial ? 1 : std::max<int64_t>(1, pool.num_threads());
   const int64_t grain = std::max<int64_t>(1, (tasks + threads - 1) / threads);
   const auto seq = std::make_integer_sequence<int, QB - 1>{};
-  jaxell::parallel_for(pool, tasks, grain, [&](int64_t t0, int64_t t1) {
+  auto body = [&](int64_t t0, int64_t t1) {
     for (int64_t r0 = 0; r0 < rows; r0 += per) {
       const int64_t r1 = std::min(rows, r0 + per);
       for (int64_t t = t0; t < t1; ++t) {
@@ -187,7 +193,11 @@ void wgt(ffi::ThreadPool& pool, const float* xp, const float* g, float* dk, cons
           wgt_tail<NV>(int(Q - q), x, g + ob, out, d, r0, r1, r0 == 0, seq);
       }
     }
-  });
+  };
+  if (serial)
+    body(0, tasks);
+  else
+    jaxell::parallel_for(pool, tasks, grain, body);
 }
 
 ffi::Error Check(const Dims& d, const char* what) {
@@ -199,7 +209,8 @@ ffi::Error Check(const Dims& d, const char* what) {
 }
 
 ffi::Error ConvFwdImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> xp, ffi::Buffer<ffi::F32> k,
-                       ffi::Buffer<ffi::F32> bias, ffi::ResultBuffer<ffi::F32> y) {
+                       ffi::Buffer<ffi::F32> bias, ffi::ResultBuffer<ffi::F32> y,
+                       bool serial) {
   auto xs = xp.dimensions(), ks = k.dimensions(), bs = bias.dimensions();
   if (xs.size() != 4 || ks.size() != 4 || ks[0] != 3 || ks[1] != 3 || ks[2] != xs[3] ||
       bs.size() != 1 || bs[0] != ks[3])
@@ -208,14 +219,16 @@ ffi::Error ConvFwdImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> xp, ffi::Buff
   const Dims d{xs[0], xs[1] - 2, xs[2] - 2, xs[3], ks[3]};
   if (auto e = Check(d, "conv3x3_fwd"); e.failure()) return e;
   if (d.O % (2 * VL) == 0)
-    fwd<2, kFwdPW2>(pool, xp.typed_data(), k.typed_data(), bias.typed_data(), y->typed_data(), d);
+    fwd<2, kFwdPW2>(pool, serial, xp.typed_data(), k.typed_data(), bias.typed_data(),
+                    y->typed_data(), d);
   else
-    fwd<1, kFwdPW1>(pool, xp.typed_data(), k.typed_data(), bias.typed_data(), y->typed_data(), d);
+    fwd<1, kFwdPW1>(pool, serial, xp.typed_data(), k.typed_data(), bias.typed_data(),
+                    y->typed_data(), d);
   return ffi::Error::Success();
 }
 
 ffi::Error ConvWgtImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> xp, ffi::Buffer<ffi::F32> g,
-                       ffi::ResultBuffer<ffi::F32> dk) {
+                       ffi::ResultBuffer<ffi::F32> dk, bool serial) {
   auto xs = xp.dimensions(), gs = g.dimensions();
   if (xs.size() != 4 || gs.size() != 4 || gs[0] != xs[0] || gs[1] != xs[1] - 2 ||
       gs[2] != xs[2] - 2)
@@ -223,9 +236,9 @@ ffi::Error ConvWgtImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> xp, ffi::Buff
   const Dims d{xs[0], xs[1] - 2, xs[2] - 2, xs[3], gs[3]};
   if (auto e = Check(d, "conv3x3_wgrad"); e.failure()) return e;
   if (d.O % (2 * VL) == 0)
-    wgt<2, kWgtQB2>(pool, xp.typed_data(), g.typed_data(), dk->typed_data(), d);
+    wgt<2, kWgtQB2>(pool, serial, xp.typed_data(), g.typed_data(), dk->typed_data(), d);
   else
-    wgt<1, kWgtQB1>(pool, xp.typed_data(), g.typed_data(), dk->typed_data(), d);
+    wgt<1, kWgtQB1>(pool, serial, xp.typed_data(), g.typed_data(), dk->typed_data(), d);
   return ffi::Error::Success();
 }
 
@@ -237,14 +250,16 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxellConv3x3FwdF32, ConvFwdImpl,
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>());
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Attr<bool>("serial"));
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxellConv3x3WgradF32, ConvWgtImpl,
                               ffi::Ffi::Bind()
                                   .Ctx<ffi::ThreadPool>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>());
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Attr<bool>("serial"));
 
 // The vector width the output channels must be a multiple of (C ABI, for ctypes).
 extern "C" int64_t jaxell_conv3x3_lanes() { return VL; }
