@@ -47,6 +47,7 @@ from jaxell.geometry import Ellipse
 from jaxell.nn import model as nn_model
 from jaxell.nn.losses import sampling_loss
 from jaxell.nn.model import EllipseRegressor, ModelConfig, decode
+from jaxell.nn.train import jit_flat_state
 from jaxell.runtime import cpu_device_per_core, usable_cores
 
 DEFAULT_BATCH = {64: 16, 128: 8, 256: 2}
@@ -183,7 +184,8 @@ def jaxell_step(cfg: ModelConfig, seed: int = 0):
         upd, opt = tx.update(g, state[2], state[0])
         return (optax.apply_updates(state[0], upd), s2, opt), loss
 
-    return model, jax.jit(step, donate_argnums=0), (params, stats, tx.init(params))
+    # Jitted as jaxell.nn.train's step is: the state crosses the jit boundary as a flat list.
+    return model, jit_flat_state(step, donate_state=True), (params, stats, tx.init(params))
 
 
 def matrix_features() -> str:

@@ -350,3 +350,29 @@ def bop_frame(i: int, R, t, objects=(), root="/data/room/test/000001"):
 
     path = Path(root) / "rgb" / f"{i:06d}.png"
     return BopFrame(1, i, path, None, CAMERA_K, 640, 480, 1.0, tuple(objects), R, t)
+
+
+def run_on_cpu_devices(code: str, devices: int = 2, timeout: float = 300) -> dict:
+    """Run the Python source ``code`` in a new process of ``devices`` CPU devices
+    (``XLA_FLAGS=--xla_force_host_platform_device_count``; the device count is fixed at a
+    process's start) with this checkout importable, and return the JSON object its last line
+    of output prints. ``AssertionError`` with the end of its stderr if it fails."""
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    env = dict(
+        os.environ,
+        XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}",
+        PYTHONPATH=str(repo),
+        JAX_PLATFORMS="cpu",
+    )
+    r = subprocess.run(
+        [sys.executable, "-c", code], env=env, cwd=repo, capture_output=True, text=True,
+        timeout=timeout,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr[-3000:]
+    return json.loads(r.stdout.strip().splitlines()[-1])

@@ -324,7 +324,8 @@ def _programs(cfg: TrainConfig, steps_per_epoch: int, devices: tuple):
         model = nnx.merge(graph_eval, state["params"], state["stats"], copy=True)
         return model(images.astype(jnp.float32) / 255.0, obj)
 
-    step = _under_mesh(mesh, jax.jit(train_step, donate_argnums=0, out_shardings=replicated))
+    step = jit_flat_state(train_step, donate_state=True, out_shardings=replicated)
+    step = _under_mesh(mesh, step)
 
     def init_opt(params):
         with jax.numpy_dtype_promotion("standard"):
@@ -341,6 +342,37 @@ def _programs(cfg: TrainConfig, steps_per_epoch: int, devices: tuple):
         init_opt=init_opt,
         predict=_under_mesh(mesh, jax.jit(predict, out_shardings=replicated)),
     )
+
+
+def jit_flat_state(fn, *, donate_state: bool = False, out_shardings=None):
+    """``jax.jit(fn)`` for ``fn(state, *args) -> (state, *rest)`` whose state is a pytree of
+    NNX variables (``nnx.State``), passed through the jitted program as a flat list of arrays.
+
+    Calling a jitted function flattens and rebuilds its NNX arguments and results in Python
+    at every call: 5.5 ms for the ``cpu`` preset's training state (179 arrays) against 0.5 ms
+    for the same arrays as a list (one identity program each, lab script, 2026-12-21), host
+    time that competes with the devices' threads for the cores. Here the host flattens
+    (0.4 ms) and rebuilds (0.7 ms) the state itself, once, and the program sees arrays.
+    ``donate_state``: the input state's buffers are donated; ``out_shardings``: of every
+    result."""
+    jitted = {}
+
+    def flat(leaves, treedef, *args):
+        out = fn(jax.tree.unflatten(treedef, leaves), *args)
+        return (jax.tree.leaves(out[0]), *out[1:])
+
+    @functools.wraps(fn)
+    def run(state, *args):
+        leaves, treedef = jax.tree.flatten(state)
+        if treedef not in jitted:
+            jitted[treedef] = jax.jit(
+                flat, static_argnums=1, donate_argnums=(0,) if donate_state else (),
+                out_shardings=out_shardings,
+            )  # fmt: skip
+        out = jitted[treedef](leaves, treedef, *args)
+        return (jax.tree.unflatten(treedef, out[0]), *out[1:])
+
+    return run
 
 
 def _under_mesh(mesh, fn):

@@ -1,4 +1,5 @@
-"""Native XLA:CPU kernels of the P3P RANSAC, called through XLA's FFI (``jax.ffi``).
+"""Native XLA:CPU kernels of the P3P RANSAC (and the regressor's convolution), called through
+XLA's FFI (``jax.ffi``).
 
 Four of ``jaxell.pose``'s functions written again in C++ (``csrc/``), the same algorithms with
 the same validity rules, each called from inside the jitted RANSAC program as one custom call:
@@ -8,6 +9,13 @@ the same validity rules, each called from inside the jitted RANSAC program as on
 - ``pair_iou_native``: the exact IoU (``geometry.ellipse_iou``) of each candidate pair of the
   best poses (``ransac._similarity_iou``);
 - ``greedy_native``: the one-to-one matching (``ransac._greedy``).
+
+The same library holds the regressor's float32 3×3 convolution (``csrc/conv.cc``:
+``conv3x3_fwd_native``, ``conv3x3_wgrad_native``), which ``jaxell.nn.model`` differentiates
+and uses with ``ModelConfig(conv="native")`` (``"auto"`` on a CPU); ``tests/nn/
+test_native_conv.py`` checks it against XLA's convolution in float64. It lives here because
+this module builds the library; the build would move to a ``jaxell.native`` of its own if more
+kernels outside ``jaxell.pose`` join.
 
 Why: at the RANSAC's sizes (≤ 1024 minimal sets, 16 poses re-scored, ≤ 20 detections)
 XLA:CPU spends its time launching and synchronising small fused loops (262 for the P3P solver
@@ -52,6 +60,9 @@ __all__ = [
     "greedy_native",
     "prescore_native",
     "minimal_sets",
+    "conv3x3_fwd_native",
+    "conv3x3_wgrad_native",
+    "conv3x3_lanes",
     "build",
     "NativeBuildError",
 ]

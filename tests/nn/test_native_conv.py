@@ -4,12 +4,7 @@ reach every blocking path of the kernels (rows shorter than a pixel block, tails
 channels and of the batch); per device under a data mesh; and the whole regressor against
 ``conv="xla"``."""
 
-import json
-import os
-import subprocess
-import sys
 import textwrap
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -19,11 +14,11 @@ from flax import nnx
 
 from jaxell.nn.model import EllipseRegressor, ModelConfig, conv3x3
 from jaxell.pose import native
+from jaxell.testing import run_on_cpu_devices
 
 pytestmark = pytest.mark.skipif(
     not native.available(), reason=f"native kernels unavailable: {native.unavailable_reason()}"
 )
-REPO = Path(__file__).resolve().parents[2]
 
 
 def _reference(x, k, b):
@@ -135,18 +130,51 @@ def test_native_conv_runs_per_device_under_a_data_mesh():
     """Under ``jax.set_mesh`` (as ``Trainer`` runs its step) each device convolves its own shard
     of the batch: the same values and gradients as one device, no activation gathered (the
     kernel gradient is summed across the devices)."""
-    env = dict(
-        os.environ,
-        XLA_FLAGS="--xla_force_host_platform_device_count=2",
-        PYTHONPATH=str(REPO),
-        JAX_PLATFORMS="cpu",
-    )
-    r = subprocess.run(
-        [sys.executable, "-c", _SHARDED], env=env, cwd=REPO, capture_output=True, text=True,
-        timeout=300,
-    )  # fmt: skip
-    assert r.returncode == 0, r.stderr[-3000:]
-    out = json.loads(r.stdout.strip().splitlines()[-1])
+    out = run_on_cpu_devices(_SHARDED, devices=2)
     assert out["devices"] == 2
     assert max(out["err"]) < 1e-5, out
     assert not out["all_gather"] and out["all_reduce"], out
+
+
+_AVX2 = textwrap.dedent(
+    """
+    import json, os, tempfile
+    from pathlib import Path
+    import jaxell.pose.native as native
+
+    native._FLAGS = native._FLAGS + ["-mno-avx512f"]  # the build of a CPU without AVX-512
+    tmp = tempfile.TemporaryDirectory()  # removed when the process exits
+    native._build_dir = lambda: Path(tmp.name)
+    import numpy as np, jax, jax.numpy as jnp
+    from jaxell.nn.model import conv3x3
+
+    rng = np.random.default_rng(0)
+    err = []
+    for B, H, W, C, O in [(2, 9, 7, 3, 16), (5, 4, 4, 32, 48), (1, 3, 30, 8, 64), (3, 6, 5, 8, 24)]:
+        x = jnp.asarray(rng.normal(size=(B, H, W, C)), jnp.float32)
+        k = jnp.asarray(rng.normal(size=(3, 3, C, O)) / np.sqrt(9 * C), jnp.float32)
+        b = jnp.asarray(rng.normal(size=O), jnp.float32)
+        g = jnp.asarray(rng.normal(size=(B, H, W, O)), jnp.float32)
+        res = []
+        for impl in ("native", "xla"):
+            y, vjp = jax.vjp(lambda x, k, b: conv3x3(x, k, impl, b), x, k, b)
+            res.append((y, *vjp(g)))
+        err += [float(jnp.abs(u - v).max() / jnp.abs(v).max()) for u, v in zip(*res)]
+    print(json.dumps({"lanes": native.conv3x3_lanes(), "err": err}))
+    """
+)
+
+
+def test_the_avx2_build_of_the_kernels_matches_xla():
+    """On a CPU with AVX-512 the library is built for it; the AVX2 build (8 lanes, other
+    blocking: what a CPU without AVX-512 runs) is checked here too, in a process of its own."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            flags = f.read()
+    except OSError:
+        pytest.skip("no /proc/cpuinfo")
+    if "avx512f" not in flags:
+        pytest.skip("no AVX-512: the default build is the AVX2 one, tested above")
+    out = run_on_cpu_devices(_AVX2, devices=1)
+    assert out["lanes"] == 8
+    assert max(out["err"]) < 5e-6, out

@@ -1,8 +1,5 @@
 import dataclasses
 import json
-import os
-import subprocess
-import sys
 import textwrap
 import time
 from pathlib import Path
@@ -15,6 +12,7 @@ from jaxell.geometry import Ellipse, ellipse_iou
 from jaxell.nn.augment import AugmentConfig
 from jaxell.nn.predict import Network, load_network, predict_ellipses
 from jaxell.nn.train import Interrupted, train
+from jaxell.testing import run_on_cpu_devices
 from tests.nn._toy import OVERFIT, toy
 
 REPO = Path(__file__).resolve().parents[2]
@@ -217,22 +215,7 @@ _SHARDED = textwrap.dedent(
 
 
 def test_data_parallel_over_two_devices_follows_the_same_trajectory():
-    env = dict(
-        os.environ,
-        XLA_FLAGS="--xla_force_host_platform_device_count=2",
-        PYTHONPATH=str(REPO),
-        JAX_PLATFORMS="cpu",
-    )
-    r = subprocess.run(
-        [sys.executable, "-c", _SHARDED],
-        env=env,
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert r.returncode == 0, r.stderr[-3000:]
-    out = json.loads(r.stdout.strip().splitlines()[-1])
+    out = run_on_cpu_devices(_SHARDED, devices=2)
     assert out["param_devices"] == 2 and out["replicated"]
     assert out["batch_sharded"]
     assert len(out["one"]) == len(out["two"]) == 6
