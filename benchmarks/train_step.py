@@ -228,25 +228,33 @@ def _torch_step(net, opt, x, gt, bf16: bool, channels_last: bool):
     return step
 
 
-def _best(fns: dict, repeats: int, steps: int = 1, sync: dict | None = None) -> dict:
-    """Best wall time per step of each step function over ``repeats`` rounds of ``steps``
+def _rounds(fns: dict, repeats: int, steps: int = 1, sync: dict | None = None) -> dict:
+    """Wall time per step of each step function in each of ``repeats`` rounds of ``steps``
     consecutive steps, alternated within each round (a load change on the shared machine hits
-    them all), after one warm-up each. More than one step per round measures the sustained
-    rate a training run sees, where the best single step can be a lucky one. ``sync[k]()``,
-    if given, ends each of ``k``'s rounds inside the timing (waits for work still queued)."""
+    them all), after one warm-up each: ``{name: [seconds per step, one per round]}``. More than
+    one step per round measures the sustained rate a training run sees, where the best single
+    step can be a lucky one. ``sync[k]()``, if given, ends each of ``k``'s rounds inside the
+    timing (waits for work still queued)."""
     sync = sync or {}
     for k, f in fns.items():
         f()
         sync.get(k, lambda: None)()
-    best = dict.fromkeys(fns, float("inf"))
+    times = {k: [] for k in fns}
     for _ in range(repeats):
         for k, f in fns.items():
             t0 = time.perf_counter()
             for _ in range(steps):
                 f()
             sync.get(k, lambda: None)()
-            best[k] = min(best[k], (time.perf_counter() - t0) / steps)
-    return best
+            times[k].append((time.perf_counter() - t0) / steps)
+    return times
+
+
+def _paired(num: list, den: list) -> tuple:
+    """Median and 10–90 % range over the rounds of ``num[i] / den[i]`` (times of one round:
+    the comparison a load change during the run moves least)."""
+    r = np.sort(np.asarray(num) / np.asarray(den))
+    return float(np.median(r)), float(np.quantile(r, 0.1)), float(np.quantile(r, 0.9))
 
 
 def measure(
@@ -261,6 +269,7 @@ def measure(
     conv_norm: str = "none",
     devices: int = 1,
     steps: int = 1,
+    compare_conv: tuple = (),
 ) -> dict:
     """Step times of jaxell and torch at one size, for each precision in ``precisions``.
 
@@ -270,6 +279,8 @@ def measure(
     float32, or bfloat16 under ``torch.autocast``, each in both
     memory formats (NCHW and ``channels_last``), the faster one reported as torch's time (a
     user picks the faster). Every step function is timed in the same alternated rounds.
+    ``compare_conv``: jaxell's float32 step is also timed with each of these ``conv``
+    implementations, in the same rounds.
     """
     import torch
 
@@ -282,9 +293,12 @@ def measure(
     tx_ = torch.from_numpy(np.ascontiguousarray(x.transpose(0, 3, 1, 2)))
     tgt = tuple(torch.from_numpy(np.asarray(v, np.float32)) for v in (c, a, t))
     fns, syncs, compile_s = {}, {}, {}
-    for prec in precisions:
+    extra = [("float32", c) for c in compare_conv]
+    for prec, conv_ in [(p_, conv) for p_ in precisions] + extra:
         cfg = ModelConfig(depth=depth, width=width, input_size=px, norm="batch", dtype=prec,
-                          conv=conv, conv_norm=conv_norm)  # fmt: skip
+                          conv=conv_, conv_norm=conv_norm)  # fmt: skip
+        name = f"jaxell {prec}" if conv_ == conv and (prec, conv_) not in extra else None
+        name = name or f"jaxell {prec} conv={conv_}"
         model, step, state = jaxell_step(cfg, seed)
         box = {"state": jax.device_put(state, replicated)}
 
@@ -302,7 +316,7 @@ def measure(
             if box.get("pending") is not None:
                 jax.block_until_ready(box.pop("pending"))
 
-        for layout in ("nchw", "channels_last"):
+        for layout in ("nchw", "channels_last") if name == f"jaxell {prec}" else ():
             net = torch_regressor(cfg)
             copy_weights(model, net)  # before jaxell's first step, which donates its state
             net.train()
@@ -312,16 +326,22 @@ def measure(
         t0 = time.perf_counter()
         jstep()
         jsync()
-        compile_s[prec] = time.perf_counter() - t0
-        fns[f"jaxell {prec}"] = jstep
-        syncs[f"jaxell {prec}"] = jsync
-    best = _best(fns, repeats, steps, syncs)
+        compile_s[name] = time.perf_counter() - t0
+        fns[name] = jstep
+        syncs[name] = jsync
+    times = _rounds(fns, repeats, steps, syncs)
+    best = {k: min(v) for k, v in times.items()}
     row = {"load1": os.getloadavg()[0], "px": px, "batch": batch}
     for prec in precisions:
         short = {"float32": "f32", "bfloat16": "bf16"}[prec]
         layouts = {k.split()[-1]: v for k, v in best.items() if k.startswith(f"torch {prec} ")}
         layout = min(layouts, key=layouts.get)
         j, tr = best[f"jaxell {prec}"], layouts[layout]
+        med, lo, hi = _paired(times[f"torch {prec} {layout}"], times[f"jaxell {prec}"])
+        row.update({
+            f"ratio_{short}_median": med, f"ratio_{short}_p10": lo, f"ratio_{short}_p90": hi,
+            f"ratio_{short}_rounds": f"{med:.2f} [{lo:.2f}, {hi:.2f}]",
+        })  # fmt: skip
         row.update({
             f"jaxell_{short}_img_s": batch / j,
             f"torch_{short}_img_s": batch / tr,
@@ -329,8 +349,19 @@ def measure(
             f"torch_{short}_nchw_img_s": batch / layouts["nchw"],
             f"torch_{short}_channels_last_img_s": batch / layouts["channels_last"],
             f"ratio_{short}": tr / j,
-            f"jaxell_{short}_compile_s": compile_s[prec],
+            f"jaxell_{short}_compile_s": compile_s[f"jaxell {prec}"],
         })  # fmt: skip
+    row["conv_compare"] = {}
+    for _, c in extra:
+        k = f"jaxell float32 conv={c}"
+        med, lo, hi = _paired(times[k], times["jaxell float32"])
+        row["conv_compare"][c] = {
+            "img_s": batch / best[k], "compile_s": compile_s[k],
+            "speed_vs_headline_median": med, "speed_vs_headline_p10": lo,
+            "speed_vs_headline_p90": hi, "wins_of_headline": int(sum(
+                a > b for a, b in zip(times[k], times["jaxell float32"], strict=True))),
+            "rounds": len(times[k]),
+        }  # fmt: skip
     if "jaxell_bf16_img_s" in row and "torch_f32_img_s" in row:
         # The mixed comparison the previous headline made, kept as a labelled extra.
         row["ratio_mixed"] = row["jaxell_bf16_img_s"] / row["torch_f32_img_s"]
@@ -356,6 +387,9 @@ def main(argv=None) -> dict:
     p.add_argument("--precisions", nargs="+", choices=("float32", "bfloat16"),
                    default=["float32", "bfloat16"])  # fmt: skip
     p.add_argument("--conv", choices=nn_model.CONV_IMPLS, default="auto")
+    p.add_argument("--compare-conv", nargs="+", choices=nn_model.CONV_IMPLS, default=[],
+                   help="also time jaxell's float32 step with these conv implementations, in "
+                        "the same rounds (paired per round)")  # fmt: skip
     p.add_argument("--chunk-bytes", type=int,
                    help="bytes of one im2col chunk (jaxell.nn.model._CHUNK_BYTES)")  # fmt: skip
     p.add_argument("--conv-norm", choices=("none", "batch"), default="none",
@@ -390,7 +424,15 @@ def main(argv=None) -> dict:
         devices = min(devices, len(jax.devices()))
     common = (args.depth, args.width, args.repeats, args.seed, args.precisions, args.conv)
     rows = [
-        measure(px, b, *common, conv_norm=args.conv_norm, devices=devices, steps=args.steps)
+        measure(
+            px,
+            b,
+            *common,
+            conv_norm=args.conv_norm,
+            devices=devices,
+            steps=args.steps,
+            compare_conv=tuple(args.compare_conv),
+        )  # fmt: skip
         for px, b in zip(args.sizes, batches, strict=True)
     ]
     print(
@@ -410,6 +452,7 @@ def main(argv=None) -> dict:
                 (f"torch_{short}_img_s", f"torch {short} img/s", ".2f"),
                 (f"torch_{short}_layout", f"torch {short} layout", "s"),
                 (f"ratio_{short}", f"jaxell / torch, {short}", ".2f"),
+                (f"ratio_{short}_rounds", f"{short}: median of rounds [10–90 %]", "s"),
             ]
     print("like for like (the headline; goal ≥ 1.0):")
     print(table(rows, cols + [("load1", "load avg (1 min)", ".1f")]))
@@ -417,12 +460,29 @@ def main(argv=None) -> dict:
         print("extra, mixed precisions (jaxell bfloat16 against torch float32, as the reference "
               "trains; not a like-for-like comparison):")  # fmt: skip
         print(table(rows, cols[:2] + [("ratio_mixed", "jaxell bf16 / torch f32", ".2f")]))
+    if args.compare_conv and "float32" in args.precisions:
+        print(f"jaxell float32 with other conv implementations, the same rounds (speed: the "
+              f"other's time per step / conv={args.conv}'s, per round):")  # fmt: skip
+        crow = [
+            {"px": r["px"], "batch": r["batch"], "conv": c, "img_s": v["img_s"],
+             "speed": f"{v['speed_vs_headline_median']:.2f} [{v['speed_vs_headline_p10']:.2f}"
+                      f", {v['speed_vs_headline_p90']:.2f}]",
+             "wins": f"{v['wins_of_headline']}/{v['rounds']}"}
+            for r in rows for c, v in r["conv_compare"].items()
+        ]  # fmt: skip
+        print(table(crow, [
+            ("px", "px", "d"), ("batch", "batch", "d"), ("conv", "conv", "s"),
+            ("img_s", "jaxell f32 img/s", ".2f"),
+            ("speed", f"conv={args.conv} speed-up, median of rounds [10–90 %]", "s"),
+            ("wins", f"rounds conv={args.conv} faster", "s"),
+        ]))  # fmt: skip
     comp = [(f"jaxell_{s}_compile_s", f"jaxell {s} compile s", ".1f") for p_, s in
             (("float32", "f32"), ("bfloat16", "bf16")) if p_ in args.precisions]  # fmt: skip
     print(table(rows, cols[:1] + comp))
     out = {
         "depth": args.depth, "width": args.width, "precisions": args.precisions,
-        "conv": args.conv, "conv_norm": args.conv_norm, "devices": devices, "steps": args.steps,
+        "conv": args.conv, "compare_conv": args.compare_conv, "conv_norm": args.conv_norm,
+        "devices": devices, "steps": args.steps,
         "chunk_bytes": nn_model._CHUNK_BYTES, "threads": args.threads,
         "matrix_features": matrix_features(), "machine": machine(), "sizes": rows,
     }  # fmt: skip
