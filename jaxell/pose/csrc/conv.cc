@@ -174,9 +174,15 @@ void wgt(ffi::ThreadPool& pool, bool serial, const float* xp, const float* g, fl
   const int64_t Q = 3 * d.C, nq = (Q + QB - 1) / QB, nob = d.O / (NV * VL);
   const int64_t tasks = 3 * nob * nq, rows = d.B * d.H, rs = d.rs();
   // Rows per chunk: its input rows and gradient rows fit in ~256 KiB (a core's L2 holds them
-  // while every block of this thread's tasks passes over them).
+  // while every block of this thread's tasks passes over them), unless the whole input and
+  // gradient take at most 4 MiB (the wide layers at 4–16 px): then one chunk, each block kept
+  // in registers over every row (a short chunk's blocks were loaded and stored every few
+  // pixels: 33–39 against 64–69 GFLOP/s for 512 → 512 channels at 4 and 8 px, batch 8).
   const int64_t row_bytes = (3 * rs + d.W * d.O) * int64_t(sizeof(float));
-  const int64_t per = std::max<int64_t>(1, std::min<int64_t>(rows, (256 << 10) / row_bytes));
+  const int64_t all_bytes = (d.B * d.is() + rows * d.W * d.O) * int64_t(sizeof(float));
+  const int64_t per = all_bytes <= (4 << 20)
+                          ? rows
+                          : std::max<int64_t>(1, std::min<int64_t>(rows, (256 << 10) / row_bytes));
   const int64_t threads = serial ? 1 : std::max<int64_t>(1, pool.num_threads());
   const int64_t grain = std::max<int64_t>(1, (tasks + threads - 1) / threads);
   const auto seq = std::make_integer_sequence<int, QB - 1>{};
