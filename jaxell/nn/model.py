@@ -77,7 +77,7 @@ class ModelConfig:
       cuDNN on a GPU), ``"im2col"`` (nine shifted copies side by side and a matrix product,
       built one cache-sized chunk of rows at a time, with a hand-written backward pass, see
       ``_conv_chunks``), ``"native"`` (float32 on a CPU: jaxell's C++ kernels through XLA's
-      FFI, ``jaxell/pose/csrc/conv.cc``; output channels a multiple of the vector width; per
+      FFI, ``jaxell/csrc/conv.cc``; output channels a multiple of the vector width; per
       device under a data mesh) or ``"auto"``: ``native`` for float32 on a CPU where it applies
       and the layer has at most 128 output channels (the ``cpu`` preset's step: 1.08–1.17× the
       step with ``xla``, two runs, docs/benchmarks.md), ``im2col`` for bfloat16 on a CPU (but
@@ -295,7 +295,7 @@ _NATIVE_AUTO_MAX_CHANNELS = 128
 def _native_conv_ok(x, kernel) -> bool:
     """Whether ``conv3x3(..., "native")`` can run: float32 on a CPU, the kernels built, output
     channels a multiple of the kernels' vector width."""
-    from jaxell.pose import native
+    from jaxell import native
 
     return (
         x.dtype == jnp.float32
@@ -350,7 +350,7 @@ def _conv_native(x, kernel, bias):
 
 
 def _conv_native_fwd(x, kernel, bias):
-    from jaxell.pose import native
+    from jaxell import native
 
     xp = _pad1(x)
     conv = lambda a, k, serial: native.conv3x3_fwd_native(a, k, bias, serial=serial)
@@ -358,7 +358,7 @@ def _conv_native_fwd(x, kernel, bias):
 
 
 def _conv_native_bwd(res, g):
-    from jaxell.pose import native
+    from jaxell import native
 
     xp, kernel = res
     B = xp.shape[0]
@@ -396,7 +396,7 @@ def conv3x3(x, kernel, impl: str = "auto", bias=None):
             impl = "im2col" if cpu_bf16 and x.shape[-1] >= 16 else "xla"
     if impl == "native":
         if not _native_conv_ok(x, kernel):
-            from jaxell.pose import native
+            from jaxell import native
 
             raise ValueError(
                 f"conv='native' needs float32 on a CPU with the native kernels built and "

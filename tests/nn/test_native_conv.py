@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 from flax import nnx
 
+from jaxell import native
 from jaxell.nn.model import EllipseRegressor, ModelConfig, conv3x3
-from jaxell.pose import native
 from jaxell.testing import run_on_cpu_devices
 
 pytestmark = pytest.mark.skipif(
@@ -140,7 +140,7 @@ _AVX2 = textwrap.dedent(
     """
     import json, os, tempfile
     from pathlib import Path
-    import jaxell.pose.native as native
+    import jaxell.native as native
 
     native._FLAGS = native._FLAGS + ["-mno-avx512f"]  # the build of a CPU without AVX-512
     tmp = tempfile.TemporaryDirectory()  # removed when the process exits

@@ -13,6 +13,7 @@ import pytest
 import shapely
 from scipy.spatial.transform import Rotation
 
+from jaxell import native as library
 from jaxell.geometry import Ellipse, ellipse_iou
 from jaxell.metrics import position_error, rotation_error_deg
 from jaxell.pose import native, ransac
@@ -240,7 +241,7 @@ def test_config_and_build_errors(tmp_path, monkeypatch):
         LocalizeConfig(kernels="gpu")
     assert LocalizeConfig(kernels="native").use_native()
     assert not LocalizeConfig(kernels="xla").use_native()
-    monkeypatch.setattr(native, "_compiler", lambda: None)
+    monkeypatch.setattr(library, "_compiler", lambda: None)  # the build is jaxell.native's
     with pytest.raises(native.NativeBuildError, match="no C.. compiler found"):
         native.build(tmp_path / "a")
     monkeypatch.undo()
@@ -264,7 +265,7 @@ def test_config_and_build_errors(tmp_path, monkeypatch):
 def test_bad_source_gives_the_compiler_message(tmp_path, monkeypatch):
     bad = tmp_path / "bad.cc"
     bad.write_text("this is not C++\n")
-    monkeypatch.setattr(native, "_SOURCES", (bad,))
+    monkeypatch.setattr(library, "_SOURCES", (bad,))
     with pytest.raises(native.NativeBuildError, match="failed"):
         native.build(tmp_path / "out")
 

@@ -1,5 +1,5 @@
 // parallel_for over XLA:CPU's intra-op thread pool (the FFI's ThreadPool context), for the
-// native kernels of jaxell/pose/csrc.
+// native kernels of jaxell/csrc.
 //
 // The range [0, n) is cut into chunks of `grain`; the calling thread and up to
 // num_threads − 1 pool tasks claim chunks from a shared atomic counter, and the caller returns
