@@ -20,15 +20,9 @@ of poses). ``python -m benchmarks.ransac`` times both paths in one run; the answ
 rounding (``tests/pose/test_native.py``). The JAX functions stay the reference, the path on
 GPUs and what gradients go through.
 
-The library is compiled on first use with the system's C++ compiler (``$CXX``, else ``c++``;
-a few seconds, once) against the FFI headers jaxlib ships (``jax.ffi.include_dir()``), for
-this CPU (``-march=native``), keyed by the sources, jaxlib's version, the compiler and the
-CPU's flags, and written atomically: next to the persistent compilation cache when
-``jaxell.cache`` turned it on (``~/.cache/jaxell/jax-native`` for the CLIs and experiments), else
-in a private folder of the temporary directory (``/tmp/jaxell-native-<uid>``). Where there is
-no compiler, the build fails or the backend is not the CPU, ``available()`` is False and
-``localize`` uses the JAX functions (``LocalizeConfig(kernels="auto")``); ``JAXELL_NATIVE=off``
-forces that.
+How the library is compiled, cached and refused is ``jaxell.native``'s docstring. Where it is
+not available (no compiler, a failed build, not the CPU), ``localize`` uses the JAX functions
+(``LocalizeConfig(kernels="auto")``); ``JAXELL_NATIVE=off`` forces that.
 """
 
 from __future__ import annotations
