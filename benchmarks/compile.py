@@ -7,8 +7,8 @@ and report the wall time of that first call (tracing, compiling or loading every
 runs, and running them; not the imports):
 
 - **cold**: with an empty persistent compilation cache (``jaxell.cache``) in a new folder, and
-  no build of the native kernels (``jaxell.pose.native``, built next to the cache: the cold
-  first ``localize`` includes compiling their C++);
+  no build of the native kernels (``jaxell.native``, built next to the cache: the cold first
+  ``localize``, ``predict_ellipses`` or training step includes compiling their C++);
 - **warm**: a second new process on the folder the cold one filled, as a second run of a
   command is (``jaxell.cache.enable_compilation_cache`` is on by default for the CLIs).
 
