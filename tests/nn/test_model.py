@@ -174,7 +174,13 @@ def _numpy_vgg_features(sd, channels, x_nchw):
             for dy in range(3)
             for dx in range(3)
         )
-        x_nchw = np.maximum(y + b[None, :, None, None], 0.0)
+        y = y + b[None, :, None, None]
+        if f"features.{i + 1}.running_mean" in sd:  # vgg*_bn: Conv2d, BatchNorm2d (eval), ReLU
+            bn = lambda name, i=i: sd[f"features.{i + 1}.{name}"][None, :, None, None]
+            y = (y - bn("running_mean")) / np.sqrt(bn("running_var") + 1e-5)
+            y = y * bn("weight") + bn("bias")
+            i += 1
+        x_nchw = np.maximum(y, 0.0)
         i += 2  # Conv2d, ReLU
     return x_nchw
 
@@ -203,6 +209,37 @@ def test_init_weights_from_an_npz_state_dict(tmp_path, rng):
     np.savez(tmp_path / "bad.npz", **bad)
     with pytest.raises(ValueError, match=r"features\.0\.weight has shape"):
         load_torchvision_vgg(EllipseRegressor(cfg, seed=0), tmp_path / "bad.npz")
+
+
+def test_init_weights_from_an_npz_vgg_bn_state_dict(tmp_path, rng):
+    """A ``vgg*_bn`` state dict (torchvision's layout: conv, BatchNorm2d, ReLU, so 1-D
+    ``features.{i}.weight`` between the convolutions, and ``num_batches_tracked``) in the
+    ``.npz`` branch: convolutions and batch-norms loaded, features as the NumPy oracle's in eval
+    mode; refused by a model without batch-norms. No torch needed."""
+    cfg = ModelConfig(**{**TINY, "conv_norm": "batch"})
+    sd, i, cin = {}, 0, 3
+    for c in cfg.channels:
+        if c == "M":
+            i += 1
+            continue
+        sd[f"features.{i}.weight"] = rng.normal(0, np.sqrt(2 / (9 * cin)), (c, cin, 3, 3))
+        sd[f"features.{i}.bias"] = rng.normal(0, 0.1, c)
+        sd[f"features.{i + 1}.weight"] = rng.uniform(0.5, 1.5, c)
+        sd[f"features.{i + 1}.bias"] = rng.normal(0, 0.1, c)
+        sd[f"features.{i + 1}.running_mean"] = rng.normal(0, 0.1, c)
+        sd[f"features.{i + 1}.running_var"] = rng.uniform(0.5, 2.0, c)
+        sd[f"features.{i + 1}.num_batches_tracked"] = np.array(100)
+        cin, i = c, i + 3
+    np.savez(tmp_path / "vgg_bn.npz", **{k: v.astype(np.float32) for k, v in sd.items()})
+    model = EllipseRegressor(cfg, seed=5)
+    model.eval()
+    assert load_torchvision_vgg(model, tmp_path / "vgg_bn.npz") == 8
+    x = rng.uniform(0, 1, (2, 32, 32, 3))
+    ref = _numpy_vgg_features(sd, cfg.channels, x.transpose(0, 3, 1, 2))
+    got = np.asarray(features(model, jnp.asarray(x, jnp.float32)))
+    np.testing.assert_allclose(got, ref.transpose(0, 2, 3, 1), rtol=1e-4, atol=1e-4)
+    with pytest.raises(ValueError, match=r"batch-norm .*features\.1"):
+        load_torchvision_vgg(EllipseRegressor(ModelConfig(**TINY)), tmp_path / "vgg_bn.npz")
 
 
 @pytest.mark.parametrize("h", [1, 2, 3, 5, 8])
