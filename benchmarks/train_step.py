@@ -293,12 +293,11 @@ def measure(
     tx_ = torch.from_numpy(np.ascontiguousarray(x.transpose(0, 3, 1, 2)))
     tgt = tuple(torch.from_numpy(np.asarray(v, np.float32)) for v in (c, a, t))
     fns, syncs, compile_s = {}, {}, {}
-    extra = [("float32", c) for c in compare_conv]
-    for prec, conv_ in [(p_, conv) for p_ in precisions] + extra:
+    jobs = [(p_, conv, f"jaxell {p_}") for p_ in precisions]
+    jobs += [("float32", c, f"jaxell float32 conv={c}") for c in compare_conv]
+    for prec, conv_, name in jobs:
         cfg = ModelConfig(depth=depth, width=width, input_size=px, norm="batch", dtype=prec,
                           conv=conv_, conv_norm=conv_norm)  # fmt: skip
-        name = f"jaxell {prec}" if conv_ == conv and (prec, conv_) not in extra else None
-        name = name or f"jaxell {prec} conv={conv_}"
         model, step, state = jaxell_step(cfg, seed)
         box = {"state": jax.device_put(state, replicated)}
 
@@ -316,7 +315,7 @@ def measure(
             if box.get("pending") is not None:
                 jax.block_until_ready(box.pop("pending"))
 
-        for layout in ("nchw", "channels_last") if name == f"jaxell {prec}" else ():
+        for layout in ("nchw", "channels_last") if name == f"jaxell {prec}" else ():  # once
             net = torch_regressor(cfg)
             copy_weights(model, net)  # before jaxell's first step, which donates its state
             net.train()
@@ -352,7 +351,7 @@ def measure(
             f"jaxell_{short}_compile_s": compile_s[f"jaxell {prec}"],
         })  # fmt: skip
     row["conv_compare"] = {}
-    for _, c in extra:
+    for c in compare_conv:
         k = f"jaxell float32 conv={c}"
         med, lo, hi = _paired(times[k], times["jaxell float32"])
         row["conv_compare"][c] = {
@@ -403,6 +402,10 @@ def main(argv=None) -> dict:
                    help="consecutive steps per timed round (the best round is kept)")  # fmt: skip
     p.set_defaults(repeats=3)
     args = p.parse_args(argv)
+    if args.compare_conv and "float32" not in args.precisions:
+        p.error("--compare-conv compares float32 steps: add float32 to --precisions")
+    if args.conv in args.compare_conv:
+        p.error(f"--compare-conv {args.conv} is --conv itself")
     if args.steps < 1:
         p.error(f"--steps must be ≥ 1, got {args.steps}")
     if args.chunk_bytes is not None:

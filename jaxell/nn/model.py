@@ -79,8 +79,9 @@ class ModelConfig:
       ``_conv_chunks``), ``"native"`` (float32 on a CPU: jaxell's C++ kernels through XLA's
       FFI, ``jaxell/csrc/conv.cc``; output channels a multiple of the vector width; per
       device under a data mesh) or ``"auto"``: ``native`` for float32 on a CPU where it applies
-      and the layer has at most 128 output channels (the ``cpu`` preset's step: 1.08–1.17× the
-      step with ``xla``, two runs, docs/benchmarks.md), ``im2col`` for bfloat16 on a CPU (but
+      and the layer has at most 128 output channels (the ``cpu`` preset's step: 1.08×
+      [1.01, 1.20] and 1.06× [0.93, 1.18] the step with ``xla``, median and 10–90 % of 30
+      paired rounds, two runs, docs/benchmarks.md), ``im2col`` for bfloat16 on a CPU (but
       ``xla`` for an input of fewer than 16 channels), else ``xla``.
       Measured with ``benchmarks/train_step.py`` (VGG-19, batch 8 at 128 px, two cores): in
       bfloat16, im2col runs its products on AMX and is the fast CPU path (6–7 img/s, where
@@ -378,6 +379,11 @@ def _conv_native_bwd(res, g):
 _conv_native.defvjp(_conv_native_fwd, _conv_native_bwd)
 
 
+def _conv_native_biased(x, kernel, bias):
+    b = jnp.zeros(kernel.shape[3], jnp.float32) if bias is None else bias
+    return _conv_native(x, kernel.astype(jnp.float32), b.astype(jnp.float32))
+
+
 def conv3x3(x, kernel, impl: str = "auto", bias=None):
     """3×3 convolution, stride 1, zero padding 1: ``x (B, H, W, C)``, ``kernel (3, 3, C, O)``,
     plus ``bias (O,)`` if given.
@@ -391,9 +397,8 @@ def conv3x3(x, kernel, impl: str = "auto", bias=None):
         # 3 → 64 channels: 15.0 vs 27.3 ms at 64 px, batch 16).
         cpu_bf16 = jax.default_backend() == "cpu" and x.dtype == jnp.bfloat16
         if kernel.shape[3] <= _NATIVE_AUTO_MAX_CHANNELS and _native_conv_ok(x, kernel):
-            impl = "native"
-        else:
-            impl = "im2col" if cpu_bf16 and x.shape[-1] >= 16 else "xla"
+            return _conv_native_biased(x, kernel, bias)
+        impl = "im2col" if cpu_bf16 and x.shape[-1] >= 16 else "xla"
     if impl == "native":
         if not _native_conv_ok(x, kernel):
             from jaxell import native
@@ -404,8 +409,7 @@ def conv3x3(x, kernel, impl: str = "auto", bias=None):
                 f"{jax.default_backend()}, {kernel.shape[3]} channels "
                 f"({native.unavailable_reason() or 'kernels available'})"
             )
-        b = jnp.zeros(kernel.shape[3], jnp.float32) if bias is None else bias
-        return _conv_native(x, kernel.astype(jnp.float32), b.astype(jnp.float32))
+        return _conv_native_biased(x, kernel, bias)
     if impl == "xla":
         y = jax.lax.conv_general_dilated(
             x, kernel.astype(x.dtype), (1, 1), ((1, 1), (1, 1)),

@@ -349,10 +349,13 @@ def jit_flat_state(fn, *, donate_state: bool = False, out_shardings=None):
     NNX variables (``nnx.State``), passed through the jitted program as a flat list of arrays.
 
     Calling a jitted function flattens and rebuilds its NNX arguments and results in Python
-    at every call: 5.5 ms for the ``cpu`` preset's training state (179 arrays) against 0.5 ms
-    for the same arrays as a list (one identity program each, lab script, 2026-12-21), host
-    time that competes with the devices' threads for the cores. Here the host flattens
-    (0.4 ms) and rebuilds (0.7 ms) the state itself, once, and the program sees arrays.
+    at every call: 2.6–5.5 ms for the ``cpu`` preset's training state (179 arrays) against
+    0.4–0.5 ms for the same arrays as a list (one identity program each, lab script, two runs,
+    2026-12-21), host time that competes with the devices' threads for the cores. Here the host
+    flattens (0.4 ms) and rebuilds (0.7 ms) the state itself, once, and the program sees arrays.
+    In the whole pipelined step the difference was inside the noise (jaxell / torch 0.820
+    against 0.825 median of 20 alternated rounds, lab A/B): it frees host time, measured
+    alone, not a measured step speed-up.
     ``donate_state``: the input state's buffers are donated; ``out_shardings``: of every
     result."""
     jitted = {}

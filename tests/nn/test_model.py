@@ -185,18 +185,32 @@ def _numpy_vgg_features(sd, channels, x_nchw):
     return x_nchw
 
 
-def test_init_weights_from_an_npz_state_dict(tmp_path, rng):
-    """The ``.npz`` branch of ``load_torchvision_vgg`` (no torch needed): torchvision's key
-    names and OIHW layout, checked against the NumPy oracle above."""
-    cfg = ModelConfig(**TINY)
+def _vgg_state_dict(rng, channels, batch_norm: bool = False) -> dict:
+    """A torchvision VGG ``features`` state dict of random weights (``vgg*_bn``'s layout, with
+    batch-norm statistics away from 0 and 1, when ``batch_norm``): conv (, BN), ReLU, pools."""
     sd, i, cin = {}, 0, 3
-    for c in cfg.channels:
+    for c in channels:
         if c == "M":
             i += 1
             continue
         sd[f"features.{i}.weight"] = rng.normal(0, np.sqrt(2 / (9 * cin)), (c, cin, 3, 3))
         sd[f"features.{i}.bias"] = rng.normal(0, 0.1, c)
+        if batch_norm:
+            sd[f"features.{i + 1}.weight"] = rng.uniform(0.5, 1.5, c)
+            sd[f"features.{i + 1}.bias"] = rng.normal(0, 0.1, c)
+            sd[f"features.{i + 1}.running_mean"] = rng.normal(0, 0.1, c)
+            sd[f"features.{i + 1}.running_var"] = rng.uniform(0.5, 2.0, c)
+            sd[f"features.{i + 1}.num_batches_tracked"] = np.array(100)
+            i += 1
         cin, i = c, i + 2
+    return sd
+
+
+def test_init_weights_from_an_npz_state_dict(tmp_path, rng):
+    """The ``.npz`` branch of ``load_torchvision_vgg`` (no torch needed): torchvision's key
+    names and OIHW layout, checked against the NumPy oracle above."""
+    cfg = ModelConfig(**TINY)
+    sd = _vgg_state_dict(rng, cfg.channels)
     sd["classifier.0.weight"] = np.zeros((3, 3))  # ignored, as torchvision's classifier
     np.savez(tmp_path / "vgg.npz", **{k: v.astype(np.float32) for k, v in sd.items()})
     model = EllipseRegressor(cfg, seed=5)
@@ -217,19 +231,7 @@ def test_init_weights_from_an_npz_vgg_bn_state_dict(tmp_path, rng):
     ``.npz`` branch: convolutions and batch-norms loaded, features as the NumPy oracle's in eval
     mode; refused by a model without batch-norms. No torch needed."""
     cfg = ModelConfig(**{**TINY, "conv_norm": "batch"})
-    sd, i, cin = {}, 0, 3
-    for c in cfg.channels:
-        if c == "M":
-            i += 1
-            continue
-        sd[f"features.{i}.weight"] = rng.normal(0, np.sqrt(2 / (9 * cin)), (c, cin, 3, 3))
-        sd[f"features.{i}.bias"] = rng.normal(0, 0.1, c)
-        sd[f"features.{i + 1}.weight"] = rng.uniform(0.5, 1.5, c)
-        sd[f"features.{i + 1}.bias"] = rng.normal(0, 0.1, c)
-        sd[f"features.{i + 1}.running_mean"] = rng.normal(0, 0.1, c)
-        sd[f"features.{i + 1}.running_var"] = rng.uniform(0.5, 2.0, c)
-        sd[f"features.{i + 1}.num_batches_tracked"] = np.array(100)
-        cin, i = c, i + 3
+    sd = _vgg_state_dict(rng, cfg.channels, batch_norm=True)
     np.savez(tmp_path / "vgg_bn.npz", **{k: v.astype(np.float32) for k, v in sd.items()})
     model = EllipseRegressor(cfg, seed=5)
     model.eval()
