@@ -13,7 +13,8 @@ runs, and running them; not the imports):
   command is (``jaxell.cache.enable_compilation_cache`` is on by default for the CLIs).
 
 Calls: ``localize`` (a 10-object room frame of ``jaxell.testing.localization_frames``, default
-``LocalizeConfig``), ``localize_batch`` (4 such frames), ``predict_ellipses`` (one ``cpu``-preset
+``LocalizeConfig``), ``localize_p2e`` (two of its detections, the scene's up axis known: the
+P2E path), ``localize_batch`` (4 such frames), ``predict_ellipses`` (one ``cpu``-preset
 network on 6 boxes of a 640×480 image) and ``train_step`` (``jaxell.nn.train.Trainer`` of the
 ``cpu`` preset, built and stepped once on a batch of 16). The dtype is the localisation's
 ``LocalizeConfig.dtype``; for the networks, which compute in float32 either way, ``float64``
@@ -30,7 +31,7 @@ import sys
 import tempfile
 import time
 
-CALLS = ("localize", "localize_batch", "predict_ellipses", "train_step")
+CALLS = ("localize", "localize_p2e", "localize_batch", "predict_ellipses", "train_step")
 
 #: Targets of issue 15 on this project's 2-core CPU.
 COLD_TARGET_S, WARM_TARGET_S = 30.0, 5.0
@@ -42,19 +43,30 @@ def _setup(name: str, dtype: str):
 
     from jaxell.testing import CAMERA_K, localization_frames
 
-    if name in ("localize", "localize_batch"):
+    if name in ("localize", "localize_p2e", "localize_batch"):
+        import jax
+
         from jaxell.data.scene import SceneModel
+        from jaxell.detections import Detections
         from jaxell.geometry import Ellipsoid
         from jaxell.pose.ransac import LocalizeConfig, localize, localize_batch
 
         arrays, frames = localization_frames(np.random.default_rng(10), 10, 4)
         c, a, r, cats = arrays
         labels = {int(k): str(int(k)) for k in np.unique(cats)}
-        scene = SceneModel(Ellipsoid(c, a, r), cats, np.arange(len(cats)), labels, None)
+        up = np.array([0.0, 0.0, 1.0])  # room_scene's
+        scene = SceneModel(Ellipsoid(c, a, r), cats, np.arange(len(cats)), labels, up)
         cfg = LocalizeConfig(dtype=dtype)
         dets = [f["detections"] for f in frames]
         if name == "localize":
             return lambda: localize(dets[0], scene, CAMERA_K, config=cfg)
+        if name == "localize_p2e":
+            d = dets[0]
+            two = np.flatnonzero(frames[0]["truth"] >= 0)[:2]
+            pick = lambda x: np.asarray(x)[two]
+            d2 = Detections(pick(d.boxes), pick(d.categories), pick(d.scores),
+                            jax.tree.map(pick, d.ellipses))  # fmt: skip
+            return lambda: localize(d2, scene, CAMERA_K, config=cfg)
         return lambda: localize_batch(dets, scene, CAMERA_K, config=cfg)
     from jaxell.nn.model import PRESETS, EllipseRegressor
 

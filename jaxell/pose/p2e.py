@@ -160,13 +160,19 @@ def _consistency(x, e1, e2, q1, q2, K, W, scale):
 def _gauss_newton(x, fun, n_iter, h):
     """Levenberg–Marquardt on ``x (..., 2)`` for ``fun(x) -> (r (..., 3), ok)``; central
     differences for the Jacobian (the P1E eigenvector is not differentiable where its other
-    two eigenvalues meet, which is exactly the noise-free case)."""
-    e0 = jnp.broadcast_to(jnp.asarray([1.0, 0.0], x.dtype), x.shape)
-    e1 = jnp.broadcast_to(jnp.asarray([0.0, 1.0], x.dtype), x.shape)
-    for _ in range(n_iter):
-        r, _ = fun(x)
-        j0 = (fun(x + h * e0)[0] - fun(x - h * e0)[0]) / (2 * h)
-        j1 = (fun(x + h * e1)[0] - fun(x - h * e1)[0]) / (2 * h)
+    two eigenvalues meet, which is exactly the noise-free case).
+
+    One loop iteration evaluates ``fun`` once, on the five points (x and x ± h along each
+    axis) stacked: the program holds one copy of P1E, not ``5 · n_iter`` unrolled ones (which
+    took 45–83 s to compile, float64, 2026-12-21)."""
+    offsets = jnp.asarray([[0, 0], [1, 0], [-1, 0], [0, 1], [0, -1]], x.dtype)
+
+    def iteration(_, x):
+        xs = x[None] + h * offsets.reshape((5,) + (1,) * (x.ndim - 1) + (2,))
+        r = jax.vmap(lambda xi: fun(xi)[0])(xs)
+        j0 = (r[1] - r[2]) / (2 * h)
+        j1 = (r[3] - r[4]) / (2 * h)
+        r = r[0]
         a = jnp.sum(j0 * j0, -1)
         b = jnp.sum(j0 * j1, -1)
         c = jnp.sum(j1 * j1, -1)
@@ -177,8 +183,9 @@ def _gauss_newton(x, fun, n_iter, h):
         det = jnp.where(det > 0, det, 1.0)
         step = jnp.stack([(c * g0 - b * g1) / det, (a * g1 - b * g0) / det], -1)
         step = jnp.clip(step, -0.2, 0.2)  # radians: keep a wild first step in the basin
-        x = x - step
-    return x
+        return x - step
+
+    return jax.lax.fori_loop(0, n_iter, iteration, x)
 
 
 def p2e(
