@@ -47,7 +47,7 @@ from jaxell.geometry import Ellipse
 from jaxell.nn import model as nn_model
 from jaxell.nn.losses import sampling_loss
 from jaxell.nn.model import EllipseRegressor, ModelConfig, decode
-from jaxell.nn.train import jit_flat_state
+from jaxell.nn.parallel import data_parallel, sum_across_devices
 from jaxell.runtime import cpu_device_per_core, usable_cores
 
 DEFAULT_BATCH = {64: 16, 128: 8, 256: 2}
@@ -166,26 +166,38 @@ def _batch(px: int, batch: int, seed: int):
     return x, c, a, t
 
 
-def jaxell_step(cfg: ModelConfig, seed: int = 0):
-    """``(model, step, state)``: a jitted jaxell training step and its initial state (on the
-    default device; ``measure`` replicates it over its devices)."""
+def jaxell_step(cfg: ModelConfig, seed: int = 0, mesh: Mesh | None = None):
+    """``(model, step, state)``: jaxell's training step, data-parallel over ``mesh`` (default:
+    the first device) as ``jaxell.nn.train.Trainer``'s is (``jaxell.nn.parallel``), and its
+    initial state (on the default device; ``measure`` replicates it over its devices)."""
     model = EllipseRegressor(cfg, seed=seed)
     model.train()
     graph, params, stats = nnx.split(model, nnx.Param, ...)
     tx = optax.adam(5e-5)
+    mesh = Mesh(np.array(jax.devices()[:1]), ("data",)) if mesh is None else mesh
+    batch = {}
 
     def step(state, x, gt):
+        # One device's shard: the loss summed over its images, totalled over the devices
+        # with the gradients (the mean over the whole batch, as torch's).
         def loss_fn(p, s):
             m = nnx.merge(graph, p, s, copy=True)
             out = m(x.astype(jnp.float32) / 255.0)
-            return sampling_loss(decode(out, cfg), gt).mean(), nnx.split(m, nnx.Param, ...)[2]
+            return sampling_loss(decode(out, cfg), gt).sum(), nnx.split(m, nnx.Param, ...)[2]
 
         (loss, s2), g = jax.value_and_grad(loss_fn, has_aux=True)(state[0], state[1])
+        g, loss = sum_across_devices((g, loss))
+        g = jax.tree.map(lambda v: v / batch["n"], g)
         upd, opt = tx.update(g, state[2], state[0])
-        return (optax.apply_updates(state[0], upd), s2, opt), loss
+        return (optax.apply_updates(state[0], upd), s2, opt), loss / batch["n"]
 
-    # Jitted as jaxell.nn.train's step is: the state crosses the jit boundary as a flat list.
-    return model, jit_flat_state(step, donate_state=True), (params, stats, tx.init(params))
+    run = data_parallel(step, mesh)
+
+    def counted(state, x, gt):
+        batch["n"] = x.shape[0]  # the whole batch's size, a constant of the traced step
+        return run(state, x, gt)
+
+    return model, counted, (params, stats, tx.init(params))
 
 
 def matrix_features() -> str:
@@ -298,7 +310,7 @@ def measure(
     for prec, conv_, name in jobs:
         cfg = ModelConfig(depth=depth, width=width, input_size=px, norm="batch", dtype=prec,
                           conv=conv_, conv_norm=conv_norm)  # fmt: skip
-        model, step, state = jaxell_step(cfg, seed)
+        model, step, state = jaxell_step(cfg, seed, mesh)
         box = {"state": jax.device_put(state, replicated)}
 
         def jstep(step=step, box=box):

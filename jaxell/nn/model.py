@@ -328,6 +328,11 @@ def _per_device(fn, batch: int, reduce: bool = False):
     when not ``reduce``), run per device under the data mesh, each device's call on its own
     thread (``serial``: the other cores run the other devices); ``reduce``: ``fn``'s result is
     summed over the devices (the kernel gradient), else it is batch-sharded."""
+    inside = jax.sharding.get_abstract_mesh()
+    if not inside.empty and "data" in inside.manual_axes:
+        # Already one device's shard (jaxell.nn.parallel.data_parallel): its own thread; a
+        # kernel gradient is this device's part, summed with the step's other gradients.
+        return functools.partial(fn, serial=True)
     mesh = _data_mesh(batch)
     if mesh is None:
         return functools.partial(fn, serial=False)
@@ -472,6 +477,28 @@ def _adaptive_avg_pool(x, out: int = 2):
     return jnp.stack(rows, axis=1)
 
 
+def batch_norm(norm: nnx.BatchNorm, x):
+    """``norm(x)`` (``nnx.BatchNorm`` over every axis but the last: flax's arithmetic, the
+    running statistics updated in training mode) with, in a ``jaxell.nn.parallel``
+    data-parallel step, the batch statistics of the whole batch: each device's sums of ``x``
+    and ``x²``, one ``cross_device_sum``. Evaluation mode: ``norm(x)`` itself."""
+    if norm.use_running_average or norm.use_running_average is None:
+        return norm(x)  # evaluation (None: flax's own error)
+    from jaxell.nn.parallel import cross_device_sum, data_devices
+
+    axes = tuple(range(x.ndim - 1))
+    x = x.astype(jnp.float32)
+    count = math.prod(x.shape[:-1]) * data_devices()
+    sums = cross_device_sum(jnp.stack([x.sum(axes), (x * x).sum(axes)])) / count
+    mean, var = sums[0], jnp.maximum(0.0, sums[1] - sums[0] * sums[0])  # flax's fast variance
+    m = norm.momentum
+    norm.mean[...] = jax.lax.stop_gradient(m * norm.mean[...] + (1 - m) * mean)
+    norm.var[...] = jax.lax.stop_gradient(m * norm.var[...] + (1 - m) * var)
+    row = lambda v: v.reshape((1,) * (x.ndim - 1) + (-1,))
+    mul = jax.lax.rsqrt(var + norm.epsilon) * norm.scale[...]
+    return (x - row(mean)) * row(mul) + row(norm.bias[...])
+
+
 class Dense(nnx.Module):
     """Linear + normalisation + ReLU."""
 
@@ -488,7 +515,9 @@ class Dense(nnx.Module):
 
     def __call__(self, x):
         x = self.linear(x)
-        if self.norm is not None:
+        if isinstance(self.norm, nnx.BatchNorm):
+            x = batch_norm(self.norm, x)
+        elif self.norm is not None:
             x = self.norm(x)
         return jax.nn.relu(x)
 
@@ -543,7 +572,7 @@ class EllipseRegressor(nnx.Module):
             else:
                 y = self.convs[i](x)
                 if len(self.conv_norms):
-                    y = self.conv_norms[i](y.astype(jnp.float32)).astype(x.dtype)
+                    y = batch_norm(self.conv_norms[i], y.astype(jnp.float32)).astype(x.dtype)
                 x = jax.nn.relu(y)
                 i += 1
         return x.astype(jnp.float32)

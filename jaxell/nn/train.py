@@ -11,8 +11,9 @@ call (one call per object: networks are per object instance, as in the paper). I
 - prepares batches on a background thread (``cv2`` releases the GIL) while the device computes,
   through all the run's batches (their labels transformed beforehand, an epoch per XLA call);
 - runs one jitted step (forward, loss, backward, Adam) with the batch sharded over the given
-  devices and the parameters replicated (``jax.sharding``; with batch-norm, the statistics
-  are those of the whole global batch, so the trajectory does not depend on the device count);
+  devices and the parameters replicated (``jaxell.nn.parallel.data_parallel``; with
+  batch-norm, the statistics are those of the whole global batch, so the trajectory does not
+  depend on the device count);
 - evaluates the validation mean IoU and the fraction of IoU > 0.8 every ``eval_every`` epochs
   (exact ``ellipse_iou``), keeps the best and the last checkpoint (orbax), and appends one JSON
   line of metrics per epoch to ``metrics.jsonl``;
@@ -57,6 +58,7 @@ from jaxell.nn.augment import (
 )
 from jaxell.nn.losses import LOSS_FORMS, ellipse_loss, log_area_loss, multibin_loss
 from jaxell.nn.model import PRESETS, EllipseRegressor, ModelConfig, decode, load_torchvision_vgg
+from jaxell.nn.parallel import data_parallel, sum_across_devices
 
 __all__ = [
     "TrainConfig",
@@ -238,11 +240,6 @@ class TrainResult:
     best_info: dict | None = None
 
 
-def _masked_mean(values, valid):
-    w = valid.astype(values.dtype)
-    return jnp.sum(values * w) / jnp.maximum(jnp.sum(w), 1.0)
-
-
 def _loss_values(out, labels: Ellipse, cfg: TrainConfig):
     if cfg.model.head == "sampling":
         pred = decode(out, cfg.model)
@@ -290,12 +287,15 @@ def _programs(cfg: TrainConfig, steps_per_epoch: int, devices: tuple):
         tx = optax.adam(schedule)
 
     def train_step(state, images, labels: Ellipse, valid, obj):
+        # One device's shard of the batch (jaxell.nn.parallel.data_parallel): sums over its
+        # samples, totalled over the devices once, with the gradients.
         x = images.astype(jnp.float32) / 255.0
+        w = valid.astype(jnp.float32)
 
         def loss_fn(params, stats):
             model = nnx.merge(graph_train, params, stats, copy=True)
             out = model(x, obj)
-            loss = _masked_mean(_loss_values(out, labels, cfg), valid)
+            loss = jnp.sum(_loss_values(out, labels, cfg) * w)
             return loss, (nnx.split(model, nnx.Param, ...)[2], out)
 
         (loss, (stats, out)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
@@ -306,13 +306,14 @@ def _programs(cfg: TrainConfig, steps_per_epoch: int, devices: tuple):
         # own network outputs (the ellipse parameters), the paper's training-stability plot.
         # The loss is per sample, so one gradient of the masked sum gives every row at once.
         out = jax.lax.stop_gradient(out)
-        g_out = jax.grad(lambda o: jnp.sum(_loss_values(o, labels, cfg) * valid.astype(o.dtype)))(
-            out
-        )
-        diag = {
-            "grad_norm": optax.tree.norm(grads),
-            "out_grad_norm": _masked_mean(jnp.sqrt(jnp.sum(g_out * g_out, axis=-1)), valid),
-        }
+        g_out = jax.grad(lambda o: jnp.sum(_loss_values(o, labels, cfg) * w))(out)
+        out_norm = jnp.sum(jnp.sqrt(jnp.sum(g_out * g_out, axis=-1)) * w)
+        # The masked mean over the whole batch: totals over the devices, in one sum.
+        grads, loss, out_norm, count = sum_across_devices((grads, loss, out_norm, jnp.sum(w)))
+        count = jnp.maximum(count, 1.0)
+        grads = jax.tree.map(lambda g: g / count, grads)
+        loss = loss / count
+        diag = {"grad_norm": optax.tree.norm(grads), "out_grad_norm": out_norm / count}
         # optax mixes Python floats with int32 counts, which strict promotion (jaxell's test
         # setting) rejects; jaxell's own arithmetic stays strict.
         with jax.numpy_dtype_promotion("standard"):
@@ -324,8 +325,7 @@ def _programs(cfg: TrainConfig, steps_per_epoch: int, devices: tuple):
         model = nnx.merge(graph_eval, state["params"], state["stats"], copy=True)
         return model(images.astype(jnp.float32) / 255.0, obj)
 
-    step = jit_flat_state(train_step, donate_state=True, out_shardings=replicated)
-    step = _under_mesh(mesh, step)
+    step = data_parallel(train_step, mesh)
 
     def init_opt(params):
         with jax.numpy_dtype_promotion("standard"):
@@ -342,40 +342,6 @@ def _programs(cfg: TrainConfig, steps_per_epoch: int, devices: tuple):
         init_opt=init_opt,
         predict=_under_mesh(mesh, jax.jit(predict, out_shardings=replicated)),
     )
-
-
-def jit_flat_state(fn, *, donate_state: bool = False, out_shardings=None):
-    """``jax.jit(fn)`` for ``fn(state, *args) -> (state, *rest)`` whose state is a pytree of
-    NNX variables (``nnx.State``), passed through the jitted program as a flat list of arrays.
-
-    Calling a jitted function flattens and rebuilds its NNX arguments and results in Python
-    at every call: 2.6–5.5 ms for the ``cpu`` preset's training state (179 arrays) against
-    0.4–0.5 ms for the same arrays as a list (one identity program each, lab script, two runs,
-    2026-12-21), host time that competes with the devices' threads for the cores. Here the host
-    flattens (0.4 ms) and rebuilds (0.7 ms) the state itself, once, and the program sees arrays.
-    In the whole pipelined step the difference was inside the noise (jaxell / torch 0.820
-    against 0.825 median of 20 alternated rounds, lab A/B): it frees host time, measured
-    alone, not a measured step speed-up.
-    ``donate_state``: the input state's buffers are donated; ``out_shardings``: of every
-    result."""
-    jitted = {}
-
-    def flat(leaves, treedef, *args):
-        out = fn(jax.tree.unflatten(treedef, leaves), *args)
-        return (jax.tree.leaves(out[0]), *out[1:])
-
-    @functools.wraps(fn)
-    def run(state, *args):
-        leaves, treedef = jax.tree.flatten(state)
-        if treedef not in jitted:
-            jitted[treedef] = jax.jit(
-                flat, static_argnums=1, donate_argnums=(0,) if donate_state else (),
-                out_shardings=out_shardings,
-            )  # fmt: skip
-        out = jitted[treedef](leaves, treedef, *args)
-        return (jax.tree.unflatten(treedef, out[0]), *out[1:])
-
-    return run
 
 
 def _under_mesh(mesh, fn):
