@@ -6,8 +6,8 @@ A step written for one device's shard (``data_parallel``'s ``local_step``) sums,
 averages, over its samples, and calls ``cross_device_sum`` where it needs a total over the
 whole batch: the batch-norm statistics (``jaxell.nn.model.batch_norm``, in the forward pass
 and, through its gradient, in the backward pass) and, once at the end, the gradients with the
-loss and the sample count (``sum_across_devices``, one call for all of them). Every device then
-applies the same update to its copy of the parameters. Outside ``data_parallel``
+loss and the sample count (``sum_across_devices``, one all-reduce for all of them). Every
+device then applies the same update to its copy of the parameters. Outside ``data_parallel``
 ``cross_device_sum`` is the identity: the same model code runs on one device unchanged.
 
 The sums are ``jax.lax.psum``: XLA's all-reduce, ~23 of them in the ``cpu`` preset's step
@@ -28,7 +28,6 @@ import threading
 
 import jax
 import jax.numpy as jnp
-from jax.flatten_util import ravel_pytree
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 __all__ = [
@@ -76,10 +75,11 @@ def cross_device_sum(x):
 
 
 def sum_across_devices(tree):
-    """Every leaf of ``tree`` (float32 arrays) summed over the devices, in one call
-    (``cross_device_sum`` of their concatenation): a step's gradients, loss and counts."""
-    flat, unravel = ravel_pytree(jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), tree))
-    return unravel(cross_device_sum(flat))
+    """Every leaf of ``tree`` (float32 arrays) summed over the devices in one all-reduce (of
+    all the leaves): a step's gradients, loss and counts; ``tree`` itself outside a step. Not
+    for differentiating through (``cross_device_sum`` is)."""
+    tree = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), tree)
+    return tree if data_devices() == 1 else jax.lax.psum(tree, AXIS)
 
 
 @contextlib.contextmanager
