@@ -47,7 +47,7 @@ from jaxell.geometry import Ellipse
 from jaxell.nn import model as nn_model
 from jaxell.nn.losses import sampling_loss
 from jaxell.nn.model import EllipseRegressor, ModelConfig, decode
-from jaxell.nn.parallel import data_parallel, sum_across_devices
+from jaxell.nn.parallel import data_devices, data_parallel, sum_across_devices
 from jaxell.runtime import cpu_device_per_core, usable_cores
 
 DEFAULT_BATCH = {64: 16, 128: 8, 256: 2}
@@ -175,11 +175,12 @@ def jaxell_step(cfg: ModelConfig, seed: int = 0, mesh: Mesh | None = None):
     graph, params, stats = nnx.split(model, nnx.Param, ...)
     tx = optax.adam(5e-5)
     mesh = Mesh(np.array(jax.devices()[:1]), ("data",)) if mesh is None else mesh
-    batch = {}
 
     def step(state, x, gt):
         # One device's shard: the loss summed over its images, totalled over the devices
         # with the gradients (the mean over the whole batch, as torch's).
+        n = x.shape[0] * data_devices()
+
         def loss_fn(p, s):
             m = nnx.merge(graph, p, s, copy=True)
             out = m(x.astype(jnp.float32) / 255.0)
@@ -187,17 +188,11 @@ def jaxell_step(cfg: ModelConfig, seed: int = 0, mesh: Mesh | None = None):
 
         (loss, s2), g = jax.value_and_grad(loss_fn, has_aux=True)(state[0], state[1])
         g, loss = sum_across_devices((g, loss))
-        g = jax.tree.map(lambda v: v / batch["n"], g)
+        g = jax.tree.map(lambda v: v / n, g)
         upd, opt = tx.update(g, state[2], state[0])
-        return (optax.apply_updates(state[0], upd), s2, opt), loss / batch["n"]
+        return (optax.apply_updates(state[0], upd), s2, opt), loss / n
 
-    run = data_parallel(step, mesh)
-
-    def counted(state, x, gt):
-        batch["n"] = x.shape[0]  # the whole batch's size, a constant of the traced step
-        return run(state, x, gt)
-
-    return model, counted, (params, stats, tx.init(params))
+    return model, data_parallel(step, mesh), (params, stats, tx.init(params))
 
 
 def matrix_features() -> str:

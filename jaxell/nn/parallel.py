@@ -14,7 +14,8 @@ The sums are ``jax.lax.psum``: XLA's all-reduce, ~23 of them in the ``cpu`` pres
 (a forward and a backward one per batch-norm, one for the gradients with the loss). A native
 sum (a spinning barrier in shared memory between the devices' threads) was tried
 and was not faster in the whole step (0.96 [0.90, 1.01] and 0.97 [0.90, 1.07] of psum's
-speed, median of 20 alternated rounds [10–90 %], two runs, 2026-12-21), so it is not kept.
+speed, median of 20 alternated rounds [10–90 %], two runs of that version's
+``benchmarks.train_step``, 2026-12-21), so it is not kept.
 
 ``jit_flat_state`` (the state through ``jit`` as a flat list of arrays) is used by the steps
 of ``jaxell.nn.train`` and ``benchmarks.train_step``.
